@@ -1,0 +1,39 @@
+"""ament_python build of the dual_space_controller package (colcon build, or pip install)."""
+
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = 'dual_space_controller'
+
+# Executables: `ros2 run dual_space_controller <name>` after colcon build; console scripts after pip install.
+ENTRY_POINTS = {
+    'simulate': 'dual_space_controller.simulate:main',
+    'controller': 'dual_space_controller.controller_node:main',
+    'scara_plant': 'sim_plant.plant_node:main',
+    'psd_camera': 'sim_plant.camera_node:main',
+    'experiment': 'dual_space_controller.experiment:main',
+    'recorder': 'dual_space_controller.bag.recorder_node:main',
+    'replay': 'dual_space_controller.bag.replay_node:main',
+    'report': 'dual_space_controller.report:main',
+}
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=[PACKAGE, f'{PACKAGE}.bag', 'sim_plant'],
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/config', glob('config/*.yaml') + glob('config/*.urdf') + glob('config/*.json')),
+        (f'share/{PACKAGE}/config/scenarios', glob('config/scenarios/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='dual_space_controller maintainers',
+    maintainer_email='maintainers@users.noreply.dualspacecontroller.example',
+    description='Reach-then-see dual task-space adaptive controller (ROS 2 Jazzy, Python).',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={'console_scripts': [f'{k} = {v}' for k, v in ENTRY_POINTS.items()]},
+)
