@@ -1,0 +1,92 @@
+"""Shared test set-up: a loopback-only ROS 2 environment with its own domain per test, and cleanup checks.
+
+Set before anything imports rclpy: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (DDS stays on loopback),
+``ROS_LOG_DIR`` in a temporary directory, ``AMENT_PREFIX_PATH`` with this interpreter's prefix (so
+``ament_index_python`` finds the message packages). Each test that uses the ``ros_domain`` fixture gets a
+``ROS_DOMAIN_ID`` of its own, derived from a per-run random base, so concurrent runs and consecutive tests do
+not cross-talk.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+os.environ.setdefault('MPLBACKEND', 'Agg')
+os.environ['ROS_LOG_DIR'] = tempfile.mkdtemp(prefix='dsc-test-roslog-')
+_prefix = sys.prefix
+if _prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
+    os.environ['AMENT_PREFIX_PATH'] = ':'.join(p for p in (_prefix, os.environ.get('AMENT_PREFIX_PATH')) if p)
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / 'config'
+
+# Domain IDs: a random base per run (per pytest process), then one more per test. Fast DDS with default
+# ports supports 0..232; stay within 1..230.
+_DOMAIN_BASE = int(os.environ.get('DSC_TEST_DOMAIN_BASE', random.Random().randrange(1, 200)))
+_domain_counter = 0
+
+
+def next_domain_id() -> int:
+    """A ROS_DOMAIN_ID that no other test of this run has used."""
+    global _domain_counter
+    _domain_counter += 1
+    return 1 + (_DOMAIN_BASE + _domain_counter) % 230
+
+
+os.environ['ROS_DOMAIN_ID'] = str(next_domain_id())
+
+
+@pytest.fixture
+def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """Give the test its own ROS_DOMAIN_ID (in-process rclpy contexts and child processes inherit it)."""
+    d = next_domain_id()
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(d))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    yield d
+
+
+def ros_env(domain_id: int | None = None) -> dict[str, str]:
+    """Environment for a child process that runs ROS 2 code (loopback only, own domain)."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = str(domain_id if domain_id is not None else os.environ['ROS_DOMAIN_ID'])
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def _children() -> set[int]:
+    try:
+        out = subprocess.run(['pgrep', '-P', str(os.getpid())], capture_output=True, text=True, check=False)
+    except FileNotFoundError:
+        return set()
+    return {int(x) for x in out.stdout.split()}
+
+
+@pytest.fixture
+def no_leftover_processes() -> Iterator[None]:
+    """Fail the test if it leaves a child process running (and kill what it left)."""
+    before = _children()
+    yield
+    deadline = time.monotonic() + 5.0
+    left = _children() - before
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = _children() - before
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not left, f'test left child processes behind: {sorted(left)}'
