@@ -1,0 +1,232 @@
+"""The dual task-space adaptive controller: sliding vector (23), torque (24), adaptation (25), V (28).
+
+One control step takes the measured joint state (q, q_dot), the measured image features x (V; NaN for a point
+the camera does not see) and the controller state (θ_hat, trajectory clock), and returns the torque, the new
+state and diagnostics. No middleware, no I/O: the same object runs in the offline loop and in the ROS node.
+
+With ``ξ = Δξ_h + Δξ_l`` (16)-(17), ``ε = Δε_r`` (21), ``x_a_dot`` the reference vector and the controller's
+own models J_m(q) (kinematics) and J_I(r) (camera calibration):
+
+    w        = J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε                       (task-space reference rate, m/s)
+    q_dot_r  = J_m^+ w,       s = q_dot - q_dot_r                          (23)
+    q_ddot_r = (d/dt J_m^+) w + J_m^+ w_dot                                (analytic, contains ∂²f/∂Δx²)
+    τ        = k_p α_x J_m^T J_I^T ξ - k_p α_r J_m^T ε - K_v s + Y_d θ_hat  (24)
+    θ_hat'   = -L_d Y_d^T s                                                 (25)
+
+The adaptation (25) is integrated with the explicit Euler rule over one control period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dual_space_controller.controller_params import ControllerConfig
+from dual_space_controller.errors import ConfigError, MeasurementError
+from dual_space_controller.kinematics import (
+    ArmKinematics,
+    left_pinv,
+    left_pinv_rate,
+    load_urdf_model,
+    right_pinv,
+    right_pinv_rate,
+)
+from dual_space_controller.params import resolve_config_path
+from dual_space_controller.regions import (
+    cartesian_potential,
+    cartesian_region,
+    cartesian_region_error,
+    cartesian_region_error_rate,
+    image_geometry,
+    image_potential,
+    reference_acceleration,
+    reference_velocity,
+    region_error,
+    region_error_rate,
+    region_function,
+    u_rate,
+)
+from dual_space_controller.regressor import Regressor
+from dual_space_controller.trajectory import TrajectoryClock
+
+Array = NDArray[np.float64]
+
+
+class Phase(IntEnum):
+    """Diagnostic phase of the dual-space law."""
+
+    REACHING = 0     #: feature outside the image region (Cartesian term only)
+    TRANSITION = 1   #: inside the image region, outside the Cartesian region (both terms)
+    TRACKING = 2     #: inside both: Δε_r = 0, the trajectory clock runs, vision-only tracking
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """What the controller carries from one step to the next."""
+
+    theta_hat: Array
+    clock: TrajectoryClock
+    t_v: float | None = None     #: first time the feature was inside the image region (s)
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """Everything one step computed (for the command, diagnostics and tests)."""
+
+    tau: Array          #: commanded torque (N m), after the optional limit
+    tau_raw: Array      #: torque of (24) before the limit (N m)
+    phase: Phase
+    visible: bool       #: every feature point measured
+    in_image_region: bool
+    running: bool       #: the trajectory clock advances after this step (22)
+    r: Array            #: end-effector position from the controller's kinematics (m)
+    x_d: Array
+    x_d_dot: Array
+    x_a_dot: Array
+    dxi_h: Array
+    dxi_l: Array
+    deps_r: Array
+    f_h: Array
+    s: Array
+    q_dot_r: Array
+    q_ddot_r: Array
+    Y_d: Array
+    theta_dot: Array
+    P_c: float          #: image potential (13), including k_p α_x
+    P_r: float          #: Cartesian potential (19), including k_p α_r
+    V_hat: float        #: 1/2 s^T M(θ_hat) s + P_c + P_r (28 without the unknown Δθ term)
+    image_error: float  #: ||x - x_d|| (V); NaN when not visible
+
+
+class DualSpaceController:
+    """The paper's controller with its own kinematic model, camera calibration and dynamic estimates."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        v = cfg.values
+        model = load_urdf_model(resolve_config_path(v['urdf_file']), v['joint_names'])
+        self.kin = ArmKinematics(model, v['end_effector_frame'])
+        self.reg = Regressor(model, v['adaptation.parameterization'])
+        if self.reg.size != cfg.theta_hat0.shape[0]:
+            raise ConfigError('adaptation.theta_hat0', v['adaptation.theta_hat0'],
+                              f'must have {self.reg.size} values for parameterization '
+                              f"{v['adaptation.parameterization']}")
+        if self.kin.p > cfg.n:
+            raise ConfigError('joint_names', v['joint_names'], f'need n >= p = {self.kin.p} joints')
+        self.cfg = cfg
+        self._nan_x = np.full(2 * cfg.m, np.nan)
+
+    def set_config(self, cfg: ControllerConfig) -> None:
+        """Apply a new configuration (gains); call between steps, at the top of a cycle."""
+        if cfg.values['adaptation.parameterization'] != self.cfg.values['adaptation.parameterization']:
+            raise ConfigError('adaptation.parameterization', cfg.values['adaptation.parameterization'],
+                              'is structural and cannot change at run time')
+        self.cfg = cfg
+
+    def initial_state(self) -> ControllerState:
+        """θ_hat = θ_hat0, clock at zero."""
+        return ControllerState(theta_hat=self.cfg.theta_hat0.copy(), clock=TrajectoryClock())
+
+    def step(self, state: ControllerState, t: float, q: Array, q_dot: Array, x: Array
+             ) -> tuple[Array, ControllerState, StepOutput]:
+        """One control step at time ``t`` (s). ``x`` (2m,) V, NaN where a point is not visible."""
+        cfg = self.cfg
+        if q.shape != (cfg.n,) or q_dot.shape != (cfg.n,):
+            raise MeasurementError(f'q and q_dot must have shape ({cfg.n},), got {q.shape} and {q_dot.shape}')
+        if x.shape != (2 * cfg.m,):
+            raise MeasurementError(f'x must have shape ({2 * cfg.m},), got {x.shape}')
+        r, J_m, J_m_dot = self.kin.update(q, q_dot)
+        r_dot = J_m @ q_dot
+
+        # Cartesian region (18)-(21)
+        if cfg.use_cartesian:
+            f_r, g_r = cartesian_region(r, cfg.r_c, cfg.r_w)
+            eps = cartesian_region_error(f_r, g_r)
+            eps_dot = cartesian_region_error_rate(f_r, g_r, r_dot, cfg.r_w)
+            P_r = cfg.k_p * cfg.alpha_r * cartesian_potential(f_r)
+            in_cartesian = not eps.any()
+        else:
+            eps = eps_dot = np.zeros(self.kin.p)
+            P_r = 0.0
+            in_cartesian = True
+
+        # Desired trajectory and its clock (22): frozen outside the Cartesian region or without vision.
+        visible = bool(np.isfinite(x).all())
+        running = in_cartesian and visible
+        x_d, x_d_dot, x_d_ddot = cfg.trajectory.evaluate(state.clock.tau)
+        if not running:
+            x_d_dot = np.zeros_like(x_d)
+            x_d_ddot = x_d_dot
+
+        # Image camera model at the controller's r
+        J_I = cfg.camera.jacobian(r)
+        J_I_dot = cfg.camera.jacobian_dot(r, r_dot)
+        J_I_pinv = left_pinv(J_I)
+
+        # Image region (8)-(17) and the reference vector
+        if visible:
+            geo = image_geometry(x, x_d, cfg.lower, cfg.upper)
+            f_h, g_h = region_function(geo, cfg.N_h)
+            f_l, g_l = region_function(geo, cfg.N_l)
+            dxi_h = region_error(f_h, g_h, cfg.a_h)
+            dxi_l = region_error(f_l, g_l, cfg.a_l)
+            x_dot = J_I @ r_dot
+            x_a_dot = reference_velocity(x_d_dot, geo)
+            u_dot = u_rate(x_dot, x_a_dot, geo)
+            x_a_ddot = reference_acceleration(x_d_dot, x_d_ddot, geo, u_dot)
+            xi_dot = (region_error_rate(f_h, g_h, geo, u_dot, x_d_dot, cfg.N_h, cfg.a_h)
+                      + region_error_rate(f_l, g_l, geo, u_dot, x_d_dot, cfg.N_l, cfg.a_l))
+            P_c = cfg.k_p * cfg.alpha_x * (image_potential(f_h, cfg.a_h) + image_potential(f_l, cfg.a_l))
+            in_image = bool((f_h < 0.0).all())
+            image_error = float(np.linalg.norm(x - x_d))
+        else:
+            # Not visible: treated as outside the image region (region errors zero; P at its plateau).
+            f_h = np.full(cfg.m, np.inf)
+            dxi_h = dxi_l = x_a_dot = x_a_ddot = xi_dot = np.zeros(2 * cfg.m)
+            P_c = cfg.k_p * cfg.alpha_x * 0.5 * cfg.m * (cfg.a_h + cfg.a_l)
+            in_image = False
+            image_error = float('nan')
+        xi = dxi_h + dxi_l
+
+        # Sliding vector (23) and its analytic derivative
+        w = J_I_pinv @ x_a_dot + cfg.alpha_x * (J_I.T @ xi) - cfg.alpha_r * eps
+        w_dot = (left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + J_I_pinv @ x_a_ddot
+                 + cfg.alpha_x * (J_I_dot.T @ xi + J_I.T @ xi_dot) - cfg.alpha_r * eps_dot)
+        J_m_pinv = right_pinv(J_m)
+        q_dot_r = J_m_pinv @ w
+        q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+        s = q_dot - q_dot_r
+
+        # Torque (24) and adaptation (25)
+        Y = self.reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
+        theta_hat = state.theta_hat
+        tau_raw = (cfg.k_p * (J_m.T @ (cfg.alpha_x * (J_I.T @ xi) - cfg.alpha_r * eps))
+                   - cfg.K_v * s + Y @ theta_hat)
+        tau = tau_raw if cfg.torque_limit is None else np.clip(tau_raw, -cfg.torque_limit, cfg.torque_limit)
+        theta_dot = -cfg.L_d * (Y.T @ s) if cfg.adapt else np.zeros_like(theta_hat)
+        V_hat = float(self.reg.kinetic_energy_row(q, s) @ theta_hat) + P_c + P_r
+
+        if in_image:
+            phase = Phase.TRACKING if in_cartesian else Phase.TRANSITION
+        else:
+            phase = Phase.REACHING
+        new_state = replace(
+            state,
+            theta_hat=theta_hat + cfg.dt * theta_dot,
+            clock=state.clock.advance(t, cfg.dt, running),
+            t_v=state.t_v if state.t_v is not None or not in_image else t,
+            steps=state.steps + 1,
+        )
+        out = StepOutput(tau=tau, tau_raw=tau_raw, phase=phase, visible=visible, in_image_region=in_image,
+                         running=running, r=r, x_d=x_d, x_d_dot=x_d_dot, x_a_dot=x_a_dot, dxi_h=dxi_h,
+                         dxi_l=dxi_l, deps_r=eps, f_h=f_h, s=s, q_dot_r=q_dot_r, q_ddot_r=q_ddot_r, Y_d=Y,
+                         theta_dot=theta_dot, P_c=P_c, P_r=P_r, V_hat=V_hat, image_error=image_error)
+        return tau, new_state, out
+
+
+def lyapunov(s: Array, M: Array, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:
+    """Lyapunov-like function (28): ``1/2 s^T M s + P_c + P_r + 1/2 Δθ^T L_d^-1 Δθ`` (L_d diagonal)."""
+    return float(0.5 * s @ M @ s + P_c + P_r + 0.5 * np.sum(dtheta * dtheta / L_d))

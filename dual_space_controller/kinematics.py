@@ -1,0 +1,108 @@
+"""The controller's kinematic model of the arm (its own estimate, from a URDF): h(q), J_m(q) and its rate.
+
+The controller never sees the simulated plant; it builds a pinocchio model from the URDF named by its own
+parameters (eq. (1)-(2): ``r = h(q)``, ``r_dot = J_m(q) q_dot``). Only the planar position (the first ``p``
+coordinates of the end-effector frame in the base frame, m) is used: the paper's p < 3.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from dual_space_controller.errors import ConfigError
+
+Array = NDArray[np.float64]
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def load_urdf_model(path: str | Path, joint_names: Sequence[str], *, param: str = 'urdf_file') -> pin.Model:
+    """Load a URDF with pinocchio and check that its joints are exactly ``joint_names`` in that order.
+
+    Raises ConfigError naming ``param`` (the file) or ``joint_names``.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(param, str(path), 'file not found')
+    try:
+        model = pin.buildModelFromUrdf(str(p))
+    except Exception as e:  # noqa: BLE001 - pinocchio raises plain RuntimeError/ValueError for bad URDF
+        raise ConfigError(param, str(path), f'is not a URDF pinocchio can load: {e}') from e
+    names = list(model.names)[1:]
+    if names != list(joint_names):
+        raise ConfigError('joint_names', list(joint_names), f'must equal the URDF joints in order: {names}')
+    if model.nq != model.nv:
+        raise ConfigError(param, str(path), 'only revolute/prismatic joints (nq == nv) are supported')
+    return model
+
+
+class ArmKinematics:
+    """Forward kinematics, task Jacobian and its time derivative for one frame, with reused pinocchio data.
+
+    Example (default SCARA, l1 = 0.35 m, l2 = 0.30 m): at q = (0, pi/2), r = (0.35, 0.30) and
+    J_m = [[-0.30, -0.30], [0.65 - 0.30, 0]] ... = [[-0.3, -0.3], [0.35, 0.0]].
+    """
+
+    def __init__(self, model: pin.Model, frame: str, p: int = 2, *, param: str = 'end_effector_frame') -> None:
+        if not model.existFrame(frame):
+            raise ConfigError(param, frame, 'no such frame in the URDF')
+        self.model = model
+        self.data = model.createData()
+        self.frame_id = model.getFrameId(frame)
+        self.n = model.nv
+        self.p = p
+
+    def update(self, q: Array, q_dot: Array) -> tuple[Array, Array, Array]:
+        """``(r, J_m, J_m_dot)`` at (q, q_dot): position (p,) m, Jacobian (p, n), its time rate (p, n)."""
+        m, d = self.model, self.data
+        pin.computeJointJacobiansTimeVariation(m, d, q, q_dot)
+        pin.updateFramePlacements(m, d)
+        J = pin.getFrameJacobian(m, d, self.frame_id, _LWA)[: self.p]
+        J_dot = pin.getFrameJacobianTimeVariation(m, d, self.frame_id, _LWA)[: self.p]
+        r = d.oMf[self.frame_id].translation[: self.p].copy()
+        return r, J, J_dot
+
+    def position(self, q: Array) -> Array:
+        """``h(q)`` (p,) m (eq. (1))."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return np.array(self.data.oMf[self.frame_id].translation[: self.p])
+
+
+def right_pinv(J: Array) -> Array:
+    """``J^+ = J^T (J J^T)^-1`` for a full-row-rank J (p <= n); the inverse when square (2x2 in closed form)."""
+    if J.shape == (2, 2):
+        a, b, c, d = J[0, 0], J[0, 1], J[1, 0], J[1, 1]
+        det = a * d - b * c
+        return np.array([[d, -b], [-c, a]]) / det
+    return J.T @ np.linalg.inv(J @ J.T)
+
+
+def right_pinv_rate(J: Array, J_dot: Array, J_pinv: Array) -> Array:
+    """``d/dt J^+`` for the right pseudo-inverse: ``J_dot^T B^-1 - J^T B^-1 (J_dot J^T + J J_dot^T) B^-1``.
+
+    For square J this reduces to ``-J^-1 J_dot J^-1``.
+    """
+    if J.shape[0] == J.shape[1]:
+        return -J_pinv @ J_dot @ J_pinv
+    B_inv = np.linalg.inv(J @ J.T)
+    return J_dot.T @ B_inv - J.T @ B_inv @ (J_dot @ J.T + J @ J_dot.T) @ B_inv
+
+
+def left_pinv(J: Array) -> Array:
+    """``J^+ = (J^T J)^-1 J^T`` for a full-column-rank J (2m >= p); the inverse when square."""
+    if J.shape[0] == J.shape[1]:
+        return right_pinv(J)
+    return np.linalg.inv(J.T @ J) @ J.T
+
+
+def left_pinv_rate(J: Array, J_dot: Array, J_pinv: Array) -> Array:
+    """``d/dt J^+`` for the left pseudo-inverse: ``-A^-1 (J_dot^T J + J^T J_dot) A^-1 J^T + A^-1 J_dot^T``."""
+    if J.shape[0] == J.shape[1]:
+        return -J_pinv @ J_dot @ J_pinv
+    A_inv = np.linalg.inv(J.T @ J)
+    return -A_inv @ (J_dot.T @ J + J.T @ J_dot) @ J_pinv + A_inv @ J_dot.T

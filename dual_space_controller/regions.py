@@ -1,0 +1,140 @@
+"""Image-space and Cartesian-space regions, their potentials and region errors: the paper's (8)-(21).
+
+Image features are stacked as ``x = [x_h1, x_v1, x_h2, x_v2, ...]`` (V, length 2m). The four fixed boundaries
+of each point's region are given as two arrays of length 2m: ``lower = [x_hL1, x_vB1, ...]`` and
+``upper = [x_hR1, x_vT1, ...]``.
+
+With ``Δx = x - x_d`` and the boundary chosen by the side of ``x_d`` (9)-(10), every coordinate k has the
+normalised distance ``u_k = Δx_k / (x_bk - x_dk) >= 0``, and the region function (8) of point i is
+
+    f_i = u_hi^N + u_vi^N - 1                                                        (8)
+
+so ``∂f_i/∂Δx_k = N u_k^(N-1) / (x_bk - x_dk)`` for the two coordinates k of point i (zero for the others).
+The reference vector (unnumbered, before (23)) is ``x_a_dot_k = x_d_dot_k (1 - u_k)``; it is exactly the rate
+that makes ``df_i/dt = ∂f_i/∂Δx (x_dot - x_a_dot)`` for a moving ``x_d``, the step of (29).
+
+Reference: C. C. Cheah et al., "Reach then see: a new adaptive controller for robot manipulator based on
+dual task-space information" (the equation numbers are the paper's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ImageRegionGeometry:
+    """Per-coordinate quantities shared by the high- and low-order functions at one (x, x_d).
+
+    ``den`` is ``x_b - x_d`` (V, with the boundary picked by (9)-(10)), ``u`` is ``(x - x_d) / den`` (>= 0).
+    """
+
+    u: Array
+    den: Array
+
+
+def image_geometry(x: Array, x_d: Array, lower: Array, upper: Array) -> ImageRegionGeometry:
+    """Boundary selection (9)-(10) and normalised distances for all 2m coordinates.
+
+    Example: x = [-0.60, 0.70], x_d = [-0.57, 0.69], lower = [-0.635, 0.625], upper = [-0.505, 0.755]
+    gives den = [-0.065, 0.065] and u = [0.4615..., 0.1538...].
+    """
+    d = x - x_d
+    den = np.where(d <= 0.0, lower, upper) - x_d
+    return ImageRegionGeometry(u=d / den, den=den)
+
+
+def region_function(geo: ImageRegionGeometry, N: int) -> tuple[Array, Array]:
+    """Region function (8) of every point and its gradient with respect to Δx.
+
+    Returns ``f`` (m,) and ``grad`` (2m,) where ``grad[2i:2i+2]`` is ``(∂f_i/∂Δx_i)^T`` (the gradient of f_i
+    with respect to the other points' coordinates is zero).
+    """
+    uN1 = geo.u ** (N - 1)
+    f = (uN1 * geo.u).reshape(-1, 2).sum(axis=1) - 1.0
+    grad = N * uN1 / geo.den
+    return f, grad
+
+
+def region_error(f: Array, grad: Array, a: float) -> Array:
+    """Image region error (16)/(17): ``Δξ = Σ_i a min(0, f_i) (∂f_i/∂Δx)^T`` (2m,); zero outside the region."""
+    return a * np.repeat(np.minimum(0.0, f), 2) * grad
+
+
+def image_potential(f: Array, a: float) -> float:
+    """One order's image potential (11) summed over the points, without the factor k_p α_x of (13).
+
+    ``Σ_i a/2 (1 - min(0, f_i)^2)``; its gradient with respect to Δx is ``-Δξ`` of :func:`region_error`.
+    """
+    fm = np.minimum(0.0, f)
+    return float(0.5 * a * np.sum(1.0 - fm * fm))
+
+
+def reference_velocity(x_d_dot: Array, geo: ImageRegionGeometry) -> Array:
+    """Reference vector x_a_dot (before (23)): ``x_d_dot - x_d_dot (x - x_d) / (x_b - x_d)`` per coordinate."""
+    return x_d_dot * (1.0 - geo.u)
+
+
+def reference_acceleration(x_d_dot: Array, x_d_ddot: Array, geo: ImageRegionGeometry, u_dot: Array) -> Array:
+    """Time derivative of x_a_dot: ``x_d_ddot (1 - u) - x_d_dot u_dot``."""
+    return x_d_ddot * (1.0 - geo.u) - x_d_dot * u_dot
+
+
+def u_rate(x_dot: Array, x_a_dot: Array, geo: ImageRegionGeometry) -> Array:
+    """``du/dt = (x_dot - x_a_dot) / (x_b - x_d)`` (V/s / V): the identity behind (29)."""
+    return (x_dot - x_a_dot) / geo.den
+
+
+def region_error_rate(f: Array, grad: Array, geo: ImageRegionGeometry, u_dot: Array, x_d_dot: Array,
+                      N: int, a: float) -> Array:
+    """Time derivative of the region error (16)/(17), analytically (needed for q_ddot_r).
+
+    ``d/dt Δξ = a [1(f<0) f_dot ∂f/∂Δx + min(0, f) d/dt ∂f/∂Δx]`` with ``f_dot_i = Σ_k N u_k^(N-1) u_dot_k``
+    and ``d/dt ∂f/∂Δx_k = N (N-1) u_k^(N-2) u_dot_k / den_k + N u_k^(N-1) x_d_dot_k / den_k^2``.
+    """
+    u = geo.u
+    uN2 = u ** (N - 2) if N > 2 else np.ones_like(u)
+    f_dot = (N * uN2 * u * u_dot).reshape(-1, 2).sum(axis=1)
+    grad_dot = N * (N - 1) * uN2 * u_dot / geo.den + N * uN2 * u * x_d_dot / (geo.den * geo.den)
+    inside = np.repeat((f < 0.0).astype(np.float64), 2)
+    return a * (inside * np.repeat(f_dot, 2) * grad + np.repeat(np.minimum(0.0, f), 2) * grad_dot)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cartesian region (18)-(21)
+
+
+def cartesian_region(r: Array, center: Array, half_width: Array) -> tuple[Array, Array]:
+    """Cartesian region functions (18) and their gradients.
+
+    ``f_i = (r_i - r_ci)^2 / (r_bi - r_ci)^2 - 1`` with half-width ``w_i = |r_bi - r_ci|`` (m); each f_i
+    depends only on r_i, so its gradient is the scalar ``2 (r_i - r_ci) / w_i^2`` on coordinate i.
+    """
+    d = r - center
+    w2 = half_width * half_width
+    return d * d / w2 - 1.0, 2.0 * d / w2
+
+
+def cartesian_region_error(f: Array, grad: Array) -> Array:
+    """Cartesian region error (21): ``Δε_r = Σ_i max(0, f_i) (∂f_i/∂r)^T`` (p,); zero inside the region."""
+    return np.maximum(0.0, f) * grad
+
+
+def cartesian_potential(f: Array) -> float:
+    """Cartesian potential (19) without the factor k_p α_r: ``Σ_i 1/2 max(0, f_i)^2``.
+
+    Its gradient with respect to r is ``Δε_r`` of :func:`cartesian_region_error`, the bracket of (20).
+    """
+    fp = np.maximum(0.0, f)
+    return float(0.5 * np.sum(fp * fp))
+
+
+def cartesian_region_error_rate(f: Array, grad: Array, r_dot: Array, half_width: Array) -> Array:
+    """Time derivative of (21): ``1(f>0) (grad r_dot) grad + max(0, f) 2 r_dot / w^2`` per coordinate."""
+    f_dot = grad * r_dot
+    return np.where(f > 0.0, f_dot * grad, 0.0) + np.maximum(0.0, f) * 2.0 * r_dot / (half_width * half_width)

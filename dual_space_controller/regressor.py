@@ -1,0 +1,99 @@
+"""The Slotine-Li dynamic regressor of (7)/(24)-(25) from a pinocchio model.
+
+``Y_d(q, q_dot, q_dot_r, q_ddot_r) θ = M(q) q_ddot_r + C(q, q_dot) q_dot_r + g(q)`` with C the Christoffel
+matrix, so that ``M_dot - 2C`` is skew (Property 2). With pinocchio's joint torque regressor
+``Y(q, v, a) π = M(q) a + C(q, v) v + g(q)``, the Coriolis term is the quadratic form ``Q(v) = C(q, v) v``
+whose symmetric bilinear form ``C(q, v) w`` follows by polarization (gravity cancels in the difference):
+
+    Y_d = Y(q, 0, q_ddot_r) + (Y(q, q_dot + q_dot_r, 0) - Y(q, q_dot - q_dot_r, 0)) / 4
+
+Parameterizations: ``full`` uses pinocchio's 10 inertial parameters per link
+``[m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (inertia about the joint frame origin);
+``planar_2link`` is the textbook base set of a horizontal two-link arm whose link-2 centre of mass lies on
+the link's x axis (Slotine & Li, "Applied Nonlinear Control", 1991, Sec. 9.2; Spong et al.):
+
+    θ1 = I_zz1 + I_zz2 + m2 l1^2,   θ2 = I_zz2,   θ3 = l1 m2 c2x
+
+so that M = [[θ1 + 2 θ3 cos q2, θ2 + θ3 cos q2], [θ2 + θ3 cos q2, θ2]].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from dual_space_controller.errors import ConfigError
+
+Array = NDArray[np.float64]
+
+PARAMETERIZATIONS = ('planar_2link', 'full')
+#: index of I_zz and of m c_x in pinocchio's 10 dynamic parameters of one link
+_IZZ, _MCX, _M = 9, 1, 0
+
+
+class Regressor:
+    """Slotine-Li regressor in a chosen parameterization ``θ = K π`` with ``Y_θ = Y_π P``."""
+
+    def __init__(self, model: pin.Model, parameterization: str = 'planar_2link') -> None:
+        self.model = model
+        self.data = model.createData()
+        self.n = model.nv
+        n10 = 10 * self.n
+        if parameterization == 'full':
+            self.P: Array = np.eye(n10)
+            self.K: Array = np.eye(n10)
+        elif parameterization == 'planar_2link':
+            l1 = self._check_planar_2link(model)
+            P = np.zeros((n10, 3))
+            P[_IZZ, 0] = 1.0
+            P[10 + _IZZ, 1] = 1.0
+            P[_IZZ, 1] = -1.0
+            P[10 + _MCX, 2] = 1.0 / l1
+            K = np.zeros((3, n10))
+            K[0, _IZZ] = K[0, 10 + _IZZ] = 1.0
+            K[0, 10 + _M] = l1 * l1
+            K[1, 10 + _IZZ] = 1.0
+            K[2, 10 + _MCX] = l1
+            self.P, self.K = P, K
+        else:
+            raise ConfigError('adaptation.parameterization', parameterization,
+                              f'must be one of {", ".join(PARAMETERIZATIONS)}')
+        self.parameterization = parameterization
+        self.size = self.P.shape[1]
+        self._zero = np.zeros(self.n)
+
+    @staticmethod
+    def _check_planar_2link(model: pin.Model) -> float:
+        bad = ConfigError('adaptation.parameterization', 'planar_2link',
+                          'needs a 2-joint arm with parallel z joint axes and joint 2 on link 1 x axis')
+        if model.nv != 2:
+            raise bad
+        for j in (1, 2):
+            if model.joints[j].shortname() != 'JointModelRZ':
+                raise bad
+        M2 = model.jointPlacements[2]
+        t = M2.translation
+        if abs(t[1]) > 1e-12 or not np.allclose(M2.rotation, np.eye(3)) or t[0] <= 0:
+            raise bad
+        return float(t[0])
+
+    def base_from_inertial(self, pi: Array) -> Array:
+        """``θ = K π`` from pinocchio's 10-per-link inertial parameters."""
+        return self.K @ pi
+
+    def joint_torque(self, q: Array, v: Array, a: Array) -> Array:
+        """Pinocchio's regressor ``Y(q, v, a)`` in this parameterization: ``Y θ = M a + C(q, v) v + g``."""
+        return pin.computeJointTorqueRegressor(self.model, self.data, q, v, a) @ self.P
+
+    def slotine_li(self, q: Array, q_dot: Array, q_dot_r: Array, q_ddot_r: Array) -> Array:
+        """``Y_d(q, q_dot, q_dot_r, q_ddot_r)`` (n, size) by polarization of the Coriolis quadratic form."""
+        m, d, z = self.model, self.data, self._zero
+        Y = pin.computeJointTorqueRegressor(m, d, q, z, q_ddot_r)
+        Yp = pin.computeJointTorqueRegressor(m, d, q, q_dot + q_dot_r, z)
+        Ym = pin.computeJointTorqueRegressor(m, d, q, q_dot - q_dot_r, z)
+        return (Y + 0.25 * (Yp - Ym)) @ self.P
+
+    def kinetic_energy_row(self, q: Array, v: Array) -> Array:
+        """Row ``y`` with ``1/2 v^T M(q) v = y θ`` (pinocchio's kinetic-energy regressor)."""
+        return np.asarray(pin.computeKineticEnergyRegressor(self.model, self.data, q, v)) @ self.P
