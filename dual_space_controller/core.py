@@ -18,12 +18,14 @@ The adaptation (25) is integrated with the explicit Euler rule over one control 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
 
+from dual_space_controller.camera_model import AffineCamera
 from dual_space_controller.controller_params import ControllerConfig
 from dual_space_controller.errors import ConfigError, MeasurementError
 from dual_space_controller.kinematics import (
@@ -35,20 +37,7 @@ from dual_space_controller.kinematics import (
     right_pinv_rate,
 )
 from dual_space_controller.params import resolve_config_path
-from dual_space_controller.regions import (
-    cartesian_potential,
-    cartesian_region,
-    cartesian_region_error,
-    cartesian_region_error_rate,
-    image_geometry,
-    image_potential,
-    reference_acceleration,
-    reference_velocity,
-    region_error,
-    region_error_rate,
-    region_function,
-    u_rate,
-)
+from dual_space_controller.regions import cartesian_terms, image_terms
 from dual_space_controller.regressor import Regressor
 from dual_space_controller.trajectory import TrajectoryClock
 
@@ -117,7 +106,24 @@ class DualSpaceController:
         if self.kin.p > cfg.n:
             raise ConfigError('joint_names', v['joint_names'], f'need n >= p = {self.kin.p} joints')
         self.cfg = cfg
-        self._nan_x = np.full(2 * cfg.m, np.nan)
+        self._square = self.kin.p == cfg.n
+        self._cache(cfg)
+
+    def _cache(self, cfg: ControllerConfig) -> None:
+        """Constants of one configuration (recomputed when the configuration changes)."""
+        self._lower = tuple(cfg.lower.tolist())
+        self._upper = tuple(cfg.upper.tolist())
+        self._r_c = tuple(cfg.r_c.tolist())
+        self._r_w = tuple(cfg.r_w.tolist())
+        self._zero_x = np.zeros(2 * cfg.m)
+        self._zero_p = np.zeros(self.kin.p)
+        self._inf_m = np.full(cfg.m, np.inf)
+        self._J_I: Array | None = None
+        self._J_I_T: Array | None = None
+        self._J_I_pinv: Array | None = None
+        if all(isinstance(c, AffineCamera) for c in cfg.camera.cameras):
+            J_I = np.array(cfg.camera.jacobian(cfg.r_c))
+            self._J_I, self._J_I_T, self._J_I_pinv = J_I, J_I.T.copy(), left_pinv(J_I)
 
     def set_config(self, cfg: ControllerConfig) -> None:
         """Apply a new configuration (gains); call between steps, at the top of a cycle."""
@@ -125,6 +131,7 @@ class DualSpaceController:
             raise ConfigError('adaptation.parameterization', cfg.values['adaptation.parameterization'],
                               'is structural and cannot change at run time')
         self.cfg = cfg
+        self._cache(cfg)
 
     def initial_state(self) -> ControllerState:
         """θ_hat = θ_hat0, clock at zero."""
@@ -143,68 +150,66 @@ class DualSpaceController:
 
         # Cartesian region (18)-(21)
         if cfg.use_cartesian:
-            f_r, g_r = cartesian_region(r, cfg.r_c, cfg.r_w)
-            eps = cartesian_region_error(f_r, g_r)
-            eps_dot = cartesian_region_error_rate(f_r, g_r, r_dot, cfg.r_w)
-            P_r = cfg.k_p * cfg.alpha_r * cartesian_potential(f_r)
-            in_cartesian = not eps.any()
+            ct = cartesian_terms(r, r_dot, self._r_c, self._r_w)
+            eps, eps_dot, in_cartesian = ct.deps_r, ct.deps_r_dot, ct.inside
+            P_r = cfg.k_p * cfg.alpha_r * ct.potential
         else:
-            eps = eps_dot = np.zeros(self.kin.p)
+            eps = eps_dot = self._zero_p
             P_r = 0.0
             in_cartesian = True
 
         # Desired trajectory and its clock (22): frozen outside the Cartesian region or without vision.
-        visible = bool(np.isfinite(x).all())
+        xl = x.tolist()
+        visible = all(map(math.isfinite, xl))
         running = in_cartesian and visible
         x_d, x_d_dot, x_d_ddot = cfg.trajectory.evaluate(state.clock.tau)
         if not running:
-            x_d_dot = np.zeros_like(x_d)
-            x_d_ddot = x_d_dot
+            x_d_dot = x_d_ddot = self._zero_x
 
-        # Image camera model at the controller's r
-        J_I = cfg.camera.jacobian(r)
-        J_I_dot = cfg.camera.jacobian_dot(r, r_dot)
-        J_I_pinv = left_pinv(J_I)
+        # The controller's camera model at its own r: constant for affine cameras (cached).
+        if self._J_I is not None:
+            J_I, J_I_T, J_I_pinv = self._J_I, self._J_I_T, self._J_I_pinv
+            J_I_dot = None
+        else:
+            J_I = cfg.camera.jacobian(r)
+            J_I_T = J_I.T
+            J_I_pinv = left_pinv(J_I)
+            J_I_dot = cfg.camera.jacobian_dot(r, r_dot)
 
         # Image region (8)-(17) and the reference vector
         if visible:
-            geo = image_geometry(x, x_d, cfg.lower, cfg.upper)
-            f_h, g_h = region_function(geo, cfg.N_h)
-            f_l, g_l = region_function(geo, cfg.N_l)
-            dxi_h = region_error(f_h, g_h, cfg.a_h)
-            dxi_l = region_error(f_l, g_l, cfg.a_l)
-            x_dot = J_I @ r_dot
-            x_a_dot = reference_velocity(x_d_dot, geo)
-            u_dot = u_rate(x_dot, x_a_dot, geo)
-            x_a_ddot = reference_acceleration(x_d_dot, x_d_ddot, geo, u_dot)
-            xi_dot = (region_error_rate(f_h, g_h, geo, u_dot, x_d_dot, cfg.N_h, cfg.a_h)
-                      + region_error_rate(f_l, g_l, geo, u_dot, x_d_dot, cfg.N_l, cfg.a_l))
-            P_c = cfg.k_p * cfg.alpha_x * (image_potential(f_h, cfg.a_h) + image_potential(f_l, cfg.a_l))
-            in_image = bool((f_h < 0.0).all())
-            image_error = float(np.linalg.norm(x - x_d))
+            it = image_terms(x, x_d, x_d_dot, x_d_ddot, J_I @ r_dot, self._lower, self._upper,
+                             cfg.N_h, cfg.N_l, cfg.a_h, cfg.a_l)
+            dxi_h, dxi_l, xi, xi_dot, x_a_dot, x_a_ddot, f_h = it[:7]
+            P_c = cfg.k_p * cfg.alpha_x * it.potential
+            in_image = it.inside
+            image_error = math.sqrt(sum((a - b) ** 2 for a, b in zip(xl, x_d.tolist(), strict=True)))
         else:
             # Not visible: treated as outside the image region (region errors zero; P at its plateau).
-            f_h = np.full(cfg.m, np.inf)
-            dxi_h = dxi_l = x_a_dot = x_a_ddot = xi_dot = np.zeros(2 * cfg.m)
+            f_h = self._inf_m
+            dxi_h = dxi_l = xi = xi_dot = x_a_dot = x_a_ddot = self._zero_x
             P_c = cfg.k_p * cfg.alpha_x * 0.5 * cfg.m * (cfg.a_h + cfg.a_l)
             in_image = False
             image_error = float('nan')
-        xi = dxi_h + dxi_l
 
         # Sliding vector (23) and its analytic derivative
-        w = J_I_pinv @ x_a_dot + cfg.alpha_x * (J_I.T @ xi) - cfg.alpha_r * eps
-        w_dot = (left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + J_I_pinv @ x_a_ddot
-                 + cfg.alpha_x * (J_I_dot.T @ xi + J_I.T @ xi_dot) - cfg.alpha_r * eps_dot)
+        img_force = cfg.alpha_x * (J_I_T @ xi)             # α_x J_I^T ξ (m/s; also the torque's spring)
+        w = J_I_pinv @ x_a_dot + img_force - cfg.alpha_r * eps
+        w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
+        if J_I_dot is not None:
+            w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
         J_m_pinv = right_pinv(J_m)
         q_dot_r = J_m_pinv @ w
-        q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+        if self._square:   # d/dt J_m^-1 w = -J_m^-1 J_m_dot q_dot_r
+            q_ddot_r = J_m_pinv @ (w_dot - J_m_dot @ q_dot_r)
+        else:
+            q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
         s = q_dot - q_dot_r
 
         # Torque (24) and adaptation (25)
         Y = self.reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
         theta_hat = state.theta_hat
-        tau_raw = (cfg.k_p * (J_m.T @ (cfg.alpha_x * (J_I.T @ xi) - cfg.alpha_r * eps))
-                   - cfg.K_v * s + Y @ theta_hat)
+        tau_raw = cfg.k_p * (J_m.T @ (img_force - cfg.alpha_r * eps)) - cfg.K_v * s + Y @ theta_hat
         tau = tau_raw if cfg.torque_limit is None else np.clip(tau_raw, -cfg.torque_limit, cfg.torque_limit)
         theta_dot = -cfg.L_d * (Y.T @ s) if cfg.adapt else np.zeros_like(theta_hat)
         V_hat = float(self.reg.kinetic_energy_row(q, s) @ theta_hat) + P_c + P_r
@@ -213,8 +218,7 @@ class DualSpaceController:
             phase = Phase.TRACKING if in_cartesian else Phase.TRANSITION
         else:
             phase = Phase.REACHING
-        new_state = replace(
-            state,
+        new_state = ControllerState(
             theta_hat=theta_hat + cfg.dt * theta_dot,
             clock=state.clock.advance(t, cfg.dt, running),
             t_v=state.t_v if state.t_v is not None or not in_image else t,

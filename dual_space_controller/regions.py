@@ -19,7 +19,9 @@ dual task-space information" (the equation numbers are the paper's).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -138,3 +140,108 @@ def cartesian_region_error_rate(f: Array, grad: Array, r_dot: Array, half_width:
     """Time derivative of (21): ``1(f>0) (grad r_dot) grad + max(0, f) 2 r_dot / w^2`` per coordinate."""
     f_dot = grad * r_dot
     return np.where(f > 0.0, f_dot * grad, 0.0) + np.maximum(0.0, f) * 2.0 * r_dot / (half_width * half_width)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The control step's evaluator: the same equations on Python floats, one pass over the 2m coordinates.
+# For m = 1 this is about ten times faster than the array functions above (numpy's per-call overhead of
+# ~1 us dominates 2-vectors); the tests check that both agree.
+
+
+class ImageTerms(NamedTuple):
+    """Image-side quantities of one control step (V-based; see the module docstring)."""
+
+    dxi_h: Array      #: (16)
+    dxi_l: Array      #: (17)
+    xi: Array         #: Δξ_h + Δξ_l
+    xi_dot: Array     #: d/dt (Δξ_h + Δξ_l)
+    x_a_dot: Array    #: reference vector
+    x_a_ddot: Array   #: its time derivative
+    f_h: Array        #: (m,) high-order region function per point
+    potential: float  #: Σ_i P_hi + P_li of (11) without k_p α_x
+    inside: bool      #: every point inside its high-order region (f_h < 0)
+
+
+def image_terms(x: Array, x_d: Array, x_d_dot: Array, x_d_ddot: Array, x_dot: Array,
+                lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
+                ) -> ImageTerms:
+    """(8)-(17), the reference vector and their time derivatives in one pass on floats."""
+    xl, dl, vl, al, xdl = x.tolist(), x_d.tolist(), x_d_dot.tolist(), x_d_ddot.tolist(), x_dot.tolist()
+    n2 = len(xl)
+    dh, dlo, dhd, dld, xa, xaa = [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2
+    fh_out: list[float] = []
+    pot = 0.0
+    gh, gl, ghd, gld = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
+    for i in range(0, n2, 2):
+        fh = fl = fhd = fld = 0.0
+        for j in (0, 1):
+            k = i + j
+            d = xl[k] - dl[k]
+            den = (lower[k] if d <= 0.0 else upper[k]) - dl[k]
+            u = d / den
+            vd = vl[k]
+            xa_k = vd * (1.0 - u)
+            ud = (xdl[k] - xa_k) / den
+            xa[k] = xa_k
+            xaa[k] = al[k] * (1.0 - u) - vd * ud
+            den2 = den * den
+            uN2 = u ** (N_h - 2)
+            uN1 = uN2 * u
+            fh += uN1 * u
+            fhd += N_h * uN1 * ud
+            gh[j] = N_h * uN1 / den
+            ghd[j] = N_h * (N_h - 1) * uN2 * ud / den + N_h * uN1 * vd / den2
+            uN2 = u ** (N_l - 2)
+            uN1 = uN2 * u
+            fl += uN1 * u
+            fld += N_l * uN1 * ud
+            gl[j] = N_l * uN1 / den
+            gld[j] = N_l * (N_l - 1) * uN2 * ud / den + N_l * uN1 * vd / den2
+        fh -= 1.0
+        fl -= 1.0
+        mh = fh if fh < 0.0 else 0.0
+        ml = fl if fl < 0.0 else 0.0
+        fh_out.append(fh)
+        pot += 0.5 * a_h * (1.0 - mh * mh) + 0.5 * a_l * (1.0 - ml * ml)
+        for j in (0, 1):
+            k = i + j
+            dh[k] = a_h * mh * gh[j]
+            dlo[k] = a_l * ml * gl[j]
+            dhd[k] = a_h * ((fhd * gh[j] if fh < 0.0 else 0.0) + mh * ghd[j])
+            dld[k] = a_l * ((fld * gl[j] if fl < 0.0 else 0.0) + ml * gld[j])
+    xi = [p + q for p, q in zip(dh, dlo, strict=True)]
+    xi_dot = [p + q for p, q in zip(dhd, dld, strict=True)]
+    return ImageTerms(np.array(dh), np.array(dlo), np.array(xi), np.array(xi_dot), np.array(xa), np.array(xaa),
+                      np.array(fh_out), pot, all(f < 0.0 for f in fh_out))
+
+
+class CartesianTerms(NamedTuple):
+    """Cartesian-side quantities of one control step."""
+
+    deps_r: Array        #: (21)
+    deps_r_dot: Array    #: its time derivative
+    potential: float     #: (19) without k_p α_r
+    inside: bool         #: Δε_r == 0
+
+
+def cartesian_terms(r: Array, r_dot: Array, center: Sequence[float], half_width: Sequence[float]
+                    ) -> CartesianTerms:
+    """(18)-(21) and the rate of (21) in one pass on floats."""
+    eps: list[float] = []
+    eps_dot: list[float] = []
+    pot = 0.0
+    outside = False
+    for ri, vi, ci, wi in zip(r.tolist(), r_dot.tolist(), center, half_width, strict=True):
+        d = ri - ci
+        w2 = wi * wi
+        f = d * d / w2 - 1.0
+        if f > 0.0:
+            outside = True
+            g = 2.0 * d / w2
+            eps.append(f * g)
+            eps_dot.append(g * vi * g + f * 2.0 * vi / w2)
+            pot += 0.5 * f * f
+        else:
+            eps.append(0.0)
+            eps_dot.append(0.0)
+    return CartesianTerms(np.array(eps), np.array(eps_dot), pot, not outside)
