@@ -40,8 +40,8 @@ ENERGY_RTOL = 1e-8
 # cases below (pre-asymptotic terms of a few percent), so a [14, 18] band (order 3.8-4.2).
 RK4_RATIO_MIN, RK4_RATIO_MAX = 14.0, 18.0
 # Friction energy balance by the trapezoid rule at 1 ms: quadrature error ~ dt^2 |P''| T / 12 relative to a
-# loss of order |P| T, with P'' / P ~ (10 / s)^2 here -> ~1e-5 (measured 1e-6); 1e-4 allows for that; a wrong sign or a
-# factor (e.g. friction applied twice, or at only one RK4 stage) is off by >= 10 %.
+# loss of order |P| T, with P'' / P ~ (10 / s)^2 here -> ~1e-5 (measured 1e-6); 1e-4 allows for that, while
+# a wrong sign or factor (friction applied twice, or at only one RK4 stage) is off by >= 10 %.
 FRICTION_BALANCE_RTOL = 1e-4
 
 angles = st.floats(-math.pi, math.pi, allow_nan=False)
