@@ -97,7 +97,7 @@ _SPECS: list[ParamSpec] = [
     ParamSpec('adaptation.theta_hat0', 'double_array', [0.25, 0.09, 0.06],
               'initial estimate of θ_d (planar_2link: θ1 = I1+I2+m2 l1^2, θ2 = I2, θ3 = m2 l1 lc2)',
               'kg m^2', read_only=True),
-    ParamSpec('adaptation.L_d', 'double_array', [0.2, 0.5, 0.1], 'diagonal of the adaptation gain L_d (25)',
+    ParamSpec('adaptation.L_d', 'double_array', [0.5, 0.5, 0.5], 'diagonal of the adaptation gain L_d (25)',
               '1', min=0.0, min_exclusive=True),
     ParamSpec('adaptation.enabled', 'bool', True, 'integrate (25); false holds theta_hat'),
     # desired trajectory (22) and Section IV

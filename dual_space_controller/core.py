@@ -194,7 +194,8 @@ class DualSpaceController:
 
         # Sliding vector (23) and its analytic derivative
         img_force = cfg.alpha_x * (J_I_T @ xi)             # α_x J_I^T ξ (m/s; also the torque's spring)
-        w = J_I_pinv @ x_a_dot + img_force - cfg.alpha_r * eps
+        task_force = img_force - cfg.alpha_r * eps         # α_x J_I^T ξ - α_r Δε_r
+        w = J_I_pinv @ x_a_dot + task_force
         w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
         if J_I_dot is not None:
             w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
@@ -209,7 +210,7 @@ class DualSpaceController:
         # Torque (24) and adaptation (25)
         Y = self.reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
         theta_hat = state.theta_hat
-        tau_raw = cfg.k_p * (J_m.T @ (img_force - cfg.alpha_r * eps)) - cfg.K_v * s + Y @ theta_hat
+        tau_raw = cfg.k_p * (J_m.T @ task_force) - cfg.K_v * s + Y @ theta_hat
         tau = tau_raw if cfg.torque_limit is None else np.clip(tau_raw, -cfg.torque_limit, cfg.torque_limit)
         theta_dot = -cfg.L_d * (Y.T @ s) if cfg.adapt else np.zeros_like(theta_hat)
         V_hat = float(self.reg.kinetic_energy_row(q, s) @ theta_hat) + P_c + P_r
@@ -231,6 +232,9 @@ class DualSpaceController:
         return tau, new_state, out
 
 
-def lyapunov(s: Array, M: Array, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:
-    """Lyapunov-like function (28): ``1/2 s^T M s + P_c + P_r + 1/2 Δθ^T L_d^-1 Δθ`` (L_d diagonal)."""
-    return float(0.5 * s @ M @ s + P_c + P_r + 0.5 * np.sum(dtheta * dtheta / L_d))
+def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:
+    """Lyapunov-like function (28): ``1/2 s^T M s + P_c + P_r + 1/2 Δθ^T L_d^-1 Δθ`` (L_d diagonal).
+
+    ``kinetic`` is ``1/2 s^T M(q) s`` (the kinetic energy of the arm at velocity s, J).
+    """
+    return float(kinetic + P_c + P_r + 0.5 * float(dtheta @ (dtheta / L_d)))

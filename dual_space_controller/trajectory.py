@@ -88,13 +88,18 @@ class EllipseTrajectory:
         E, dE, ddE = _ramp(self.k, tau)
         w = self.omega
         c, s = math.cos(w * tau + self.phase), math.sin(w * tau + self.phase)
-        m = self.center.shape[0] // 2
-        g = np.tile([c, s], m) * self.amplitude
-        g1 = np.tile([-w * s, w * c], m) * self.amplitude
-        g2 = -w * w * g
-        return (self.center + g * E,
-                g1 * E + g * dE,
-                g2 * E + 2.0 * g1 * dE + g * ddE)
+        # per coordinate: g = A trig, g' and g'' (h: cos, v: sin), on floats (2m values)
+        pos, vel, acc = [], [], []
+        for k, (ck, ak) in enumerate(zip(self.center.tolist(), self.amplitude.tolist(), strict=True)):
+            if k % 2 == 0:
+                g, g1 = ak * c, -ak * w * s
+            else:
+                g, g1 = ak * s, ak * w * c
+            g2 = -w * w * g
+            pos.append(ck + g * E)
+            vel.append(g1 * E + g * dE)
+            acc.append(g2 * E + 2.0 * g1 * dE + g * ddE)
+        return np.array(pos), np.array(vel), np.array(acc)
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,8 @@ def test_image_region_errors_are_negative_gradients(xh1, xv1, xh2, xv2, dh1, dv1
         geo = image_geometry(x, x_d, lower, upper)
         f, grad = region_function(geo, N)
         dxi = region_error(f, grad, a)
+        if np.any(np.abs(f) < 1e-3):
+            continue  # on the region boundary the stencil straddles the kink of P's second derivative
         fd = _fd_grad(lambda y, N=N, a=a: _potential(y, x_d, N, a), x)
         np.testing.assert_allclose(dxi, -fd, rtol=REL_TOL, atol=ABS_TOL * max(1.0, float(np.abs(fd).max())))
         # zero outside the region, non-zero inside (away from x_d)
