@@ -191,6 +191,8 @@ class PsdCamera:
 
     def update(self, t: float, r: FloatArray) -> None:
         """Capture a frame at time t (s) from the marker position r (m) if one is due: t >= k / frame_rate."""
+        if not math.isfinite(t):
+            raise MeasurementError(f'time must be finite, got {t}')
         if t < self._last_t - TIME_EPS:
             raise MeasurementError(f'time went backwards: {t} < {self._last_t} (call reset() first)')
         self._last_t = t

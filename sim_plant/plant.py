@@ -16,6 +16,7 @@ give bit-identical states.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -189,6 +190,8 @@ class ScaraPlant:
             raise MeasurementError(f'tau must be finite, got {tau.tolist()}')
         if dt is None:
             dt = self.control_period
+        elif not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f'dt must be finite and > 0 (s), got {dt}')
         ns = self.integrator_substeps if substeps is None else substeps
         if ns < 1:
             raise ValueError(f'substeps must be >= 1, got {ns}')

@@ -464,6 +464,8 @@ def test_time_must_not_go_backwards() -> None:
     cam.update(0.01, np.array(R_O))
     with pytest.raises(MeasurementError):
         cam.update(0.005, np.array(R_O))
+    with pytest.raises(MeasurementError):
+        cam.update(math.nan, np.array(R_O))
     cam.reset()
     cam.update(0.005, np.array(R_O))
 

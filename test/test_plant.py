@@ -241,6 +241,10 @@ def test_bad_torque_is_rejected_and_state_kept(plant: ScaraPlant) -> None:
         plant.step(np.array([math.nan, 0.0]))
     with pytest.raises(MeasurementError):
         plant.step(np.array([1.0, 2.0, 3.0]))
+    with pytest.raises(ValueError):
+        plant.step(np.zeros(2), 0.0)
+    with pytest.raises(ValueError):
+        plant.step(np.zeros(2), math.nan)
     np.testing.assert_array_equal(plant.q, q)
     np.testing.assert_array_equal(plant.v, v)
 
