@@ -274,4 +274,5 @@ def check_proof_conditions(cfg: ControllerConfig) -> None:
     if cfg.m == 1:
         J_I = cfg.camera.jacobian(cfg.r_c)
         if abs(float(np.linalg.det(J_I))) < 1e-9:
-            raise ConfigError('camera.beta', v.get('camera.beta'), 'J_I is singular at the Cartesian region')
+            name = 'camera.beta' if v['camera.model'][0] == 'affine' else 'camera.rpy'
+            raise ConfigError(name, v.get(name), 'the image Jacobian J_I is singular at the Cartesian region')

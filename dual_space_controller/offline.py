@@ -100,6 +100,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
     data = np.empty((steps, len(cols)))
     nan_x = np.full(2 * cfg.m, np.nan)
     true_cams = camera.cameras
+    truth_data = plant.model.createData()   # the loop's own pinocchio data for the true V
     state = ctrl.initial_state()
     for k in range(steps):
         t = k * dt
@@ -109,7 +110,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
         frame = camera.latest(t)
         x = nan_x if frame is None else frame.values
         tau, new_state, out = ctrl.step(state, t, q, q_dot, x)
-        kinetic = pin.computeKineticEnergy(plant.model, plant.data, q, out.s)   # 1/2 s^T M(q) s, true M
+        kinetic = pin.computeKineticEnergy(plant.model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
         V = lyapunov(kinetic, out.P_c, out.P_r, state.theta_hat - theta_true, cfg.L_d)
         plant.step(tau)
         data[k] = row_from_step(t, q, q_dot, true_cams.project(r_true), x, r_true, plant.applied_effort,
