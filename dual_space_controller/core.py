@@ -118,12 +118,11 @@ class DualSpaceController:
         self._zero_x = np.zeros(2 * cfg.m)
         self._zero_p = np.zeros(self.kin.p)
         self._inf_m = np.full(cfg.m, np.inf)
-        self._J_I: Array | None = None
-        self._J_I_T: Array | None = None
-        self._J_I_pinv: Array | None = None
+        # (J_I, J_I^T, J_I^+) when every camera is affine (J_I constant, J_I_dot = 0), else None
+        self._J_I_const: tuple[Array, Array, Array] | None = None
         if all(isinstance(c, AffineCamera) for c in cfg.camera.cameras):
             J_I = np.array(cfg.camera.jacobian(cfg.r_c))
-            self._J_I, self._J_I_T, self._J_I_pinv = J_I, J_I.T.copy(), left_pinv(J_I)
+            self._J_I_const = (J_I, J_I.T.copy(), left_pinv(J_I))
 
     def set_config(self, cfg: ControllerConfig) -> None:
         """Apply a new configuration (gains); call between steps, at the top of a cycle."""
@@ -167,9 +166,9 @@ class DualSpaceController:
             x_d_dot = x_d_ddot = self._zero_x
 
         # The controller's camera model at its own r: constant for affine cameras (cached).
-        if self._J_I is not None:
-            J_I, J_I_T, J_I_pinv = self._J_I, self._J_I_T, self._J_I_pinv
-            J_I_dot = None
+        J_I_dot: Array | None = None
+        if self._J_I_const is not None:
+            J_I, J_I_T, J_I_pinv = self._J_I_const
         else:
             J_I = cfg.camera.jacobian(r)
             J_I_T = J_I.T

@@ -31,7 +31,7 @@ def load_urdf_model(path: str | Path, joint_names: Sequence[str], *, param: str 
         raise ConfigError(param, str(path), 'file not found')
     try:
         model = pin.buildModelFromUrdf(str(p))
-    except Exception as e:  # noqa: BLE001 - pinocchio raises plain RuntimeError/ValueError for bad URDF
+    except Exception as e:
         raise ConfigError(param, str(path), f'is not a URDF pinocchio can load: {e}') from e
     names = list(model.names)[1:]
     if names != list(joint_names):
@@ -76,9 +76,9 @@ class ArmKinematics:
 def right_pinv(J: Array) -> Array:
     """``J^+ = J^T (J J^T)^-1`` for a full-row-rank J (p <= n); the inverse when square (2x2 in closed form)."""
     if J.shape == (2, 2):
-        a, b, c, d = J[0, 0], J[0, 1], J[1, 0], J[1, 1]
+        a, b, c, d = J.ravel().tolist()
         det = a * d - b * c
-        return np.array([[d, -b], [-c, a]]) / det
+        return np.array([[d / det, -b / det], [-c / det, a / det]])
     return J.T @ np.linalg.inv(J @ J.T)
 
 

@@ -95,7 +95,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
         theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
     except ValueError:
         theta_true = np.full(cfg.theta_hat0.shape, np.nan)
-    steps = int(round(T / dt)) + 1
+    steps = round(T / dt) + 1
     cols = timeseries_columns(cfg.n, cfg.m, cfg.theta_hat0.shape[0])
     data = np.empty((steps, len(cols)))
     nan_x = np.full(2 * cfg.m, np.nan)

@@ -253,7 +253,7 @@ def config_dir() -> Path:
         share = Path(get_package_share_directory('dual_space_controller')) / 'config'
         if share.is_dir():
             return share
-    except Exception:  # noqa: BLE001 - ament index missing or package not installed: use the source tree
+    except Exception:
         pass
     return Path(__file__).resolve().parent.parent / 'config'
 

@@ -104,7 +104,8 @@ def region_error_rate(f: Array, grad: Array, geo: ImageRegionGeometry, u_dot: Ar
     f_dot = (N * uN2 * u * u_dot).reshape(-1, 2).sum(axis=1)
     grad_dot = N * (N - 1) * uN2 * u_dot / geo.den + N * uN2 * u * x_d_dot / (geo.den * geo.den)
     inside = np.repeat((f < 0.0).astype(np.float64), 2)
-    return a * (inside * np.repeat(f_dot, 2) * grad + np.repeat(np.minimum(0.0, f), 2) * grad_dot)
+    rate: Array = a * (inside * np.repeat(f_dot, 2) * grad + np.repeat(np.minimum(0.0, f), 2) * grad_dot)
+    return rate
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -84,7 +84,8 @@ class Regressor:
 
     def joint_torque(self, q: Array, v: Array, a: Array) -> Array:
         """Pinocchio's regressor ``Y(q, v, a)`` in this parameterization: ``Y θ = M a + C(q, v) v + g``."""
-        return pin.computeJointTorqueRegressor(self.model, self.data, q, v, a) @ self.P
+        Y: Array = pin.computeJointTorqueRegressor(self.model, self.data, q, v, a) @ self.P
+        return Y
 
     def slotine_li(self, q: Array, q_dot: Array, q_dot_r: Array, q_ddot_r: Array) -> Array:
         """``Y_d(q, q_dot, q_dot_r, q_ddot_r)`` (n, size) by polarization of the Coriolis quadratic form."""
@@ -92,7 +93,8 @@ class Regressor:
         Y = pin.computeJointTorqueRegressor(m, d, q, z, q_ddot_r)
         Yp = pin.computeJointTorqueRegressor(m, d, q, q_dot + q_dot_r, z)
         Ym = pin.computeJointTorqueRegressor(m, d, q, q_dot - q_dot_r, z)
-        return (Y + 0.25 * (Yp - Ym)) @ self.P
+        Y_d: Array = (Y + 0.25 * (Yp - Ym)) @ self.P
+        return Y_d
 
     def kinetic_energy_row(self, q: Array, v: Array) -> Array:
         """Row ``y`` with ``1/2 v^T M(q) v = y θ`` (pinocchio's kinetic-energy regressor)."""

@@ -68,7 +68,7 @@ def _true_camera(meta: Mapping[str, Any]) -> Any:
     from dual_space_controller.camera_model import camera_from_params
     try:
         return camera_from_params(dict(cam), '')
-    except Exception:  # noqa: BLE001 - a report must still be drawn without the camera footprint
+    except Exception:
         return None
 
 
@@ -89,6 +89,7 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     out.mkdir(parents=True, exist_ok=True)
     t = table['t']
@@ -106,7 +107,7 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
     cr = meta.get('cartesian_region')
     if cr:
         (cx, cy), (wx, wy) = cr['center'], cr['half_width']
-        ax.add_patch(plt.Rectangle((cx - wx, cy - wy), 2 * wx, 2 * wy, fill=False, ec='g', lw=1.5,
+        ax.add_patch(Rectangle((cx - wx, cy - wy), 2 * wx, 2 * wy, fill=False, ec='g', lw=1.5,
                                    label='Cartesian region'))
     if cam is not None and fov:
         s = np.linspace(0, 1, 50)
@@ -145,7 +146,7 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
     if fov:
         for i in range(len(fov['h_min'])):
             h0, h1, v0, v1 = fov['h_min'][i], fov['h_max'][i], fov['v_min'][i], fov['v_max'][i]
-            ax.add_patch(plt.Rectangle((h0, v0), h1 - h0, v1 - v0, fill=False, ec='r', lw=1.5,
+            ax.add_patch(Rectangle((h0, v0), h1 - h0, v1 - v0, fill=False, ec='r', lw=1.5,
                                        label='field of view' if i == 0 else None))
         pad = 0.03
         ax.set_xlim(min(fov['h_min']) - pad, max(fov['h_max']) + pad)
@@ -187,7 +188,7 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
     ax.set_xlabel('t (s)')
     ax.set_ylabel('torque (N m)')
     ax.grid(True, alpha=0.3)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5) for c in PHASE_COLORS]
+    handles = [Rectangle((0, 0), 1, 1, color=c, alpha=0.5) for c in PHASE_COLORS]
     leg = ax.legend(fontsize=8, loc='upper right')
     ax.add_artist(leg)
     ax.legend(handles, PHASE_NAMES, fontsize=8, loc='lower right', title='phase')

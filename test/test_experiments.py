@@ -9,13 +9,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import REPO
 
 from dual_space_controller.controller_params import build_config
 from dual_space_controller.errors import ConfigError
 from dual_space_controller.offline import run_offline
 from dual_space_controller.params import write_param_file
 from dual_space_controller.scenario import load_scenario
-from conftest import REPO
 
 # The issue's convergence figure: RMS of ||x - x_d|| over the last 2 s of a 20 s run.
 RMS_TARGET = 1e-4   # V
@@ -34,7 +34,7 @@ def experiment(request):
 
 
 def test_starts_outside_the_view_reaches_then_sees_and_converges(experiment):
-    name, res = experiment
+    _, res = experiment
     m, tb = res.metrics, res.table
     assert tb['visible'][0] == 0.0 and tb['phase'][0] == 0, 'the start must be outside the field of view'
     assert m['reached_cartesian_region'] and m['entered_image_region']
@@ -127,7 +127,7 @@ def test_invalid_parameter_files_name_the_parameter(tmp_path, param, value, name
 
 
 def test_ellipse_trajectory_leaving_the_boundaries_is_refused():
-    with pytest.raises(ConfigError, match='image_region.x_hL'):
+    with pytest.raises(ConfigError, match=r'image_region\.x_hL'):
         build_config({'trajectory.type': 'ellipse', 'trajectory.amplitude': [0.07, 0.028]})
 
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import CONFIG
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dual_space_controller.errors import ConfigError
 from dual_space_controller.kinematics import load_urdf_model
 from dual_space_controller.regressor import Regressor
-from conftest import CONFIG
 
 # Both sides are sums of a few products of O(1) numbers computed in double precision: agreement to 1e-9
 # (the issue's figure) leaves six orders of magnitude above rounding for states of size <= 10.
@@ -102,7 +102,7 @@ def test_kinetic_energy_row():
 
 
 def test_planar_parameterization_refuses_other_arms():
-    with pytest.raises(ConfigError, match='adaptation.parameterization'):
+    with pytest.raises(ConfigError, match=r'adaptation\.parameterization'):
         Regressor(SAMPLE, 'planar_2link')
-    with pytest.raises(ConfigError, match='adaptation.parameterization'):
+    with pytest.raises(ConfigError, match=r'adaptation\.parameterization'):
         Regressor(SCARA, 'nonsense')
