@@ -62,9 +62,12 @@ class ControllerState:
     steps: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class StepOutput:
-    """Everything one step computed (for the command, diagnostics and tests)."""
+    """Everything one step computed (for the command, diagnostics and tests); treat as read-only.
+
+    Not frozen: a frozen dataclass of 27 fields costs ~4 us to build, a tenth of a control step.
+    """
 
     tau: Array          #: commanded torque (N m), after the optional limit
     tau_raw: Array      #: torque of (24) before the limit (N m)
