@@ -26,7 +26,6 @@ from typing import Any, NamedTuple
 
 import yaml
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Schema
@@ -228,7 +227,7 @@ class _McapFile:
         try:
             for _schema, ch, m in self._reader.iter_messages(topics=topics, log_time_order=True):
                 yield BagMessage(ch.topic, meta.type_of(ch), m.data, m.log_time, m.publish_time)
-        except (McapError, ValueError, struct.error, EOFError) as e:
+        except Exception as e:  # mcap, zstd, struct and CRC errors alike: the file is damaged
             raise BagFormatError(f'{self.path}: corrupt data: {type(e).__name__}: {e}') from e
 
 
