@@ -7,7 +7,7 @@ Definitions (time series sampled once per control step):
 - ``image_error_rms_last_2s`` / ``image_error_max_last_2s``: RMS and max of ||x - x_d|| (V) over the last 2 s,
   with x the true (noise-free) image point.
 - ``tau_peak``: max |τ_j| per joint (N m, commanded); ``tau_jump_max``: max over steps and joints of
-  |τ_j(k) - τ_j(k-1)| (N m).
+  |τ_j(k) - τ_j(k-1)| (N m), at ``tau_jump_time`` (s).
 - ``v_max_rise``: the largest rise V(k+1) - V(k) of the Lyapunov function (28) between control steps,
   excluding the steps where the trajectory clock starts or stops (there x_d_dot jumps, e.g. the ellipse at
   t_r, and V jumps with s); those are reported as ``v_rise_at_clock_events``.
@@ -78,6 +78,8 @@ def compute_metrics(table: Mapping[str, Array], meta: Mapping[str, Any]) -> dict
         'image_error_final': float(err[-1]),
         'tau_peak': [float(x) for x in np.max(np.abs(tau), axis=0)],
         'tau_jump_max': float(np.max(np.abs(np.diff(tau, axis=0)))) if t.shape[0] > 1 else 0.0,
+        'tau_jump_time': float(t[1 + int(np.argmax(np.abs(np.diff(tau, axis=0)).max(axis=1)))])
+        if t.shape[0] > 1 else None,
         'theta_hat_final': theta_hat,
         'theta_true': [float(x) for x in meta.get('theta_true', [])],
         'V_initial': float(V[0]),
