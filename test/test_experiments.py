@@ -170,3 +170,57 @@ def test_simulate_cli_fails_with_the_parameter_on_stderr(tmp_path):
     r = subprocess.run([sys.executable, '-m', 'dual_space_controller.simulate', '--params-file',
                         str(tmp_path / 'missing.yaml')], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and 'missing.yaml' in r.stderr
+
+
+def _pinhole_overrides():
+    """A tilted pinhole camera (depth varies over the plane, so J_I depends on r and J_I_dot != 0)."""
+    import math
+
+    from dual_space_controller.camera_model import PinholeCamera
+
+    rpy = [math.pi + 0.03, -0.02, -math.radians(20.0)]
+    cam = PinholeCamera([1.0, -1.0], [-0.57, 0.69], [0.42, 0.18, 1.0], rpy)
+    shift = cam.project(np.array([0.42, 0.18])) - np.array([-0.57, 0.69])
+    pp = (np.array([-0.57, 0.69]) - shift).tolist()   # r_o still maps to x_o
+    return {'model': ['pinhole'], 'rpy': rpy, 'principal_point': pp}
+
+
+@pytest.mark.parametrize('name', ['line', 'ellipse'])
+def test_tilted_pinhole_camera_converges(name):
+    ov = _pinhole_overrides()
+    scn = load_scenario(name, overrides={'psd_camera': ov,
+                                         'controller': {f'camera.{k}': v for k, v in ov.items()}})
+    ctrl_cam = build_config(scn.controller).camera
+    r = np.array([0.44, 0.2])
+    assert np.abs(ctrl_cam.jacobian_dot(r, np.array([0.1, 0.05]))).max() > 1e-3   # exercised: J_I varies
+    res = run_offline(scn)
+    assert res.metrics['image_error_rms_last_2s'] < RMS_TARGET
+    assert res.metrics['v_max_rise'] <= V_RISE_TOL
+
+
+def test_two_feature_points_from_two_cameras_converge():
+    """m = 2: two cameras of the same marker; x_d of the second is the first's mapped through the plane."""
+    from dual_space_controller.camera_model import AffineCamera
+
+    c1 = AffineCamera(1.0, np.radians(20.0), (0.42, 0.18), (-0.57, 0.69))
+    c2 = AffineCamera(1.0, 0.0, (0.42, 0.18), (0.0, 0.0))
+    o1, v1 = np.array([-0.55, 0.71]), np.array([-0.002, -0.002])
+    o2 = c2.project(c1.inverse(o1))
+    v2 = c2.J_I @ np.linalg.solve(c1.J_I, v1)
+    cams = {'model': ['affine', 'affine'], 'beta': [1.0, 1.0], 'phi': [float(np.radians(20.0)), 0.0],
+            'r_o': [0.42, 0.18, 0.42, 0.18], 'x_o': [-0.57, 0.69, 0.0, 0.0],
+            'focal': [1.0, -1.0, 1.0, -1.0], 'principal_point': [-0.57, 0.69, 0.0, 0.0],
+            'position': [0.42, 0.18, 1.0, 0.42, 0.18, 1.0],
+            'rpy': [np.pi, 0.0, -float(np.radians(20.0)), np.pi, 0.0, 0.0], 'marker_height': [0.0, 0.0]}
+    fov = {'fov.h_min': [-0.635, -0.065], 'fov.h_max': [-0.505, 0.065], 'fov.v_min': [0.625, -0.065],
+           'fov.v_max': [0.755, 0.065]}
+    ctrl = {f'camera.{k}': v for k, v in cams.items()} | {
+        'image_region.x_hL': [-0.635, -0.065], 'image_region.x_hR': [-0.505, 0.065],
+        'image_region.x_vB': [0.625, -0.065], 'image_region.x_vT': [0.755, 0.065],
+        'trajectory.origin': [*o1, *o2], 'trajectory.velocity': [*v1, *v2]}
+    scn = load_scenario('line', overrides={'psd_camera': cams | fov, 'controller': ctrl})
+    res = run_offline(scn, 12.0)
+    m = res.metrics
+    assert m['reached_cartesian_region'] and m['entered_image_region']
+    assert m['image_error_rms_last_2s'] < RMS_TARGET   # over both points
+    assert 'x_h_2' in res.table and np.isfinite(res.table['x_meas_h_2'][-1])
