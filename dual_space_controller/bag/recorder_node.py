@@ -1,0 +1,353 @@
+# mypy: allow-untyped-calls
+"""The ``recorder`` node: records topics, type-agnostic, as serialized messages into a rosbag2 MCAP bag.
+
+Usage::
+
+    recorder --ros-args -p output:=bags/run1 -p "topics:=[/joint_states, /effort_controller/commands]"
+    recorder                      # every topic it discovers, into bags/recording-<timestamp>
+
+Subscriptions are raw (``raw=True``): the CDR bytes rclpy receives go unchanged into
+:class:`~dual_space_controller.bag.writer.BagWriter`. A topic is subscribed once it has a publisher: its
+type comes from the graph; the requested reliability/durability are adapted to what its publishers offer
+(rosbag2's rule: reliable/transient_local only if every publisher offers it), and the publishers' offered
+profiles and type hash go into the bag. The graph is re-scanned every ``discovery_period`` s, so topics
+that appear later are recorded from then on.
+
+Times, per message (ns since the epoch, system clock):
+
+* ``log_time`` = receive time: the ``received_timestamp`` the middleware stamps on arrival (rmw
+  MessageInfo), or ``time.time_ns()`` in the callback if the middleware gives none;
+* ``publish_time`` = the sender's ``source_timestamp`` (rmw MessageInfo: the publisher's clock when it
+  published), or the receive time if unavailable.
+
+rclpy (Jazzy) hands a subscription callback the MessageInfo dict when the callback takes two arguments
+(``Subscription.CallbackType.WithMessageInfo``; ``SingleThreadedExecutor._take_subscription``). Jazzy's
+``rclpy.experimental.EventsExecutor`` calls such a callback with one argument, the ``(message, info)``
+tuple, instead of two (checked against rclpy 7.1.x); the callback here accepts both conventions.
+
+Per-topic received/written counters are logged at the end and stored in ``metadata.yaml``'s
+``custom_data`` (``recorder.received.<topic>``, ``recorder.written.<topic>``).
+
+SIGINT and SIGTERM close the bag with its summary. :class:`Recorder` can also be embedded in another
+process: add it to an executor, and call :meth:`Recorder.close` (or ``destroy_node``) at the end.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.expand_topic_name import expand_topic_name
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
+from rclpy.topic_endpoint_info import TopicEndpointInfo
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+from rclpy.utilities import ok, try_shutdown
+
+from dual_space_controller.bag.errors import BagError
+from dual_space_controller.bag.node_params import declare_table
+from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_request_to_offers
+from dual_space_controller.bag.reader import get_message_class
+from dual_space_controller.bag.writer import BagSummary, BagWriter
+from dual_space_controller.errors import ConfigError
+from dual_space_controller.params import ParamSpec, ParamTable
+
+_UINT32 = 0xFFFFFFFF
+
+RECORDER_PARAMS = ParamTable('recorder', [
+    ParamSpec('output', 'string', '',
+              'bag directory to create (must not exist or be empty); empty: bags/recording-<timestamp>',
+              read_only=True),
+    ParamSpec('topics', 'string_array', [],
+              'topics to record (relative names are expanded in the node namespace); empty: every topic '
+              'discovered', length=0, read_only=True),
+    ParamSpec('exclude_topics', 'string_array', [], 'topics never to record', length=0, read_only=True),
+    ParamSpec('include_hidden_topics', 'bool', False,
+              'with topics empty, also record hidden topics (a name part starting with _)', read_only=True),
+    ParamSpec('discovery_period', 'double', 1.0, 'period of the graph scan for new topics', units='s',
+              min=0.01, max=3600.0, read_only=True),
+    ParamSpec('max_chunk_duration', 'double', 0.5,
+              'an MCAP chunk is written when its first message is this old; bounds the loss on SIGKILL',
+              units='s', min=0.001, max=3600.0, read_only=True),
+    ParamSpec('chunk_size', 'integer', 1 << 20, 'an MCAP chunk is written when it holds this much data',
+              units='bytes', min=1024, max=1 << 30, read_only=True),
+    ParamSpec('compression', 'string', 'zstd', 'compression of the MCAP chunks', choices=('zstd', 'none'),
+              read_only=True),
+    ParamSpec('queue_depth', 'integer', 1000, 'history depth (keep_last) of each subscription',
+              units='messages', min=1, max=1_000_000, read_only=True),
+])
+
+
+def default_output() -> str:
+    """``bags/recording-<YYYYmmdd-HHMMSS>`` relative to the working directory."""
+    return f'bags/recording-{datetime.now().strftime("%Y%m%d-%H%M%S")}'
+
+
+def qos_from_rclpy(profile: QoSProfile) -> QosProfile:
+    """An rclpy QoS profile (e.g. a publisher's offer from the graph) in rosbag2's vocabulary."""
+
+    def t(d: Duration) -> QosTime:
+        sec, nsec = divmod(d.nanoseconds, 1_000_000_000)
+        return QosTime(sec, nsec)
+
+    return QosProfile(
+        history=profile.history.name.lower(), depth=int(profile.depth),
+        reliability=profile.reliability.name.lower(), durability=profile.durability.name.lower(),
+        deadline=t(profile.deadline), lifespan=t(profile.lifespan),
+        liveliness=profile.liveliness.name.lower(),
+        liveliness_lease_duration=t(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
+@dataclass
+class TopicCounters:
+    """Messages of one topic: received by the callback, written into the bag, failed to write."""
+
+    received: int = 0
+    written: int = 0
+    failed: int = 0
+
+
+class Recorder(Node):
+    """Records topics into a rosbag2 MCAP bag (see the module docstring).
+
+    Raises ConfigError (naming the parameter) for a bad parameter and BagError if the bag cannot be
+    created. Node keyword arguments (``context``, ``parameter_overrides``, ``namespace``, ``cli_args``...)
+    are passed to :class:`rclpy.node.Node`.
+    """
+
+    _writer: BagWriter  # set in __init__ (which raises if it cannot be created)
+
+    def __init__(self, node_name: str = 'recorder', **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._lock = threading.Lock()
+        self._subs: dict[str, Subscription] = {}
+        self._counters: dict[str, TopicCounters] = {}
+        self._skipped: set[str] = set()
+        self._summary: BagSummary | None = None
+        self._timer: Any = None
+        try:
+            self.params = declare_table(self, RECORDER_PARAMS)
+            p = self.params
+            self._explicit = [self._expand('topics', t) for t in p['topics']]
+            self._exclude = {self._expand('exclude_topics', t) for t in p['exclude_topics']}
+            self._writer = BagWriter(p['output'] or default_output(), chunk_size=p['chunk_size'],
+                                     max_chunk_duration_s=p['max_chunk_duration'],
+                                     compression=p['compression'])
+        except Exception:
+            self.destroy_node()
+            raise
+        self.get_logger().info(
+            f'recording {"topics " + ", ".join(self._explicit) if self._explicit else "every topic"} '
+            f'into {self._writer.bag_dir} (chunks: <= {p["max_chunk_duration"]} s, <= {p["chunk_size"]} B, '
+            f'{p["compression"]})')
+        self._timer = self.create_timer(p['discovery_period'], self.discover)
+        self.discover()
+
+    def _expand(self, param: str, topic: str) -> str:
+        try:
+            return expand_topic_name(topic, self.get_name(), self.get_namespace())
+        except Exception as e:  # rclpy raises several types for invalid names
+            raise ConfigError(param, topic, f'is not a valid topic name: {e}') from e
+
+    # -- properties --------------------------------------------------------------------------------------
+    @property
+    def bag_dir(self) -> Path:
+        """The bag directory being written."""
+        return self._writer.bag_dir
+
+    @property
+    def subscribed_topics(self) -> list[str]:
+        """Topics subscribed so far."""
+        with self._lock:
+            return list(self._subs)
+
+    def counters(self) -> dict[str, TopicCounters]:
+        """A copy of the per-topic counters."""
+        with self._lock:
+            return {k: TopicCounters(v.received, v.written, v.failed) for k, v in self._counters.items()}
+
+    # -- discovery ---------------------------------------------------------------------------------------
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that has publishers and is not yet recorded."""
+        if self._summary is not None:
+            return
+        names_types = dict(self.get_topic_names_and_types())
+        candidates: Sequence[str] = self._explicit or sorted(names_types)
+        for topic in candidates:
+            if topic in self._subs or topic in self._exclude or topic in self._skipped:
+                continue
+            if not self._explicit and not self.params['include_hidden_topics'] \
+                    and topic_or_service_is_hidden(topic):
+                continue
+            types = names_types.get(topic)
+            if not types:
+                continue
+            if len(types) > 1:
+                self.get_logger().error(f'not recording {topic}: it has several types ({", ".join(types)})')
+                self._skipped.add(topic)
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # only subscriptions so far: wait for a publisher, whose offer decides the QoS
+            self._subscribe(topic, types[0], publishers)
+
+    def _subscribe(self, topic: str, type_name: str, publishers: list[TopicEndpointInfo]) -> None:
+        offers = [qos_from_rclpy(info.qos_profile) for info in publishers]
+        reliability, durability = adapt_request_to_offers(offers)
+        if len({o.reliability for o in offers}) > 1 or len({o.durability for o in offers}) > 1:
+            self.get_logger().warning(
+                f'publishers of {topic} offer different QoS: requesting {reliability}/{durability}, which '
+                'reaches all of them')
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params['queue_depth'],
+                         reliability=ReliabilityPolicy.RELIABLE if reliability == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if durability == 'transient_local'
+                         else DurabilityPolicy.VOLATILE)
+        digest = str(publishers[0].topic_type_hash)
+        try:
+            msg_class = get_message_class(type_name)
+            self._writer.add_topic(topic, type_name, qos=offers,
+                                   type_hash=None if digest == 'INVALID' else digest)
+        except BagError as e:
+            self.get_logger().error(f'not recording {topic}: {e}')
+            self._skipped.add(topic)
+            return
+        counters = TopicCounters()
+        sub = self.create_subscription(msg_class, topic, self._callback(topic, counters), qos, raw=True)
+        # Ask for the MessageInfo with a callback that also accepts one argument (see the module docstring).
+        if hasattr(Subscription, 'CallbackType'):
+            sub._callback_type = Subscription.CallbackType.WithMessageInfo
+        with self._lock:
+            self._subs[topic] = sub
+            self._counters[topic] = counters
+        self.get_logger().info(f'recording {topic} [{type_name}] ({reliability}, {durability}, '
+                               f'{len(publishers)} publisher(s))')
+
+    def _callback(self, topic: str, counters: TopicCounters) -> Any:
+        write = self._writer.write
+        logger = self.get_logger()
+
+        def on_message(msg: Any, info: Any = None) -> None:
+            if info is None and type(msg) is tuple:
+                msg, info = msg
+            counters.received += 1
+            log_time = publish_time = 0
+            sequence = 0
+            if info:
+                log_time = info.get('received_timestamp') or 0
+                publish_time = info.get('source_timestamp') or 0
+                sequence = (info.get('publication_sequence_number') or 0) & _UINT32
+            if not log_time:
+                log_time = time.time_ns()
+            try:
+                write(topic, msg, log_time, publish_time or log_time, sequence)
+            except BagError as e:
+                counters.failed += 1
+                if counters.failed == 1:
+                    logger.error(f'cannot write a message of {topic}: {e}')
+                return
+            counters.written += 1
+
+        return on_message
+
+    # -- closing -----------------------------------------------------------------------------------------
+    def close(self) -> BagSummary:
+        """Stop recording, close the bag (summary, metadata.yaml with counters), log counts; idempotent."""
+        if self._summary is not None:
+            return self._summary
+        writer: BagWriter | None = getattr(self, '_writer', None)
+        if writer is None:
+            raise BagError('the recorder has no bag (its construction failed)')
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+        with self._lock:
+            subs = list(self._subs.values())
+        for sub in subs:
+            self.destroy_subscription(sub)
+        counters = self.counters()
+        for topic, c in counters.items():
+            writer.custom_data[f'recorder.received.{topic}'] = str(c.received)
+            writer.custom_data[f'recorder.written.{topic}'] = str(c.written)
+        writer.custom_data['recorder.node'] = self.get_fully_qualified_name()
+        self._summary = writer.close()
+        logger = self.get_logger()
+        logger.info(f'closed {self._summary.mcap_path}: {self._summary.message_count} messages, '
+                    f'{self._summary.chunk_count} chunks')
+        for topic, c in counters.items():
+            logger.info(f'  {topic}: received {c.received}, written {c.written}'
+                        + (f', FAILED {c.failed}' if c.failed else ''))
+        return self._summary
+
+    def destroy_node(self) -> None:
+        """Close the bag (if open), then destroy the node."""
+        if getattr(self, '_writer', None) is not None and self._summary is None:
+            try:
+                self.close()
+            except BagError as e:
+                self.get_logger().error(f'closing the bag failed: {e}')
+        super().destroy_node()
+
+
+def make_executor(kind: str = 'events', context: Any = None) -> Any:
+    """``'events'``: rclpy.experimental.EventsExecutor (lower latency, higher throughput); ``'single'``."""
+    if kind == 'events':
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    raise ConfigError('executor', kind, 'must be events or single')
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the recorder until SIGINT/SIGTERM; exit code 0, or 2 for a bad parameter or bag path."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    recorder: Recorder | None = None
+    executor: Any = None
+    code = 0
+    try:
+        recorder = Recorder()
+        executor = make_executor('events')
+        executor.add_node(recorder)
+
+        # After the executor: the EventsExecutor installs its own SIGINT/SIGTERM handlers, these replace them.
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            stop.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        # spin_once with a timeout: the EventsExecutor's own spin() keeps a core busy while idle.
+        while not stop.is_set() and ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (ConfigError, BagError) as e:
+        print(f'recorder: {e}', file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if recorder is not None:
+            recorder.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

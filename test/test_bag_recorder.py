@@ -1,0 +1,204 @@
+"""The recorder node: in-process on an executor, and as a process stopped by SIGINT or SIGTERM."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import rclpy
+from builtin_interfaces.msg import Time
+from conftest import REPO, ros_env
+from geometry_msgs.msg import PointStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosbags.highlevel import AnyReader
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from dual_space_controller.bag import BagReader
+from dual_space_controller.bag.recorder_node import Recorder, make_executor
+from dual_space_controller.errors import ConfigError
+
+pytestmark = pytest.mark.ros
+
+N = 300  # messages per topic
+RATE = 300.0  # Hz per topic
+
+
+def _messages(i: int) -> dict[str, Any]:
+    js = JointState(name=['shoulder', 'elbow'], position=[0.01 * i, 1.0], velocity=[0.5, -0.5],
+                    effort=[float(i), 2.0])  # effort filled: DESIGN.md section 5
+    js.header.stamp = Time(sec=i, nanosec=0)
+    ps = PointStamped()
+    ps.header.frame_id = 'camera'
+    ps.point.x = float(i)
+    return {'/joint_states': js, '/effort_controller/commands': Float64MultiArray(data=[float(i), -1.0]),
+            '/marker': ps}
+
+
+@pytest.fixture
+def context(ros_domain: int) -> Iterator[rclpy.Context]:
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+class Spinner:
+    """Spins an executor with spin_once(timeout) in a thread until stopped."""
+
+    def __init__(self, executor: Any) -> None:
+        self.executor = executor
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        assert not self._thread.is_alive()
+
+
+def _wait(predicate: Any, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize('executor_kind', ['events', 'single'])
+def test_records_published_messages_in_process(tmp_path: Path, context: rclpy.Context,
+                                               executor_kind: str) -> None:
+    bag_dir = tmp_path / 'rec'
+    topics = list(_messages(0))
+    recorder = Recorder(context=context, parameter_overrides=[
+        Parameter('output', value=str(bag_dir)), Parameter('topics', value=topics),
+        Parameter('discovery_period', value=0.05), Parameter('max_chunk_duration', value=0.2)])
+    talker = Node('talker', context=context)
+    executor = make_executor(executor_kind, context=context)
+    spinner = None
+    published: dict[str, list[Any]] = {t: [] for t in topics}
+    try:
+        pubs = {t: talker.create_publisher(type(m), t, 10) for t, m in _messages(0).items()}
+        executor.add_node(recorder)
+        executor.add_node(talker)
+        spinner = Spinner(executor)
+        _wait(lambda: set(recorder.subscribed_topics) == set(topics), 10, 'the recorder to subscribe')
+        _wait(lambda: all(p.get_subscription_count() > 0 for p in pubs.values()), 10, 'matching')
+        t_start = time.time_ns()
+        for i in range(N):
+            for topic, msg in _messages(i).items():
+                pubs[topic].publish(msg)
+                published[topic].append(msg)
+            time.sleep(1.0 / RATE)
+        _wait(lambda: all(c.written == N for c in recorder.counters().values()), 10, 'all messages')
+        spinner.stop()
+        spinner = None
+        summary = recorder.close()
+    finally:
+        if spinner is not None:
+            spinner.stop()
+        recorder.destroy_node()
+        talker.destroy_node()
+        executor.shutdown()
+    assert summary.message_count == N * len(topics)
+    assert {t: s.message_count for t, s in summary.topics.items()} == {t: N for t in topics}
+
+    with BagReader(bag_dir) as reader:
+        assert reader.complete
+        assert reader.custom_data[f'recorder.received.{topics[0]}'] == str(N)
+        assert reader.custom_data[f'recorder.written.{topics[0]}'] == str(N)
+        decoded: dict[str, list[Any]] = {t: [] for t in topics}
+        for d in reader.decoded():
+            decoded[d.topic].append(d.message)
+            # log time = receive time, publish time = the publisher's source timestamp (not a copy of it).
+            assert t_start <= d.publish_time_ns <= d.log_time_ns <= time.time_ns()
+            assert d.log_time_ns - d.publish_time_ns < 1_000_000_000
+        assert any(m.publish_time_ns != m.log_time_ns for m in reader.messages())
+        qos = reader.topics()['/joint_states'].offered_qos_profiles
+        assert 'reliability: reliable' in qos and 'history: unknown' in qos  # the publisher's offer
+    for topic in topics:
+        assert decoded[topic] == published[topic]  # same payloads, same order
+    with AnyReader([bag_dir]) as r:
+        assert {c.topic: c.msgcount for c in r.connections} == {t: N for t in topics}
+
+
+def test_bad_parameters_name_themselves(tmp_path: Path, context: rclpy.Context) -> None:
+    cases = [('compression', 'gzip', 'one of zstd, none'), ('max_chunk_duration', 0.0, '>= 0.001'),
+             ('chunk_size', 10, '>= 1024'), ('discovery_period', 'fast', 'type double'),
+             ('topics', ['bad topic name'], 'not a valid topic name')]
+    for name, value, rule in cases:
+        with pytest.raises(ConfigError, match=rule) as info:
+            Recorder(context=context, parameter_overrides=[
+                Parameter('output', value=str(tmp_path / name)), Parameter(name, value=value)])
+        assert info.value.name == name
+        assert not (tmp_path / name).exists()  # nothing created for a rejected configuration
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_process_closes_bag_on_signal(tmp_path: Path, ros_domain: int, no_leftover_processes: None,
+                                               signum: int) -> None:
+    bag_dir = tmp_path / 'proc'
+    env = ros_env(ros_domain)
+    env['PYTHONPATH'] = str(REPO)
+    cmd = [sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args',
+           '-p', f'output:={bag_dir}', '-p', 'discovery_period:=0.1',
+           '-p', 'exclude_topics:=[/rosout, /parameter_events]']
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = None
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    n = 100
+    try:
+        node = Node('talker', context=ctx)
+        pub = node.create_publisher(Float64MultiArray, '/chatter', 10)
+        _wait(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 20, 'the recorder')
+        assert proc.poll() is None, proc.communicate()[0]
+        for i in range(n):
+            pub.publish(Float64MultiArray(data=[float(i)]))
+            time.sleep(0.005)
+        time.sleep(0.3)  # let the last messages arrive
+        proc.send_signal(signum)
+        out, _ = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert proc.returncode == 0, out
+    assert '/chatter: received 100, written 100' in out
+    with BagReader(bag_dir) as reader:
+        assert reader.complete
+        assert set(reader.topics()) == {'/chatter'}  # every discovered topic except the excluded ones
+        values = [int(d.message.data[0]) for d in reader.decoded()]
+        assert reader.custom_data['recorder.written./chatter'] == str(n)
+    assert values == list(range(n))
+    with AnyReader([bag_dir]) as r:
+        assert sum(1 for _ in r.messages()) == n
+
+
+def test_recorder_process_rejects_bad_parameter(tmp_path: Path, ros_domain: int,
+                                                no_leftover_processes: None) -> None:
+    env = ros_env(ros_domain)
+    env['PYTHONPATH'] = str(REPO)
+    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args',
+                           '-p', f'output:={tmp_path / "x"}', '-p', 'max_chunk_duration:=-1.0'],
+                          env=env, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2
+    assert "parameter 'max_chunk_duration' = -1.0" in proc.stderr
