@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -126,6 +127,44 @@ class DualSpaceController:
         if all(isinstance(c, AffineCamera) for c in cfg.camera.cameras):
             J_I = np.array(cfg.camera.jacobian(cfg.r_c))
             self._J_I_const = (J_I, J_I.T.copy(), left_pinv(J_I))
+        # The default world's case (2 joints, planar r, one affine camera) runs the sliding-vector algebra on
+        # Python floats: numpy's ~1 us per call on 2-vectors was a third of the step. Both paths are tested
+        # to agree (test_core.py::test_float_path_equals_the_array_path).
+        self._fast = self._J_I_const is not None and cfg.n == 2 and self.kin.p == 2 and cfg.m == 1
+        if self._J_I_const is not None and cfg.m == 1:
+            J_I, _, J_I_pinv = self._J_I_const
+            self._J_I_floats = tuple(J_I.ravel().tolist())
+            self._J_I_pinv_floats = tuple(J_I_pinv.ravel().tolist())
+        self._gain_floats = (cfg.alpha_x, cfg.alpha_r, cfg.k_p, *cfg.K_v.tolist())
+
+    def _sliding_2x2(self, J_m: Array, J_m_dot: Array, q_dot: Array, xi: Array, xi_dot: Array, x_a_dot: Array,
+                     x_a_ddot: Array, eps: Array, eps_dot: Array) -> tuple[Array, Array, Array, Array]:
+        """(23) and q_ddot_r for n = p = 2m = 2 on floats: returns q_dot_r, q_ddot_r, s and k_p J_m^T (...)."""
+        ax, ar, kp = self._gain_floats[:3]
+        j00, j01, j10, j11 = J_m.ravel().tolist()
+        d00, d01, d10, d11 = J_m_dot.ravel().tolist()
+        i00, i01, i10, i11 = self._J_I_floats
+        p00, p01, p10, p11 = self._J_I_pinv_floats
+        v0, v1 = q_dot.tolist()
+        g0, g1 = xi.tolist()
+        gd0, gd1 = xi_dot.tolist()
+        a0, a1 = x_a_dot.tolist()
+        aa0, aa1 = x_a_ddot.tolist()
+        e0, e1 = eps.tolist()
+        ed0, ed1 = eps_dot.tolist()
+        f0 = ax * (i00 * g0 + i10 * g1) - ar * e0          # α_x J_I^T ξ - α_r ε
+        f1 = ax * (i01 * g0 + i11 * g1) - ar * e1
+        w0 = p00 * a0 + p01 * a1 + f0
+        w1 = p10 * a0 + p11 * a1 + f1
+        wd0 = p00 * aa0 + p01 * aa1 + ax * (i00 * gd0 + i10 * gd1) - ar * ed0
+        wd1 = p10 * aa0 + p11 * aa1 + ax * (i01 * gd0 + i11 * gd1) - ar * ed1
+        det = j00 * j11 - j01 * j10
+        qr0 = (j11 * w0 - j01 * w1) / det
+        qr1 = (j00 * w1 - j10 * w0) / det
+        b0 = wd0 - (d00 * qr0 + d01 * qr1)                 # w_dot - J_m_dot q_dot_r
+        b1 = wd1 - (d10 * qr0 + d11 * qr1)
+        return (np.array((qr0, qr1)), np.array(((j11 * b0 - j01 * b1) / det, (j00 * b1 - j10 * b0) / det)),
+                np.array((v0 - qr0, v1 - qr1)), np.array((kp * (j00 * f0 + j10 * f1), kp * (j01 * f0 + j11 * f1))))
 
     def set_config(self, cfg: ControllerConfig) -> None:
         """Apply a new configuration (gains); call between steps, at the top of a cycle."""
@@ -148,7 +187,13 @@ class DualSpaceController:
         if x.shape != (2 * cfg.m,):
             raise MeasurementError(f'x must have shape ({2 * cfg.m},), got {x.shape}')
         r, J_m, J_m_dot = self.kin.update(q, q_dot)
-        r_dot = J_m @ q_dot
+        fast = self._fast
+        if fast:   # n = p = 2, one affine camera: the 2x2 algebra on floats (see _cache)
+            j00, j01, j10, j11 = J_m.ravel().tolist()
+            v0, v1 = q_dot.tolist()
+            r_dot: Any = [j00 * v0 + j01 * v1, j10 * v0 + j11 * v1]
+        else:
+            r_dot = J_m @ q_dot
 
         # Cartesian region (18)-(21)
         if cfg.use_cartesian:
@@ -176,11 +221,16 @@ class DualSpaceController:
             J_I = cfg.camera.jacobian(r)
             J_I_T = J_I.T
             J_I_pinv = left_pinv(J_I)
-            J_I_dot = cfg.camera.jacobian_dot(r, r_dot)
+            J_I_dot = cfg.camera.jacobian_dot(r, np.asarray(r_dot))
+        if fast:
+            i00, i01, i10, i11 = self._J_I_floats
+            x_dot: Any = [i00 * r_dot[0] + i01 * r_dot[1], i10 * r_dot[0] + i11 * r_dot[1]]
+        else:
+            x_dot = J_I @ r_dot
 
         # Image region (8)-(17) and the reference vector
         if visible:
-            it = image_terms(x, x_d, x_d_dot, x_d_ddot, J_I @ r_dot, self._lower, self._upper,
+            it = image_terms(x, x_d, x_d_dot, x_d_ddot, x_dot, self._lower, self._upper,
                              cfg.N_h, cfg.N_l, cfg.a_h, cfg.a_l)
             dxi_h, dxi_l, xi, xi_dot, x_a_dot, x_a_ddot, f_h = it[:7]
             P_c = cfg.k_p * cfg.alpha_x * it.potential
@@ -194,25 +244,31 @@ class DualSpaceController:
             in_image = False
             image_error = float('nan')
 
-        # Sliding vector (23) and its analytic derivative
-        img_force = cfg.alpha_x * (J_I_T @ xi)             # α_x J_I^T ξ (m/s; also the torque's spring)
-        task_force = img_force - cfg.alpha_r * eps         # α_x J_I^T ξ - α_r Δε_r
-        w = J_I_pinv @ x_a_dot + task_force
-        w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
-        if J_I_dot is not None:
-            w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
-        J_m_pinv = right_pinv(J_m)
-        q_dot_r = J_m_pinv @ w
-        if self._square:   # d/dt J_m^-1 w = -J_m^-1 J_m_dot q_dot_r
-            q_ddot_r = J_m_pinv @ (w_dot - J_m_dot @ q_dot_r)
+        # Sliding vector (23) and its analytic derivative:
+        #   w = J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε,  q_dot_r = J_m^+ w,  q_ddot_r = d/dt(J_m^+) w + J_m^+ w_dot
+        if fast:
+            q_dot_r, q_ddot_r, s, force = self._sliding_2x2(J_m, J_m_dot, q_dot, xi, xi_dot, x_a_dot, x_a_ddot,
+                                                            eps, eps_dot)
         else:
-            q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
-        s = q_dot - q_dot_r
+            img_force = cfg.alpha_x * (J_I_T @ xi)         # α_x J_I^T ξ (m/s; also the torque's spring)
+            task_force = img_force - cfg.alpha_r * eps     # α_x J_I^T ξ - α_r Δε_r
+            w = J_I_pinv @ x_a_dot + task_force
+            w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
+            if J_I_dot is not None:
+                w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
+            J_m_pinv = right_pinv(J_m)
+            q_dot_r = J_m_pinv @ w
+            if self._square:   # d/dt J_m^-1 w = -J_m^-1 J_m_dot q_dot_r
+                q_ddot_r = J_m_pinv @ (w_dot - J_m_dot @ q_dot_r)
+            else:
+                q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+            s = q_dot - q_dot_r
+            force = cfg.k_p * (J_m.T @ task_force)         # k_p J_m^T (α_x J_I^T ξ - α_r ε) of (24)
 
         # Torque (24) and adaptation (25)
         Y = self.reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
         theta_hat = state.theta_hat
-        tau_raw = cfg.k_p * (J_m.T @ task_force) - cfg.K_v * s + Y @ theta_hat
+        tau_raw = force - cfg.K_v * s + Y @ theta_hat
         tau = tau_raw if cfg.torque_limit is None else np.clip(tau_raw, -cfg.torque_limit, cfg.torque_limit)
         theta_dot = -cfg.L_d * (Y.T @ s) if cfg.adapt else np.zeros_like(theta_hat)
         V_hat = float(self.reg.kinetic_energy_row(q, s) @ theta_hat) + P_c + P_r

@@ -163,11 +163,12 @@ class ImageTerms(NamedTuple):
     inside: bool      #: every point inside its high-order region (f_h < 0)
 
 
-def image_terms(x: Array, x_d: Array, x_d_dot: Array, x_d_ddot: Array, x_dot: Array,
+def image_terms(x: Array, x_d: Array, x_d_dot: Array, x_d_ddot: Array, x_dot: Array | Sequence[float],
                 lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
                 ) -> ImageTerms:
     """(8)-(17), the reference vector and their time derivatives in one pass on floats."""
-    xl, dl, vl, al, xdl = x.tolist(), x_d.tolist(), x_d_dot.tolist(), x_d_ddot.tolist(), x_dot.tolist()
+    xl, dl, vl, al = x.tolist(), x_d.tolist(), x_d_dot.tolist(), x_d_ddot.tolist()
+    xdl = x_dot.tolist() if isinstance(x_dot, np.ndarray) else x_dot
     n2 = len(xl)
     dh, dlo, dhd, dld, xa, xaa = [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2
     fh_out: list[float] = []
@@ -225,14 +226,15 @@ class CartesianTerms(NamedTuple):
     inside: bool         #: Δε_r == 0
 
 
-def cartesian_terms(r: Array, r_dot: Array, center: Sequence[float], half_width: Sequence[float]
+def cartesian_terms(r: Array, r_dot: Array | Sequence[float], center: Sequence[float], half_width: Sequence[float]
                     ) -> CartesianTerms:
     """(18)-(21) and the rate of (21) in one pass on floats."""
     eps: list[float] = []
     eps_dot: list[float] = []
     pot = 0.0
     outside = False
-    for ri, vi, ci, wi in zip(r.tolist(), r_dot.tolist(), center, half_width, strict=True):
+    rdl = r_dot.tolist() if isinstance(r_dot, np.ndarray) else r_dot
+    for ri, vi, ci, wi in zip(r.tolist(), rdl, center, half_width, strict=True):
         d = ri - ci
         w2 = wi * wi
         f = d * d / w2 - 1.0

@@ -184,3 +184,23 @@ def test_torque_limit_saturates():
     tau, _, out = ctrl.step(ctrl.initial_state(), 0.0, np.array([0.0, np.deg2rad(100.0)]), np.zeros(2),
                             np.array([np.nan, np.nan]))
     assert np.all(np.abs(tau) <= [0.5, 0.25]) and np.any(np.abs(out.tau_raw) > [0.5, 0.25])
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
+       st.floats(0.0, 3.0), st.booleans())
+def test_float_path_equals_the_array_path(dx, dy, v0, v1, tau, visible):
+    """The float specialisation (2 joints, one affine camera) computes what the general array path does."""
+    fast, general = _controller(**{'trajectory.type': 'ellipse'}), _controller(**{'trajectory.type': 'ellipse'})
+    assert fast._fast
+    general._fast = False
+    q = _ik(fast, np.array([0.42 + dx, 0.18 + dy]))
+    q_dot = np.array([v0, v1])
+    x = fast.cfg.camera.project(fast.kin.position(q)) if visible else np.array([np.nan, np.nan])
+    st0 = fast.initial_state()
+    st0 = type(st0)(theta_hat=st0.theta_hat, clock=TrajectoryClock(tau, 0.0))
+    _, s_fast, o_fast = fast.step(st0, 0.0, q, q_dot, x)
+    _, s_gen, o_gen = general.step(st0, 0.0, q, q_dot, x)
+    for name in ('tau', 'q_dot_r', 'q_ddot_r', 's', 'theta_dot'):
+        np.testing.assert_allclose(getattr(o_fast, name), getattr(o_gen, name), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(s_fast.theta_hat, s_gen.theta_hat, rtol=1e-14)
