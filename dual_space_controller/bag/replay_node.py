@@ -1,0 +1,375 @@
+# mypy: allow-untyped-calls
+# (rclpy in Jazzy leaves Node.get_logger, QoSProfile, publish etc. unannotated.)
+"""The ``replay`` node: republishes a bag's messages with their recorded timing, optionally with ``/clock``.
+
+Usage::
+
+    replay <bag> [--rate R] [--start-offset S] [--topics T ...] [--remap old:=new ...] [--loop]
+           [--clock [HZ]] [--delay S] [--wait-for-subscribers S] [--wait-for-all-acked S]
+           [--queue-depth N] [--ros-args ...]
+
+Every option is also a ROS parameter of the node (``bag``, ``rate``, ``start_offset``, ``topics``, ``remap``,
+``loop``, ``clock_hz``, ``delay``, ``wait_for_subscribers``, ``wait_for_all_acked``, ``queue_depth``), so a
+``--params-file`` works too; command-line options win over ``--ros-args -p``.
+
+Messages are published as the serialized bytes stored in the bag (``Publisher.publish`` takes ``bytes`` and
+hands them to ``rcl_publish_serialized_message``), in log-time order, message *k* at wall time
+``t_start + (log_time_k - log_time_first - start_offset) / rate``. Topics are published under their recorded
+name, or the ``remap`` name, with the QoS their publishers offered when recorded if those offers agree
+(rosbag2's rule; otherwise reliable/volatile), history keep_last ``queue_depth``.
+
+With ``--clock HZ`` (``clock_hz`` > 0) the node publishes ``rosgraph_msgs/Clock`` on ``/clock`` HZ times per
+wall second, carrying the bag time of the playback position, ``log_time_first + start_offset +
+(t - t_start) * rate``; nodes with ``use_sim_time:=true`` then run on the recorded time. (A ``/clock`` topic
+recorded in the bag is not replayed in that case.)
+
+The node exits when the bag has been played (unless ``--loop``), optionally after waiting for reliable
+subscribers to acknowledge (``--wait-for-all-acked``); SIGINT/SIGTERM stop it cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import try_shutdown
+from rosgraph_msgs.msg import Clock
+
+from dual_space_controller.bag.errors import BagError, BagFormatError
+from dual_space_controller.bag.node_params import declare_table
+from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_offer_to_recorded, load_qos
+from dual_space_controller.bag.reader import BagReader, get_message_class
+from dual_space_controller.errors import ConfigError
+from dual_space_controller.params import ParamSpec, ParamTable
+
+CLOCK_TOPIC = '/clock'
+DEFAULT_CLOCK_HZ = 40.0  # as ros2 bag play --clock without a value
+
+
+def _check_remap(values: list[str]) -> str | None:
+    for v in values:
+        old, sep, new = v.partition(':=')
+        if not sep or not old or not new:
+            return f'each entry must be old:=new, not {v!r}'
+    return None
+
+
+def _check_bag(value: str) -> str | None:
+    return None if value else 'must name a bag directory or .mcap file'
+
+
+REPLAY_PARAMS = ParamTable('replay', [
+    ParamSpec('bag', 'string', '', 'bag directory or .mcap file to play', read_only=True, check=_check_bag),
+    ParamSpec('rate', 'double', 1.0, 'playback speed factor (2: twice as fast)', min=0.0, min_exclusive=True,
+              max=1000.0, read_only=True),
+    ParamSpec('start_offset', 'double', 0.0, 'start this long after the first message of the bag', units='s',
+              min=0.0, read_only=True),
+    ParamSpec('topics', 'string_array', [], 'topics to play (empty: all)', length=0, read_only=True),
+    ParamSpec('remap', 'string_array', [], 'topic renames, each old:=new', length=0, read_only=True,
+              check=_check_remap),
+    ParamSpec('loop', 'bool', False, 'start again at the end, until stopped', read_only=True),
+    ParamSpec('clock_hz', 'double', 0.0, 'publish /clock from the recorded times at this rate (0: off)',
+              units='Hz', min=0.0, max=10000.0, read_only=True),
+    ParamSpec('delay', 'double', 0.0, 'wait this long after creating the publishers before playing',
+              units='s', min=0.0, max=3600.0, read_only=True),
+    ParamSpec('wait_for_subscribers', 'double', 0.0,
+              'before playing, wait up to this long until every played topic has a subscriber', units='s',
+              min=0.0, max=3600.0, read_only=True),
+    ParamSpec('wait_for_all_acked', 'double', 0.0,
+              'at the end, wait up to this long until reliable subscribers acknowledged all (0: no wait)',
+              units='s', min=0.0, max=3600.0, read_only=True),
+    ParamSpec('queue_depth', 'integer', 100, 'history depth (keep_last) of each publisher', units='messages',
+              min=1, max=1_000_000, read_only=True),
+])
+
+
+def qos_to_rclpy(offer: QosProfile | None, depth: int) -> QoSProfile:
+    """An rclpy publisher profile from a recorded offer (None: reliable, volatile), keep_last ``depth``."""
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth)
+    if offer is None:
+        return qos
+    qos.reliability = ReliabilityPolicy.BEST_EFFORT if offer.reliability == 'best_effort' \
+        else ReliabilityPolicy.RELIABLE
+    qos.durability = DurabilityPolicy.TRANSIENT_LOCAL if offer.durability == 'transient_local' \
+        else DurabilityPolicy.VOLATILE
+
+    def duration(t: QosTime) -> Duration | None:
+        # Infinite or unspecified: leave the middleware default (infinite).
+        return None if t.is_infinite or t.is_unspecified else Duration(nanoseconds=t.nanoseconds)
+
+    if (d := duration(offer.deadline)) is not None:
+        qos.deadline = d
+    if (d := duration(offer.lifespan)) is not None:
+        qos.lifespan = d
+    if offer.liveliness == 'manual_by_topic':
+        qos.liveliness = LivelinessPolicy.MANUAL_BY_TOPIC
+    elif offer.liveliness == 'automatic':
+        qos.liveliness = LivelinessPolicy.AUTOMATIC
+    if (d := duration(offer.liveliness_lease_duration)) is not None:
+        qos.liveliness_lease_duration = d
+    return qos
+
+
+@dataclass
+class ReplayStats:
+    """What :meth:`Replayer.play` did."""
+
+    published: dict[str, int] = field(default_factory=dict)
+    clocks: int = 0
+    loops: int = 0
+    max_late_s: float = 0.0
+    late: int = 0  # messages published more than 1 ms after their due time
+    stopped: bool = False
+
+
+class Replayer(Node):
+    """Plays a bag (see the module docstring); construct, then call :meth:`play`.
+
+    Raises ConfigError naming the parameter for a bad parameter, an unknown topic or an unreadable bag.
+    """
+
+    _reader: BagReader  # set in __init__ (which raises if the bag cannot be opened)
+
+    def __init__(self, node_name: str = 'replay', **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        try:
+            self.params = p = declare_table(self, REPLAY_PARAMS)
+            try:
+                self._reader = BagReader(p['bag'])
+            except BagFormatError as e:
+                raise ConfigError('bag', p['bag'], str(e)) from e
+            self._setup(p)
+        except Exception:
+            self.destroy_node()
+            raise
+
+    def _setup(self, p: dict[str, Any]) -> None:
+        reader = self._reader
+        info = reader.topics()
+        if not reader.complete:
+            for r in reader.recovery:
+                self.get_logger().warning(f'incomplete bag: {r}')
+        wanted = list(p['topics']) or list(info)
+        unknown = [t for t in wanted if t not in info]
+        if unknown:
+            raise ConfigError('topics', p['topics'], f'not in the bag: {", ".join(unknown)} '
+                              f'(it has {", ".join(info) or "no topics"})')
+        self.clock_hz: float = p['clock_hz']
+        if self.clock_hz > 0 and CLOCK_TOPIC in wanted:
+            self.get_logger().warning(f'not replaying the recorded {CLOCK_TOPIC}: --clock publishes it')
+            wanted.remove(CLOCK_TOPIC)
+        remap = dict(r.split(':=', 1) for r in p['remap'])
+        stray = [old for old in remap if old not in info]
+        if stray:
+            raise ConfigError('remap', p['remap'], f'renames topics not in the bag: {", ".join(stray)}')
+        self.topics = wanted
+        self.rate: float = p['rate']
+        self.start_offset_ns = round(p['start_offset'] * 1e9)
+        self.loop: bool = p['loop']
+        self._bag_publishers: dict[str, Publisher] = {}
+        for topic in wanted:
+            try:
+                offers = load_qos(info[topic].offered_qos_profiles)
+            except BagFormatError as e:
+                self.get_logger().warning(f'{topic}: recorded QoS unreadable ({e}); using reliable/volatile')
+                offers = []
+            qos = qos_to_rclpy(adapt_offer_to_recorded(offers), p['queue_depth'])
+            try:
+                cls = get_message_class(info[topic].type_name)
+            except BagError as e:
+                raise ConfigError('topics', topic, f'cannot be played: {e}') from e
+            self._bag_publishers[topic] = self.create_publisher(cls, remap.get(topic, topic), qos)
+        self._clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, 10) if self.clock_hz > 0 else None
+        self._delay: float = p['delay']
+        self._wait: float = p['wait_for_subscribers']
+        self._wait_acked: float = p['wait_for_all_acked']
+
+    def destroy_node(self) -> None:
+        """Close the bag, then destroy the node."""
+        reader: BagReader | None = getattr(self, '_reader', None)
+        if reader is not None:
+            reader.close()
+        super().destroy_node()
+
+    # -- playing -----------------------------------------------------------------------------------------
+    def wait_for_subscribers(self, timeout_s: float, stop: threading.Event) -> bool:
+        """Wait until every publisher has a subscriber, up to ``timeout_s``; True if they all have one."""
+        deadline = time.monotonic() + timeout_s
+        pubs = list(self._bag_publishers.values()) + ([self._clock_pub] if self._clock_pub else [])
+        while True:
+            if all(p.get_subscription_count() > 0 for p in pubs):
+                return True
+            if time.monotonic() >= deadline or stop.wait(0.01):
+                return False
+
+    def play(self, stop: threading.Event | None = None) -> ReplayStats:
+        """Publish the bag (repeatedly if ``loop``) until done or ``stop`` is set; return statistics."""
+        stop = stop or threading.Event()
+        stats = ReplayStats(published={t: 0 for t in self.topics})
+        reader = self._reader
+        if self._wait > 0 and not self.wait_for_subscribers(self._wait, stop):
+            self.get_logger().warning(
+                f'not every topic has a subscriber after {self._wait} s; playing anyway')
+        if self._delay > 0 and stop.wait(self._delay):
+            stats.stopped = True
+            return stats
+        bag_start = reader.start_time_ns + self.start_offset_ns
+        clock_period_ns = round(1e9 / self.clock_hz) if self.clock_hz > 0 else 0
+        last_played = bag_start
+        self.get_logger().info(
+            f'playing {len(self.topics)} topic(s) of {reader.path} from +{self.start_offset_ns / 1e9:g} s at '
+            f'rate {self.rate:g}' + (f', /clock at {self.clock_hz:g} Hz' if clock_period_ns else ''))
+        while not stop.is_set():
+            wall_start = time.monotonic_ns()
+            next_clock = wall_start
+            for m in reader.messages(self.topics):
+                if m.log_time_ns < bag_start:
+                    continue
+                due = wall_start + round((m.log_time_ns - bag_start) / self.rate)
+                while clock_period_ns and next_clock <= due:
+                    if not self._sleep_until(next_clock, stop):
+                        break
+                    self._publish_clock(bag_start + round((next_clock - wall_start) * self.rate))
+                    stats.clocks += 1
+                    next_clock += clock_period_ns
+                if not self._sleep_until(due, stop):
+                    break
+                late = (time.monotonic_ns() - due) / 1e9
+                if late > 1e-3:
+                    stats.late += 1
+                stats.max_late_s = max(stats.max_late_s, late)
+                self._bag_publishers[m.topic].publish(m.data)
+                stats.published[m.topic] += 1
+                last_played = m.log_time_ns
+            if stop.is_set() or not self.loop:
+                break
+            stats.loops += 1
+        stats.stopped = stop.is_set()
+        if clock_period_ns and not stats.stopped:
+            self._publish_clock(last_played)  # the clock ends at the last message played
+            stats.clocks += 1
+        if self._wait_acked > 0:
+            # Across processes an acknowledgement may wait for the writer's next heartbeat (Fast DDS: 3 s).
+            deadline = time.monotonic() + self._wait_acked
+            for pub in self._bag_publishers.values():
+                if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
+                    left = max(deadline - time.monotonic(), 0.0)
+                    if not pub.wait_for_all_acked(Duration(nanoseconds=round(left * 1e9))):
+                        self.get_logger().warning(f'{pub.topic_name}: not acknowledged by every subscriber')
+        self.get_logger().info(
+            f'played {sum(stats.published.values())} messages'
+            + (f', {stats.clocks} clock messages' if clock_period_ns else '')
+            + (f'; {stats.late} more than 1 ms late (max {stats.max_late_s * 1e3:.1f} ms)'
+               if stats.late else ''))
+        return stats
+
+    @staticmethod
+    def _sleep_until(t_ns: int, stop: threading.Event) -> bool:
+        """Sleep until monotonic time ``t_ns``; False if stopped meanwhile."""
+        remaining = (t_ns - time.monotonic_ns()) / 1e9
+        if remaining > 0:
+            return not stop.wait(remaining)
+        return not stop.is_set()
+
+    def _publish_clock(self, t_ns: int) -> None:
+        if self._clock_pub is not None:
+            sec, nsec = divmod(max(t_ns, 0), 1_000_000_000)
+            self._clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nsec)))
+
+
+def parse_args(argv: Sequence[str]) -> list[Parameter]:
+    """Command-line options (without ``--ros-args``) -> parameter overrides for :class:`Replayer`."""
+    ap = argparse.ArgumentParser(prog='replay', description='Republish an MCAP bag with its recorded timing.')
+    ap.add_argument('bag', help='bag directory or .mcap file')
+    ap.add_argument('--rate', type=float, help='playback speed factor (default 1)')
+    ap.add_argument('--start-offset', type=float, metavar='S', help='start S seconds into the bag')
+    ap.add_argument('--topics', nargs='+', metavar='T', help='play only these topics')
+    ap.add_argument('--remap', nargs='+', metavar='OLD:=NEW', help='publish topic OLD as NEW')
+    ap.add_argument('--loop', action='store_true', default=None, help='repeat until stopped')
+    ap.add_argument('--clock', type=float, nargs='?', const=DEFAULT_CLOCK_HZ, metavar='HZ',
+                    help=f'publish /clock from the recorded times (default {DEFAULT_CLOCK_HZ:g} Hz)')
+    ap.add_argument('--delay', type=float, metavar='S', help='wait S seconds before playing')
+    ap.add_argument('--wait-for-subscribers', type=float, metavar='S',
+                    help='wait up to S seconds for a subscriber on every topic')
+    ap.add_argument('--wait-for-all-acked', type=float, metavar='S',
+                    help='at the end, wait up to S seconds for reliable subscribers to acknowledge')
+    ap.add_argument('--queue-depth', type=int, metavar='N', help='publisher history depth (default 100)')
+    a = ap.parse_args(list(argv))
+    values = {'bag': a.bag, 'rate': a.rate, 'start_offset': a.start_offset, 'topics': a.topics,
+              'remap': a.remap, 'loop': a.loop, 'clock_hz': a.clock, 'delay': a.delay,
+              'wait_for_subscribers': a.wait_for_subscribers, 'wait_for_all_acked': a.wait_for_all_acked,
+              'queue_depth': a.queue_depth}
+    return [Parameter(k, value=v) for k, v in values.items() if v is not None]
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split ``argv[1:]`` into (our options, ROS arguments): ROS arguments are ``--ros-args ... [--]`` blocks.
+
+    rcl would take a bare ``old:=new`` outside those blocks for a (deprecated) remapping rule, so the
+    ``--remap old:=new`` options must not reach it.
+    """
+    ours: list[str] = []
+    ros: list[str] = []
+    inside = False
+    for token in argv[1:]:
+        if token == '--ros-args':
+            inside = True
+            ros.append(token)
+        elif inside and token == '--':
+            inside = False
+            ros.append(token)
+        elif inside:
+            ros.append(token)
+        else:
+            ours.append(token)
+    return ours, ros
+
+
+def main(args: list[str] | None = None) -> int:
+    """Play a bag; exit code 0 when done or stopped by SIGINT/SIGTERM, 2 for bad arguments or bag."""
+    argv = list(sys.argv if args is None else args)
+    ours, ros = split_ros_args(argv)
+    overrides = parse_args(ours)
+    rclpy.init(args=[argv[0], *ros], signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node: Replayer | None = None
+    code = 0
+    try:
+        node = Replayer(parameter_overrides=overrides)
+        node.play(stop)
+    except ConfigError as e:
+        print(f'replay: {e}', file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
