@@ -111,9 +111,9 @@ def test_channel_qos_string_round_trips(qos: list[QosProfile]) -> None:
 
 
 def test_qos_parsing_of_older_and_bad_input() -> None:
-    v8 = '- history: 3\n  depth: 0\n  reliability: 2\n  durability: 1\n  deadline:\n    sec: 1\n    nsec: 2\n' \
-         '  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 0\n' \
-         '    nsec: 0\n  avoid_ros_namespace_conventions: false'
+    v8 = ('- history: 3\n  depth: 0\n  reliability: 2\n  durability: 1\n'
+          '  deadline:\n    sec: 1\n    nsec: 2\n  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n'
+          '  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n  avoid_ros_namespace_conventions: false')
     (p,) = load_qos(v8)
     assert (p.history, p.reliability, p.durability, p.liveliness) == \
         ('unknown', 'best_effort', 'transient_local', 'automatic')

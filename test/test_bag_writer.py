@@ -177,7 +177,8 @@ def test_round_trip_rosbags_mcap_and_ours(tmp_path: Path) -> None:
             assert ch.metadata['topic_type_hash'] == default_definitions().type_hash(type_name)
             assert ch.metadata['topic_type_hash'].startswith('RIHS01_')
             # The trap of DESIGN.md section 5: metadata.yaml's QoS must parse to the channel's.
-            entry = next(e for e in meta['topics_with_message_count'] if e['topic_metadata']['name'] == ch.topic)
+            entry = next(e for e in meta['topics_with_message_count']
+                         if e['topic_metadata']['name'] == ch.topic)
             assert load_qos(entry['topic_metadata']['offered_qos_profiles']) == \
                 load_qos(ch.metadata['offered_qos_profiles'])
             assert entry['topic_metadata']['type_description_hash'] == ch.metadata['topic_type_hash']
@@ -262,8 +263,8 @@ def test_chunks_bounded_by_size(tmp_path: Path) -> None:
 
 
 def test_qos_and_hash_recorded_as_given(tmp_path: Path) -> None:
-    offers = [QosProfile(reliability='best_effort', durability='transient_local', depth=5, history='keep_last'),
-              QosProfile()]
+    offers = [QosProfile(reliability='best_effort', durability='transient_local', depth=5,
+                         history='keep_last'), QosProfile()]
     with BagWriter(tmp_path / 'qos', custom_data={'run': 'a'}) as bag:
         bag.add_topic('/a', 'std_msgs/msg/Float64MultiArray', qos=offers)
         bag.write('/a', serialize_message(_array(0)), T0)
