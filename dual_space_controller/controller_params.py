@@ -30,7 +30,7 @@ from dual_space_controller.trajectory import (
 
 Array = NDArray[np.float64]
 
-CONTROLLER_TYPES = ('dual_space', 'image_only')
+CONTROLLER_TYPES = ('dual_space', 'image_only', 'cartesian_only')
 TRAJECTORY_TYPES = ('line', 'ellipse', 'constant')
 
 
@@ -41,7 +41,8 @@ def _even(v: Any) -> str | None:
 #: Gains may change at run time; everything else is structural (read-only on a running node).
 RUNTIME_TUNABLE = frozenset({
     'gains.k_p', 'gains.alpha_x', 'gains.alpha_r', 'gains.K_v', 'adaptation.L_d', 'image_region.a_h',
-    'image_region.a_l', 'adaptation.enabled', 'torque_limit',
+    'image_region.a_l', 'adaptation.enabled', 'torque_limit', 'cartesian_tracking.lambda',
+    'cartesian_tracking.stiffness',
 })
 
 _SPECS: list[ParamSpec] = [
@@ -55,8 +56,18 @@ _SPECS: list[ParamSpec] = [
     ParamSpec('control_period', 'double', 0.001, 'control period (zero-order hold of the torque)', 's',
               min=0.0, min_exclusive=True, max=0.1, read_only=True),
     ParamSpec('controller_type', 'string', 'dual_space',
-              'dual_space (the paper) or image_only (no Cartesian region: a vision-only variant)',
-              choices=CONTROLLER_TYPES, read_only=True),
+              'dual_space (the paper); baselines: image_only (no Cartesian region: vision-only tracking) or '
+              'cartesian_only (Slotine-Li tracking in Cartesian space of x_d mapped to the plane through '
+              "the controller's camera calibration)", choices=CONTROLLER_TYPES, read_only=True),
+    ParamSpec('kinematic_scale', 'double', 1.0,
+              "scale of every link length of the controller's kinematic model (1: the URDF; a calibration error "
+              'study sets e.g. 1.05)', '1', min=0.5, max=2.0, read_only=True),
+    ParamSpec('cartesian_tracking.lambda', 'double', 10.0,
+              'cartesian_only baseline: q_dot_r = J_m^+ (r_d_dot - lambda (r - r_d))', '1/s', min=0.0,
+              min_exclusive=True),
+    ParamSpec('cartesian_tracking.stiffness', 'double', 500.0,
+              'cartesian_only baseline: tau = -stiffness J_m^T (r - r_d) - K_v s + Y_d theta_hat', 'N/m',
+              min=0.0),
     # image region (8)-(17)
     ParamSpec('image_region.x_hL', 'double_array', [-0.635], 'left boundary x_hL per feature point (9)', 'V',
               read_only=True),
@@ -150,6 +161,9 @@ class ControllerConfig:
     torque_limit: Array | None
     dt: float
     use_cartesian: bool
+    controller_type: str
+    lam: float
+    k_c: float
 
     def with_updates(self, updates: Mapping[str, Any]) -> ControllerConfig:
         """A new validated configuration with ``updates`` applied (all rules checked again)."""
@@ -224,6 +238,8 @@ def build_config(values: Mapping[str, Any], *, validated: bool = False, n_params
         adapt=bool(v['adaptation.enabled']),
         torque_limit=_arr(v, 'torque_limit') if v['torque_limit'] else None,
         dt=float(v['control_period']), use_cartesian=v['controller_type'] == 'dual_space',
+        controller_type=v['controller_type'], lam=float(v['cartesian_tracking.lambda']),
+        k_c=float(v['cartesian_tracking.stiffness']),
     )
     check_proof_conditions(cfg)
     return cfg

@@ -36,6 +36,7 @@ from dual_space_controller.kinematics import (
     load_urdf_model,
     right_pinv,
     right_pinv_rate,
+    scale_link_lengths,
 )
 from dual_space_controller.params import resolve_config_path
 from dual_space_controller.regions import cartesian_terms, image_terms
@@ -101,6 +102,8 @@ class DualSpaceController:
     def __init__(self, cfg: ControllerConfig) -> None:
         v = cfg.values
         model = load_urdf_model(resolve_config_path(v['urdf_file']), v['joint_names'])
+        if v['kinematic_scale'] != 1.0:
+            scale_link_lengths(model, float(v['kinematic_scale']))
         self.kin = ArmKinematics(model, v['end_effector_frame'])
         self.reg = Regressor(model, v['adaptation.parameterization'])
         if self.reg.size != cfg.theta_hat0.shape[0]:
@@ -136,6 +139,30 @@ class DualSpaceController:
             self._J_I_floats = tuple(J_I.ravel().tolist())
             self._J_I_pinv_floats = tuple(J_I_pinv.ravel().tolist())
         self._gain_floats = (cfg.alpha_x, cfg.alpha_r, cfg.k_p, *cfg.K_v.tolist())
+
+    def _cartesian_tracking(self, J_m: Array, J_m_dot: Array, q_dot: Array, r: Array, r_dot: Array, x_d: Array,
+                            x_d_dot: Array, x_d_ddot: Array) -> tuple[Array, Array, Array, Array]:
+        """Baseline: Slotine-Li adaptive tracking in Cartesian space (Slotine & Li 1987, task-space form).
+
+        The desired image trajectory is mapped into the plane through the controller's camera calibration,
+        ``r_d = h_I^-1(x_d)``, ``r_d_dot = J_I^+ x_d_dot``, ``r_d_ddot = J_I^+ (x_d_ddot - J_I_dot r_d_dot)``;
+        then ``q_dot_r = J_m^+ (r_d_dot - λ e)``, ``e = r - r_d``, and ``τ = -K_c J_m^T e - K_v s + Y_d θ_hat``.
+        A calibration error moves r_d, so this law converges to the wrong image point.
+        """
+        cfg = self.cfg
+        cam = cfg.camera
+        r_d = cam.inverse(x_d)
+        J_I = cam.jacobian(r_d)
+        J_I_pinv = left_pinv(J_I)
+        r_d_dot = J_I_pinv @ x_d_dot
+        r_d_ddot = J_I_pinv @ (x_d_ddot - cam.jacobian_dot(r_d, r_d_dot) @ r_d_dot)
+        e, e_dot = r - r_d, r_dot - r_d_dot
+        w = r_d_dot - cfg.lam * e
+        w_dot = r_d_ddot - cfg.lam * e_dot
+        J_m_pinv = right_pinv(J_m)
+        q_dot_r = J_m_pinv @ w
+        q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+        return q_dot_r, q_ddot_r, q_dot - q_dot_r, -cfg.k_c * (J_m.T @ e)
 
     def _sliding_2x2(self, J_m: Array, J_m_dot: Array, q_dot: Array, xi: Array, xi_dot: Array, x_a_dot: Array,
                      x_a_ddot: Array, eps: Array, eps_dot: Array) -> tuple[Array, Array, Array, Array]:
@@ -208,7 +235,8 @@ class DualSpaceController:
         # Desired trajectory and its clock (22): frozen outside the Cartesian region or without vision.
         xl = x.tolist()
         visible = all(map(math.isfinite, xl))
-        running = in_cartesian and visible
+        # (the cartesian_only baseline has no reaching phase: its trajectory runs from t = 0)
+        running = (in_cartesian and visible) or cfg.controller_type == 'cartesian_only'
         x_d, x_d_dot, x_d_ddot = cfg.trajectory.evaluate(state.clock.tau)
         if not running:
             x_d_dot = x_d_ddot = self._zero_x
@@ -246,7 +274,10 @@ class DualSpaceController:
 
         # Sliding vector (23) and its analytic derivative:
         #   w = J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε,  q_dot_r = J_m^+ w,  q_ddot_r = d/dt(J_m^+) w + J_m^+ w_dot
-        if fast:
+        if cfg.controller_type == 'cartesian_only':
+            q_dot_r, q_ddot_r, s, force = self._cartesian_tracking(J_m, J_m_dot, q_dot, r, np.asarray(r_dot),
+                                                                   x_d, x_d_dot, x_d_ddot)
+        elif fast:
             q_dot_r, q_ddot_r, s, force = self._sliding_2x2(J_m, J_m_dot, q_dot, xi, xi_dot, x_a_dot, x_a_ddot,
                                                             eps, eps_dot)
         else:

@@ -41,6 +41,17 @@ def load_urdf_model(path: str | Path, joint_names: Sequence[str], *, param: str 
     return model
 
 
+def scale_link_lengths(model: pin.Model, scale: float) -> None:
+    """Scale every joint and frame offset of ``model`` in place (a link-length calibration error)."""
+    for j in range(1, model.njoints):
+        M = model.jointPlacements[j]
+        model.jointPlacements[j] = pin.SE3(M.rotation, M.translation * scale)
+    for i in range(len(model.frames)):
+        f = model.frames[i]
+        f.placement = pin.SE3(f.placement.rotation, f.placement.translation * scale)
+        model.frames[i] = f
+
+
 class ArmKinematics:
     """Forward kinematics, task Jacobian and its time derivative for one frame, with reused pinocchio data.
 
