@@ -193,7 +193,8 @@ def test_replay_stops_on_sigint_while_looping(bag: Path, ros_domain: int, listen
     assert 'played' in out
 
 
-def test_replay_parameter_errors(bag: Path, ros_domain: int, tmp_path: Path) -> None:
+def test_replay_parameter_errors(bag: Path, ros_domain: int, tmp_path: Path,
+                                 no_leftover_processes: None) -> None:
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:

@@ -28,8 +28,16 @@ tuple, instead of two (checked against rclpy 7.1.x); the callback here accepts b
 Per-topic received/written counters are logged at the end and stored in ``metadata.yaml``'s
 ``custom_data`` (``recorder.received.<topic>``, ``recorder.written.<topic>``).
 
-SIGINT and SIGTERM close the bag with its summary. :class:`Recorder` can also be embedded in another
-process: add it to an executor, and call :meth:`Recorder.close` (or ``destroy_node``) at the end.
+SIGINT and SIGTERM close the bag with its summary. The executable spins with the EventsExecutor
+(parameter ``executor``), driven by ``spin_once(timeout)``: its own ``spin()`` keeps a core busy while idle.
+:class:`Recorder` can also be embedded in another process: add it to an executor, and call
+:meth:`Recorder.close` (or ``destroy_node``) at the end.
+
+What a SIGKILL loses: the writer's open chunk (at most ``max_chunk_duration`` s of messages, see
+:mod:`~dual_space_controller.bag.writer`), plus what the middleware had received but the executor not yet
+handed to the callback (normally well under a millisecond's worth); the bag then has no summary and no
+metadata.yaml, and :class:`~dual_space_controller.bag.reader.BagReader` or
+:func:`~dual_space_controller.bag.reader.recover_bag` recover the rest.
 """
 
 from __future__ import annotations
@@ -88,6 +96,9 @@ RECORDER_PARAMS = ParamTable('recorder', [
               read_only=True),
     ParamSpec('queue_depth', 'integer', 1000, 'history depth (keep_last) of each subscription',
               units='messages', min=1, max=1_000_000, read_only=True),
+    ParamSpec('executor', 'string', 'events',
+              'executor the recorder executable spins with (an embedding process brings its own)',
+              choices=('events', 'single'), read_only=True),
 ])
 
 
@@ -323,7 +334,7 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         recorder = Recorder()
-        executor = make_executor('events')
+        executor = make_executor(recorder.params['executor'])
         executor.add_node(recorder)
 
         # After the executor: the EventsExecutor installs its own SIGINT/SIGTERM handlers, these replace them.
