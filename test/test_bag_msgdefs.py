@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 import time
+from pathlib import Path
 
 import pytest
 import rclpy
@@ -141,3 +143,36 @@ def test_rosbag2_adaptation_rules() -> None:
     assert adapt_offer_to_recorded([reliable, best_effort]) is None
     offer = adapt_offer_to_recorded([latched, QosProfile(durability='transient_local', depth=7)])
     assert offer is not None and offer.durability == 'transient_local' and offer.history == 'keep_last'
+
+
+def test_dependency_rules_and_idl_fallback(tmp_path: Path) -> None:
+    """rosbag2's rules on a synthetic package: same-package short names, sorted depth-first, once each;
+    constants and bounded strings are no dependencies; IDL-only types fall back to ros2idl."""
+    prefix = tmp_path / 'prefix'
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages').mkdir(parents=True)
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'fake_msgs').write_text('')
+    msg = prefix / 'share' / 'fake_msgs' / 'msg'
+    msg.mkdir(parents=True)
+    texts = {
+        'A.msg': '# comment: Ignored words\nint32 FOO=1\nstring<=5 short\nfake_msgs/C[] cs\nB b\n'
+                 'std_msgs/Header header\n',
+        'B.msg': 'float64 x\n',
+        'C.msg': 'B[3] bs  # B again: listed once\n',
+        'D.idl': '#include "fake_msgs/msg/E.idl"\nmodule fake_msgs { module msg { struct D { E e; }; }; };\n',
+        'E.idl': 'module fake_msgs { module msg { struct E { double x; }; }; };\n',
+    }
+    for name, text in texts.items():
+        (msg / name).write_text(text)
+    defs = MessageDefinitions(f'{prefix}:{sys.prefix}')
+    std = defs.share_dir('std_msgs').parent
+    header = (std / 'std_msgs' / 'msg' / 'Header.msg').read_text()
+    time_ = (std / 'builtin_interfaces' / 'msg' / 'Time.msg').read_text()
+    d = '=' * 80
+    assert defs.definition('fake_msgs/A') == ('ros2msg', texts['A.msg']
+                                              + f'\n{d}\nMSG: fake_msgs/B\n' + texts['B.msg']
+                                              + f'\n{d}\nMSG: fake_msgs/C\n' + texts['C.msg']
+                                              + f'\n{d}\nMSG: std_msgs/Header\n' + header
+                                              + f'\n{d}\nMSG: builtin_interfaces/Time\n' + time_)
+    assert defs.definition('fake_msgs/msg/D') == ('ros2idl', f'{d}\nIDL: fake_msgs/msg/D\n' + texts['D.idl']
+                                                  + f'\n{d}\nIDL: fake_msgs/msg/E\n' + texts['E.idl'])
+    assert defs.type_hash('fake_msgs/msg/A') == ''  # no rosidl .json installed for it
