@@ -70,7 +70,9 @@ def compute_metrics(table: Mapping[str, Array], meta: Mapping[str, Any]) -> dict
         'duration': float(t[-1] - t[0]),
         'steps': int(t.shape[0]),
         't_v': _first_time(t, table['in_image']),
-        't_r': _first_time(t, table['in_cartesian']) if meta.get('controller_type') != 'image_only' else None,
+        # t_r exists only where there is a Cartesian region (the dual-space law)
+        't_r': _first_time(t, table['in_cartesian']) if meta.get('controller_type', 'dual_space') == 'dual_space'
+        else None,
         'reached_cartesian_region': bool((table['in_cartesian'] > 0.5).any()),
         'entered_image_region': bool((table['in_image'] > 0.5).any()),
         'image_error_rms_last_2s': float(np.sqrt(np.mean(err[last] ** 2))),
@@ -89,8 +91,6 @@ def compute_metrics(table: Mapping[str, Array], meta: Mapping[str, Any]) -> dict
         'clock_event_times': [float(t[i + 1]) for i in events[:20]],
         'theta_hat_bounded': bool(np.all(np.isfinite(theta_hat))),
     }
-    if out['t_r'] is None and meta.get('controller_type') == 'image_only':
-        out['t_r'] = _first_time(t, running)
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
