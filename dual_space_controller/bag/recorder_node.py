@@ -21,9 +21,12 @@ Times, per message (ns since the epoch, system clock):
   published), or the receive time if unavailable.
 
 rclpy (Jazzy) hands a subscription callback the MessageInfo dict when the callback takes two arguments
-(``Subscription.CallbackType.WithMessageInfo``; ``SingleThreadedExecutor._take_subscription``). Jazzy's
-``rclpy.experimental.EventsExecutor`` calls such a callback with one argument, the ``(message, info)``
-tuple, instead of two (checked against rclpy 7.1.x); the callback here accepts both conventions.
+(``Subscription.CallbackType.WithMessageInfo``; ``Executor._take_subscription``). Jazzy's
+``rclpy.experimental.EventsExecutor`` (C++) calls such a callback with one argument, the ``(message, info)``
+tuple, instead of two (seen with rclpy 7.1.x: a two-argument callback fails there). So the callback here is
+``on_message(msg, info=None)``, which rclpy would classify as message-only, and the subscription's
+``_callback_type`` is set to ``WithMessageInfo`` after creation; the callback unpacks the tuple when it gets
+one. Both executors thus deliver the MessageInfo (tested with both).
 
 Per-topic received/written counters are logged at the end and stored in ``metadata.yaml``'s
 ``custom_data`` (``recorder.received.<topic>``, ``recorder.written.<topic>``).
