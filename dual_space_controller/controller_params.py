@@ -103,13 +103,19 @@ _SPECS: list[ParamSpec] = [
               length=0, min=0.0, min_exclusive=True),
     # adaptation (25)
     ParamSpec('adaptation.parameterization', 'string', 'planar_2link',
-              'dynamic parameters θ_d: planar_2link (3 base parameters) or full (10 per link)',
-              choices=('planar_2link', 'full'), read_only=True),
+              'dynamic parameters θ_d: planar_2link (3 textbook base parameters), base (a minimal set found '
+              'numerically, any arm) or full (10 per link)', choices=('planar_2link', 'base', 'full'),
+              read_only=True),
     ParamSpec('adaptation.theta_hat0', 'double_array', [0.25, 0.09, 0.06],
-              'initial estimate of θ_d (planar_2link: θ1 = I1+I2+m2 l1^2, θ2 = I2, θ3 = m2 l1 lc2)',
-              'kg m^2', read_only=True),
-    ParamSpec('adaptation.L_d', 'double_array', [0.5, 0.5, 0.5], 'diagonal of the adaptation gain L_d (25)',
-              '1', min=0.0, min_exclusive=True),
+              'initial estimate of θ_d (planar_2link: θ1 = I1+I2+m2 l1^2, θ2 = I2, θ3 = m2 l1 lc2); empty: the '
+              "controller URDF's inertial parameters in the chosen set, times adaptation.initial_scale",
+              'kg m^2', length=0, read_only=True),
+    ParamSpec('adaptation.initial_scale', 'double', 1.0,
+              'factor on the URDF-derived initial estimate when adaptation.theta_hat0 is empty', '1',
+              min=0.0, read_only=True),
+    ParamSpec('adaptation.L_d', 'double_array', [0.5, 0.5, 0.5],
+              'diagonal of the adaptation gain L_d (25); one value applies to every parameter', '1', min=0.0,
+              min_exclusive=True),
     ParamSpec('adaptation.enabled', 'bool', True, 'integrate (25); false holds theta_hat'),
     # desired trajectory (22) and Section IV
     ParamSpec('trajectory.type', 'string', 'line', 'desired image trajectory', choices=TRAJECTORY_TYPES,
@@ -219,10 +225,11 @@ def build_config(values: Mapping[str, Any], *, validated: bool = False, n_params
             raise ConfigError(name, v[name], f'must have one value per joint (n = {n})')
     if v['torque_limit'] and len(v['torque_limit']) != n:
         raise ConfigError('torque_limit', v['torque_limit'], f'must be empty or have n = {n} values')
-    if len(v['adaptation.L_d']) != len(v['adaptation.theta_hat0']):
+    n_theta = len(v['adaptation.theta_hat0']) or n_params
+    if len(v['adaptation.L_d']) != 1 and n_theta is not None and len(v['adaptation.L_d']) != n_theta:
         raise ConfigError('adaptation.L_d', v['adaptation.L_d'],
-                          f"must have as many values as adaptation.theta_hat0 ({len(v['adaptation.theta_hat0'])})")
-    if n_params is not None and len(v['adaptation.theta_hat0']) != n_params:
+                          f'must have one value or as many as adaptation.theta_hat0 ({n_theta})')
+    if n_params is not None and v['adaptation.theta_hat0'] and len(v['adaptation.theta_hat0']) != n_params:
         raise ConfigError('adaptation.theta_hat0', v['adaptation.theta_hat0'],
                           f"must have {n_params} values for parameterization {v['adaptation.parameterization']}")
     if v['image_region.N_l'] > v['image_region.N_h']:

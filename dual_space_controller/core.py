@@ -106,10 +106,19 @@ class DualSpaceController:
             scale_link_lengths(model, float(v['kinematic_scale']))
         self.kin = ArmKinematics(model, v['end_effector_frame'])
         self.reg = Regressor(model, v['adaptation.parameterization'])
-        if self.reg.size != cfg.theta_hat0.shape[0]:
+        if cfg.theta_hat0.shape[0] == 0:     # from the controller URDF's inertials (its nominal model)
+            pi = np.concatenate([model.inertias[j].toDynamicParameters() for j in range(1, model.njoints)])
+            self._theta0 = self.reg.base_from_inertial(pi) * float(v['adaptation.initial_scale'])
+        elif self.reg.size != cfg.theta_hat0.shape[0]:
             raise ConfigError('adaptation.theta_hat0', v['adaptation.theta_hat0'],
                               f'must have {self.reg.size} values for parameterization '
                               f"{v['adaptation.parameterization']}")
+        else:
+            self._theta0 = cfg.theta_hat0.copy()
+        self.n_theta = self.reg.size     #: size of θ_hat in the chosen parameterization
+        if cfg.L_d.shape[0] not in (1, self.reg.size):
+            raise ConfigError('adaptation.L_d', v['adaptation.L_d'],
+                              f'must have one value or {self.reg.size} (the size of theta_hat)')
         if self.kin.p > cfg.n:
             raise ConfigError('joint_names', v['joint_names'], f'need n >= p = {self.kin.p} joints')
         self.cfg = cfg
@@ -203,7 +212,7 @@ class DualSpaceController:
 
     def initial_state(self) -> ControllerState:
         """θ_hat = θ_hat0, clock at zero."""
-        return ControllerState(theta_hat=self.cfg.theta_hat0.copy(), clock=TrajectoryClock())
+        return ControllerState(theta_hat=self._theta0.copy(), clock=TrajectoryClock())
 
     def step(self, state: ControllerState, t: float, q: Array, q_dot: Array, x: Array
              ) -> tuple[Array, ControllerState, StepOutput]:

@@ -94,9 +94,9 @@ def run_offline(scn: Scenario, duration: float | None = None,
     try:
         theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
     except ValueError:
-        theta_true = np.full(cfg.theta_hat0.shape, np.nan)
+        theta_true = np.full(ctrl.n_theta, np.nan)
     steps = round(T / dt) + 1
-    cols = timeseries_columns(cfg.n, cfg.m, cfg.theta_hat0.shape[0])
+    cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
     data = np.empty((steps, len(cols)))
     nan_x = np.full(2 * cfg.m, np.nan)
     true_cams = camera.cameras

@@ -9,8 +9,9 @@ whose symmetric bilinear form ``C(q, v) w`` follows by polarization (gravity can
 
 Parameterizations: ``full`` uses pinocchio's 10 inertial parameters per link
 ``[m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (inertia about the joint frame origin);
-``planar_2link`` is the textbook base set of a horizontal two-link arm whose link-2 centre of mass lies on
-the link's x axis (Slotine & Li, "Applied Nonlinear Control", 1991, Sec. 9.2; Spong et al.):
+``base`` is a minimal set found numerically for any arm (independent columns of the regressor over random
+states; see :func:`base_parameter_map`); ``planar_2link`` is the textbook base set of a horizontal two-link
+arm whose link-2 centre of mass lies on the link's x axis (Slotine & Li, "Applied Nonlinear Control", 1991, Sec. 9.2; Spong et al.):
 
     θ1 = I_zz1 + I_zz2 + m2 l1^2,   θ2 = I_zz2,   θ3 = l1 m2 c2x
 
@@ -27,7 +28,7 @@ from dual_space_controller.errors import ConfigError
 
 Array = NDArray[np.float64]
 
-PARAMETERIZATIONS = ('planar_2link', 'full')
+PARAMETERIZATIONS = ('planar_2link', 'base', 'full')
 #: index of I_zz and of m c_x in pinocchio's 10 dynamic parameters of one link
 _IZZ, _MCX, _M = 9, 1, 0
 
@@ -56,6 +57,8 @@ class Regressor:
             K[1, 10 + _IZZ] = 1.0
             K[2, 10 + _MCX] = l1
             self.P, self.K = P, K
+        elif parameterization == 'base':
+            self.P, self.K = base_parameter_map(model)
         else:
             raise ConfigError('adaptation.parameterization', parameterization,
                               f'must be one of {", ".join(PARAMETERIZATIONS)}')
@@ -99,3 +102,46 @@ class Regressor:
     def kinetic_energy_row(self, q: Array, v: Array) -> Array:
         """Row ``y`` with ``1/2 v^T M(q) v = y θ`` (pinocchio's kinetic-energy regressor)."""
         return np.asarray(pin.computeKineticEnergyRegressor(self.model, self.data, q, v)) @ self.P
+
+
+#: relative tolerance on the regressor's column residual below which a column counts as dependent
+BASE_TOL = 1e-8
+
+
+def base_parameter_map(model: pin.Model, samples: int = 60, seed: int = 0) -> tuple[Array, Array]:
+    """A minimal (base) parameter set of any arm: ``Y_base = Y_full P``, ``θ_base = K π``.
+
+    The joint-torque regressor is sampled at random states (q, v, a); its columns are taken in pinocchio's
+    order and kept when they are not in the span of those already kept (the classic numerical base-parameter
+    method, cf. Gautier 1990). The dropped columns are exact combinations ``Y_dep = Y_ind B`` of the kept
+    ones, so ``Y_full π = Y_ind (π_ind + B π_dep)``: P selects the kept columns, ``K = [I | B]``. For the
+    horizontal 2R arm this gives 4 parameters (the planar_2link set plus m2 c2y, which the textbook set
+    assumes zero); for a horizontal 3R arm 7.
+    """
+    rng = np.random.default_rng(seed)
+    data = model.createData()
+    n = model.nv
+    rows = []
+    for _ in range(samples):
+        q = pin.randomConfiguration(model) if np.all(np.isfinite(model.upperPositionLimit)) \
+            else rng.uniform(-np.pi, np.pi, model.nq)
+        v, a = rng.uniform(-2, 2, (2, n))
+        rows.append(np.array(pin.computeJointTorqueRegressor(model, data, q, v, a)))
+    W = np.vstack(rows)
+    scale = float(np.linalg.norm(W, axis=0).max())
+    keep: list[int] = []
+    for j in range(W.shape[1]):
+        col = W[:, j]
+        if np.linalg.norm(col) <= BASE_TOL * scale:
+            continue
+        if keep:
+            B, *_ = np.linalg.lstsq(W[:, keep], col, rcond=None)
+            if np.linalg.norm(col - W[:, keep] @ B) <= BASE_TOL * scale:
+                continue
+        keep.append(j)
+    n10 = W.shape[1]
+    P = np.zeros((n10, len(keep)))
+    P[keep, range(len(keep))] = 1.0
+    coeffs, *_ = np.linalg.lstsq(W[:, keep], W, rcond=None)     # W = W_ind @ coeffs
+    K = np.where(np.abs(coeffs) < 1e-9, 0.0, coeffs)
+    return P, K

@@ -29,7 +29,7 @@ EXPERIMENT_PARAMS = ParamTable('experiment', [
 ])
 
 NODE_FILES = ('scara_plant.yaml', 'psd_camera.yaml', 'controller.yaml')
-SCENARIOS = ('line', 'ellipse')
+SCENARIOS = ('line', 'ellipse')   #: the paper's two experiments (config/scenarios has more)
 
 
 @dataclass(frozen=True)
@@ -50,12 +50,16 @@ def scenario_files(scenario: str | None, extra: Sequence[str | Path] = ()) -> li
     files = [cdir / f for f in NODE_FILES]
     if scenario is not None:
         p = Path(scenario)
+        named = cdir / 'scenarios' / f'{scenario}.yaml'
         if p.suffix in ('.yaml', '.yml') or p.exists():
+            if not p.is_file():
+                raise ConfigError('scenario', scenario, 'no such file')
             files.append(p)
-        elif scenario in SCENARIOS:
-            files.append(cdir / 'scenarios' / f'{scenario}.yaml')
+        elif named.is_file():
+            files.append(named)
         else:
-            raise ConfigError('scenario', scenario, f'must be one of {", ".join(SCENARIOS)} or a YAML file')
+            known = sorted(f.stem for f in (cdir / 'scenarios').glob('*.yaml'))
+            raise ConfigError('scenario', scenario, f'must be one of {", ".join(known)} or a YAML file')
     files += [Path(f) for f in extra]
     return files
 

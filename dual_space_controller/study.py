@@ -238,9 +238,9 @@ def comparison_plot(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
                        and r['error_kind'] in (kind, 'none')]
                 if kind in ('scale', 'link_scale'):
                     pts = [(1.0 if a == 0.0 else a, e) for a, e in pts]
-                pts = sorted((a, e if e is not None else np.nan) for a, e in pts)
-                if pts:
-                    ax.semilogy([p[0] for p in pts], [max(p[1], 1e-9) for p in pts], style, label=ctrl,
+                clean = sorted((float(a), float(e) if e is not None else math.nan) for a, e in pts)
+                if clean:
+                    ax.semilogy([p[0] for p in clean], [max(p[1], 1e-9) for p in clean], style, label=ctrl,
                                 mfc='none')
             ax.axhline(REACHED_TOL, color='0.5', ls=':', lw=1)
             ax.set_title(f'{kind}, start {start}', fontsize=9)

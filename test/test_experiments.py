@@ -224,3 +224,21 @@ def test_two_feature_points_from_two_cameras_converge():
     assert m['reached_cartesian_region'] and m['entered_image_region']
     assert m['image_error_rms_last_2s'] < RMS_TARGET   # over both points
     assert 'x_h_2' in res.table and np.isfinite(res.table['x_meas_h_2'][-1])
+
+
+def test_redundant_three_joint_arm_converges():
+    """A planar 3R arm (n = 3 > p = 2): right pseudo-inverse, null-space motion damped through s."""
+    res = run_offline(load_scenario('planar3'))
+    m, tb = res.metrics, res.table
+    assert tb['visible'][0] == 0.0
+    assert m['reached_cartesian_region'] and m['entered_image_region']
+    assert m['image_error_rms_last_2s'] < RMS_TARGET
+    assert m['v_max_rise'] <= V_RISE_TOL
+    assert len(m['theta_hat_final']) == 7 and np.all(np.isfinite(m['theta_hat_final']))
+    # the null-space velocity is damped: joint speeds settle to what the slow line needs
+    assert np.max(np.abs([tb[f'dq{j}'][-1] for j in (1, 2, 3)])) < 0.05
+
+
+def test_unknown_scenario_lists_the_known_ones():
+    with pytest.raises(ConfigError, match='ellipse'):
+        load_scenario('spiral')

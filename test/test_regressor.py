@@ -106,3 +106,22 @@ def test_planar_parameterization_refuses_other_arms():
         Regressor(SAMPLE, 'planar_2link')
     with pytest.raises(ConfigError, match=r'adaptation\.parameterization'):
         Regressor(SCARA, 'nonsense')
+
+
+@pytest.mark.parametrize('model', [SCARA, SAMPLE], ids=['scara', 'sample6'])
+def test_numerical_base_parameters_are_minimal_and_exact(model):
+    reg = Regressor(model, 'base')
+    theta = reg.base_from_inertial(_pi(model))
+    rng = np.random.default_rng(5)
+    W = []
+    for _ in range(30):
+        q = pin.randomConfiguration(model) if model is SAMPLE else rng.uniform(-3, 3, 2)
+        q_dot, q_dot_r, q_ddot_r = rng.uniform(-2, 2, (3, model.nv))
+        ref, _, _ = _dynamics(model, q, q_dot, q_dot_r, q_ddot_r)
+        Y = reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
+        np.testing.assert_allclose(Y @ theta, ref, atol=1e-8, rtol=0)
+        W.append(Y)
+    W = np.vstack(W)
+    assert np.linalg.matrix_rank(W) == reg.size     # no redundant column left
+    if model is SCARA:
+        assert reg.size == 4     # the textbook three plus m2 c2y
