@@ -11,7 +11,8 @@ Parameterizations: ``full`` uses pinocchio's 10 inertial parameters per link
 ``[m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (inertia about the joint frame origin);
 ``base`` is a minimal set found numerically for any arm (independent columns of the regressor over random
 states; see :func:`base_parameter_map`); ``planar_2link`` is the textbook base set of a horizontal two-link
-arm whose link-2 centre of mass lies on the link's x axis (Slotine & Li, "Applied Nonlinear Control", 1991, Sec. 9.2; Spong et al.):
+arm whose link-2 centre of mass lies on the link's x axis (Slotine & Li, "Applied Nonlinear Control",
+1991, Sec. 9.2; Spong et al.):
 
     θ1 = I_zz1 + I_zz2 + m2 l1^2,   θ2 = I_zz2,   θ3 = l1 m2 c2x
 
