@@ -1,0 +1,303 @@
+# mypy: allow-untyped-calls
+"""The ``controller`` node: :class:`~dual_space_controller.core.DualSpaceController` on the ROS 2 graph.
+
+A thin adapter (ros2_controllers style): subscription callbacks only store messages; one update step applies
+accepted parameter changes (top of the cycle), reads the inputs, calls the core's ``step`` and writes the
+outputs. The node never imports sim_plant: it knows the arm only through its own parameters.
+
+Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-last 100, volatile)
+    subscribes ``/joint_states`` sensor_msgs/JointState: mapped by name to ``joint_names``; a message that
+    lacks a configured joint (or position/velocity) is rejected and counted, never a crash.
+    subscribes ``/psd_camera/image_points`` geometry_msgs/PoseArray: (x_h, x_v) per point in V; NaN = not
+    visible.
+    publishes ``/effort_controller/commands`` std_msgs/Float64MultiArray: tau (N m) in ``joint_names`` order.
+    publishes ``/controller/controller_state`` sensor_msgs/JointState used as a named vector (``name[i]`` =
+    field, ``position[i]`` = value; ``effort`` zeros; header.stamp = the stamp of the joint state answered).
+    publishes ``/controller/desired_image_points`` geometry_msgs/PoseArray: x_d (V), same stamp.
+
+Modes (parameter ``mode``)
+    ``lockstep``: FIFO queues of joint states and image messages; one control step whenever both have an
+    element (the k-th joint state with the k-th image message), at t = k * control_period with k from the
+    joint state's stamp (k * dt as a float, exactly as the offline loop). Uses sim time.
+    ``realtime``: one control step per joint state, with the latest image message (NaN before the first);
+    t = time since the first joint state. The state vector is published every ``state_publish_every``-th
+    step.
+
+Start-up: the joint-state subscription is created only when the command topic has ``wait_for_subscribers``
+matched subscriptions (and the state topic ``wait_for_state_subscribers``), so no command is lost.
+
+Index table of ``/controller/controller_state`` (m feature points, n joints, p = 2 task coordinates,
+n_theta dynamic parameters; ``[i]`` = element i of a vector; booleans are 0/1; "never" is NaN):
+
+==========================  ==========================================================================
+name                        value
+==========================  ==========================================================================
+phase                       0 reaching, 1 transition, 2 tracking (:class:`~dual_space_controller.core.Phase`)
+in_image_region             feature inside the image region (f_h < 0 for every point)
+in_cartesian_region         Δε_r = 0 (inside the Cartesian region)
+running                     the trajectory clock (22) advances after this step
+visible                     every feature point measured
+t                           control time of the step (s)
+clock_tau                   trajectory clock τ before the step (s)
+t_r, t_v                    first time in the Cartesian region / in the image region (s)
+image_error                 ||x - x_d|| (V); NaN when not visible
+V_hat, P_c, P_r             1/2 s^T M(θ_hat) s + P_c + P_r; image and Cartesian potentials (13), (19)
+rejected_joint_states       joint states rejected so far
+x[0..2m-1]                  measured image points used (x_h, x_v per point, V)
+x_d[0..2m-1]                desired image points (V);  x_d_dot[...] their rate (V/s)
+dxi_h[..], dxi_l[..]        image region errors (16)-(17)
+f_h[0..m-1]                 high-order region function per point
+deps_r[0..p-1]              Cartesian region error (21)
+r[0..p-1]                   end effector position from the controller's kinematics (m)
+s[0..n-1], q_dot_r[..]      sliding vector (23) (rad/s) and reference joint rate
+tau[0..n-1], tau_raw[..]    commanded torque after / before the optional limit (N m)
+theta_hat[0..n_theta-1]     the estimate used in this step (before the update (25))
+theta_dot[..]               its rate (25)
+==========================  ==========================================================================
+
+Parameters: :data:`~dual_space_controller.controller_params.CONTROLLER_PARAMS` plus
+:data:`CONTROLLER_NODE_PARAMS`. Only :data:`~dual_space_controller.controller_params.RUNTIME_TUNABLE` are
+writable; a change is validated with ``ControllerConfig.with_updates`` in the on-set callback (refused with
+the ConfigError text otherwise) and applied with ``set_config`` at the top of the next control cycle.
+
+Run: ``controller --ros-args --params-file config/controller.yaml -p mode:=realtime``
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from dual_space_controller.controller_params import (
+    CONTROLLER_PARAMS,
+    RUNTIME_TUNABLE,
+    ControllerConfig,
+    build_config,
+)
+from dual_space_controller.core import ControllerState, DualSpaceController, StepOutput
+from dual_space_controller.errors import ConfigError
+from dual_space_controller.params import ParamSpec
+from dual_space_controller.ros_common import (
+    LATEST_QOS,
+    LOOP_DEPTH,
+    LOOP_QOS,
+    TOPIC_COMMANDS,
+    TOPIC_CONTROLLER_STATE,
+    TOPIC_DESIRED_POINTS,
+    TOPIC_IMAGE_POINTS,
+    TOPIC_JOINT_STATES,
+    JointOrder,
+    combine_tables,
+    command_msg,
+    declare_params,
+    image_points_msg,
+    image_values,
+    mode_spec,
+    named_vector_msg,
+    parameter_updates,
+    period_ns,
+    run_node,
+    stamp_ns,
+    steady_clock,
+)
+
+CONTROLLER_NODE_PARAMS = [
+    mode_spec(),
+    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the command topic must have before '
+              'the controller takes joint states', min=0, read_only=True),
+    ParamSpec('wait_for_state_subscribers', 'integer', 0, 'matched subscriptions the controller_state topic '
+              'must have before the controller takes joint states', min=0, read_only=True),
+    ParamSpec('state_publish_every', 'integer', 1, 'realtime: publish controller_state and the desired image '
+              'points every N-th control step (lockstep: every step)', min=1, read_only=True),
+]
+
+NODE_TABLE = combine_tables('controller', CONTROLLER_PARAMS, CONTROLLER_NODE_PARAMS)
+
+#: Lockstep: a queue this long means the other input stopped; the node logs an error (once).
+QUEUE_ALARM = 10 * LOOP_DEPTH
+
+
+def state_vector_names(n: int, m: int, p: int, n_theta: int) -> list[str]:
+    """Field names of ``/controller/controller_state`` (see the module's index table)."""
+    def vec(name: str, k: int) -> list[str]:
+        return [f'{name}[{i}]' for i in range(k)]
+
+    names = ['phase', 'in_image_region', 'in_cartesian_region', 'running', 'visible', 't', 'clock_tau', 't_r',
+             't_v', 'image_error', 'V_hat', 'P_c', 'P_r', 'rejected_joint_states']
+    names += vec('x', 2 * m) + vec('x_d', 2 * m) + vec('x_d_dot', 2 * m) + vec('dxi_h', 2 * m)
+    names += vec('dxi_l', 2 * m) + vec('f_h', m) + vec('deps_r', p) + vec('r', p) + vec('s', n)
+    names += vec('q_dot_r', n) + vec('tau', n) + vec('tau_raw', n) + vec('theta_hat', n_theta)
+    names += vec('theta_dot', n_theta)
+    return names
+
+
+def state_vector_values(t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
+                        out: StepOutput, rejected: int) -> list[float]:
+    """Values in the order of :func:`state_vector_names` (``state``: before the step)."""
+    nan = math.nan
+    clk = new_state.clock
+    vals = [float(out.phase), float(out.in_image_region), float(not out.deps_r.any()), float(out.running),
+            float(out.visible), t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
+            nan if new_state.t_v is None else new_state.t_v, out.image_error, out.V_hat, out.P_c, out.P_r,
+            float(rejected)]
+    for a in (x, out.x_d, out.x_d_dot, out.dxi_h, out.dxi_l, out.f_h, out.deps_r, out.r, out.s, out.q_dot_r,
+              out.tau, out.tau_raw, state.theta_hat, out.theta_dot):
+        vals += a.tolist()
+    return vals
+
+
+class ControllerNode(Node):
+    """Adapter: joint states + image points -> :class:`DualSpaceController` -> effort commands."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__('controller', **node_kwargs)
+        self.values = declare_params(
+            self, NODE_TABLE, read_only=lambda s: s.read_only or (s.name in CONTROLLER_PARAMS
+                                                                 and s.name not in RUNTIME_TUNABLE))
+        self.core = DualSpaceController(build_config({k: self.values[k] for k in CONTROLLER_PARAMS.specs}))
+        cfg = self.core.cfg
+        self.mode: str = self.values['mode']
+        self.lockstep = self.mode == 'lockstep'
+        if self.lockstep:
+            self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+        self.dt_ns = period_ns(cfg.dt)
+        self.order = JointOrder(cfg.values['joint_names'])
+        self.state = self.core.initial_state()
+        self.names = state_vector_names(cfg.n, cfg.m, self.core.kin.p, cfg.theta_hat0.shape[0])
+        self._nan_x = np.full(2 * cfg.m, math.nan)
+
+        self.cmd_pub = self.create_publisher(Float64MultiArray, TOPIC_COMMANDS, LOOP_QOS)
+        self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, LOOP_QOS)
+        self.desired_pub = self.create_publisher(PoseArray, TOPIC_DESIRED_POINTS, LOOP_QOS)
+        self.image_sub = self.create_subscription(PoseArray, TOPIC_IMAGE_POINTS, self._on_image, LOOP_QOS)
+        self.js_sub: Any = None
+
+        # inputs stored by the callbacks
+        self._js_queue: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self._img_queue: deque[np.ndarray] = deque()
+        self._latest_x = self._nan_x
+        self._t0_ns: int | None = None
+        self._pending_cfg: ControllerConfig | None = None
+        self._alarmed = False
+        self.rejected_joint_states = 0
+        self.rejected_images = 0
+        self.steps = 0
+        self.last_output: StepOutput | None = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
+        self._check_ready()
+
+    # -- start-up -------------------------------------------------------------------------------------------
+    def _check_ready(self) -> None:
+        if self.js_sub is not None:
+            return
+        if (self.cmd_pub.get_subscription_count() >= int(self.values['wait_for_subscribers'])
+                and self.state_pub.get_subscription_count() >= int(self.values['wait_for_state_subscribers'])):
+            self.js_sub = self.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_joint_state,
+                                                   LOOP_QOS if self.lockstep else LATEST_QOS)
+            self._gate.cancel()
+            self.get_logger().info(f'{self.mode}: command topic matched, taking joint states')
+
+    # -- parameters -----------------------------------------------------------------------------------------
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate a change against the whole configuration; apply it at the top of the next cycle."""
+        updates, error = parameter_updates(NODE_TABLE, params)
+        if error is not None:
+            return SetParametersResult(successful=False, reason=error)
+        updates = {k: v for k, v in updates.items() if k in CONTROLLER_PARAMS}
+        if not updates:
+            return SetParametersResult(successful=True)
+        frozen = sorted(set(updates) - RUNTIME_TUNABLE)
+        if frozen:   # read-only descriptors make rclpy refuse these first; kept for direct callers
+            return SetParametersResult(successful=False, reason=f"parameter '{frozen[0]}' is structural: "
+                                       'read-only while the node runs')
+        base = self._pending_cfg or self.core.cfg
+        try:
+            candidate = base.with_updates(updates)
+        except ConfigError as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        self._pending_cfg = candidate
+        return SetParametersResult(successful=True)
+
+    # -- callbacks: store, then run the update step ---------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        q, v, error = self.order.extract(msg)
+        if error is not None:
+            self.rejected_joint_states += 1
+            self.get_logger().warning(f'joint state rejected ({self.rejected_joint_states} so far): {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        self._js_queue.append((stamp_ns(msg.header.stamp), q, v))
+        self._update()
+
+    def _on_image(self, msg: PoseArray) -> None:
+        x = image_values(msg)
+        if x.shape != self._nan_x.shape:
+            self.rejected_images += 1
+            self.get_logger().warning(f'image points rejected: need {self._nan_x.shape[0] // 2} points, got '
+                                      f'{x.shape[0] // 2}', throttle_duration_sec=1.0)
+            x = self._nan_x
+        if self.lockstep:
+            self._img_queue.append(x)
+            self._update()
+        else:
+            self._latest_x = x
+
+    # -- the update step ------------------------------------------------------------------------------------
+    def _update(self) -> None:
+        if self.lockstep:
+            while self._js_queue and self._img_queue:
+                stamp, q, v = self._js_queue.popleft()
+                x = self._img_queue.popleft()
+                k = round(stamp / self.dt_ns)
+                self._cycle(stamp, k * self.core.cfg.dt, q, v, x, publish_state=True)
+            if not self._alarmed and max(len(self._js_queue), len(self._img_queue)) > QUEUE_ALARM:
+                self._alarmed = True
+                self.get_logger().error(f'lockstep: {len(self._js_queue)} joint states and {len(self._img_queue)} '
+                                        'image messages waiting: one input has stopped')
+        else:
+            while self._js_queue:
+                stamp, q, v = self._js_queue.popleft()
+                if self._t0_ns is None:
+                    self._t0_ns = stamp
+                every = int(self.values['state_publish_every'])
+                self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, self._latest_x,
+                            publish_state=self.steps % every == 0)
+
+    def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, *,
+               publish_state: bool) -> None:
+        """One control cycle: parameters, core step, outputs."""
+        if self._pending_cfg is not None:
+            self.core.set_config(self._pending_cfg)
+            self._pending_cfg = None
+            self.get_logger().info('new gains applied')
+        state = self.state
+        tau, new_state, out = self.core.step(state, t, q, v, x)
+        self.cmd_pub.publish(command_msg(tau))
+        if publish_state:
+            self.state_pub.publish(named_vector_msg(stamp, self.names, state_vector_values(
+                t, x, state, new_state, out, self.rejected_joint_states)))
+            self.desired_pub.publish(image_points_msg(stamp, out.x_d))
+        self.state = new_state
+        self.last_output = out
+        self.steps += 1
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of the ``controller`` executable."""
+    return run_node(ControllerNode, args, prog='controller')
+
+
+if __name__ == '__main__':
+    sys.exit(main())

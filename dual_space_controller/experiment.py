@@ -1,0 +1,544 @@
+# mypy: allow-untyped-calls
+"""``experiment``: run a scenario on the ROS 2 graph (plant, camera, controller) and report like ``simulate``.
+
+    experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
+               [--params-file FILE ...] [--out DIR] [--in-process] [--no-plots]
+
+The parameter files are the scenario's (:func:`~dual_space_controller.scenario.scenario_files`), validated
+first with :func:`~dual_space_controller.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
+The three nodes then run as separate processes (``python -m sim_plant.plant_node --ros-args --params-file F1
+... -p mode:=... -p duration:=...``, likewise ``sim_plant.camera_node`` and
+``dual_space_controller.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
+runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--in-process`` runs the three nodes on
+one executor in this process instead.
+
+An in-process collector node records what the nodes publish (joint states, marker, image points, controller
+state, commands). The plant ends the run itself after ``duration`` (it is given ``-p duration:=``); then the
+camera and the controller are stopped with SIGINT, SIGTERM after 5 s, SIGKILL after 5 s more. The exit status
+is 1 if any node failed (non-zero exit, a crash, or no end within the time limit), else 0.
+
+Outputs (as ``simulate``): ``DIR/metrics.json``, ``DIR/timeseries.csv`` (one row per control step, the
+columns of :func:`~dual_space_controller.offline.timeseries_columns`), ``DIR/meta.json``, the plots and
+``DIR/summary.md``, computed from the published messages; the true Lyapunov function uses the plant model of
+the scenario's plant parameters and θ_true, as the offline loop does. Realtime runs add the plant's loop
+statistics (``metrics.json`` key ``realtime``). Default DIR: ``out/<scenario>-<mode>``.
+
+Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. a recorder); they
+are started first and, when ``subscribes`` is set, counted in the nodes' ``wait_for_subscribers``.
+Exit status 0 on success, 1 on any error, 2 on bad usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from dual_space_controller.errors import DscError
+from dual_space_controller.scenario import Scenario, load_scenario
+
+#: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
+STOP_TIMEOUT = 5.0
+
+PLANT_MODULE = 'sim_plant.plant_node'
+CAMERA_MODULE = 'sim_plant.camera_node'
+CONTROLLER_MODULE = 'dual_space_controller.controller_node'
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Child processes
+
+
+@dataclass
+class ChildSpec:
+    """A process of the run: a name (log file ``<name>.log``) and its argv."""
+
+    name: str
+    argv: list[str]
+    subscribes: bool = False    #: subscribes to the loop topics (counted in wait_for_subscribers)
+
+
+@dataclass
+class Child:
+    """A running child process."""
+
+    spec: ChildSpec
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+    signals: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        """The child's name."""
+        return self.spec.name
+
+    def stop(self, timeout: float = STOP_TIMEOUT) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL (each after ``timeout`` s); the exit status."""
+        for sig, name in ((signal.SIGINT, 'SIGINT'), (signal.SIGTERM, 'SIGTERM'), (signal.SIGKILL, 'SIGKILL')):
+            if self.proc.poll() is not None:
+                break
+            self.signals.append(name)
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        rc = self.proc.wait()
+        self.log.close()
+        return rc
+
+
+def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of a node process: loopback-only DDS (always), this package importable."""
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    root = str(Path(__file__).resolve().parent.parent)
+    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    if root not in paths:
+        env['PYTHONPATH'] = os.pathsep.join([root, *paths])
+    return env
+
+
+def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
+    """``--ros-args --params-file F ... -p name:=value ...``."""
+    out = ['--ros-args']
+    for f in files:
+        out += ['--params-file', str(f)]
+    for k, v in params.items():
+        text = ('true' if v else 'false') if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+        out += ['-p', f'{k}:={text}']
+    return out
+
+
+def node_params(mode: str, duration: float, subscribers: int) -> dict[str, dict[str, Any]]:
+    """The per-node ``-p`` overrides of a run (``subscribers``: loop subscribers besides the node's peer)."""
+    return {
+        'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': 1 + subscribers},
+        'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + subscribers},
+        'controller': {'mode': mode, 'wait_for_subscribers': 1 + subscribers,
+                       'wait_for_state_subscribers': subscribers},
+    }
+
+
+def node_specs(files: Sequence[Path], mode: str, duration: float, subscribers: int) -> list[ChildSpec]:
+    """The three node processes of a run (plant last in the list: it starts the loop)."""
+    p = node_params(mode, duration, subscribers)
+    py = [sys.executable, '-m']
+    return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
+            ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
+            ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]
+
+
+def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str]) -> Child:
+    """Start one child with stdout and stderr into ``run_dir/<name>.log``."""
+    log = open(run_dir / f'{spec.name}.log', 'wb')
+    proc = subprocess.Popen(spec.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            env=dict(env))
+    return Child(spec, proc, log)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Collector and the time series
+
+
+class Recording:
+    """What the collector received, per topic, in arrival order (stamps in ns); decoded by :meth:`decode`."""
+
+    def __init__(self) -> None:
+        self.raw: dict[str, list[bytes]] = {}
+        self.joint_states: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []   # q, v, effort
+        self.markers: dict[int, np.ndarray] = {}
+        self.images: list[tuple[int, np.ndarray]] = []
+        self.states: list[tuple[int, np.ndarray]] = []
+        self.state_names: list[str] | None = None
+        self.commands: list[np.ndarray] = []
+
+    def count(self) -> int:
+        """Messages received so far (all topics)."""
+        return sum(len(v) for v in self.raw.values())
+
+    def decode(self, joint_names: Sequence[str] = ()) -> None:
+        """Deserialize the stored messages into the per-topic lists (joint states in ``joint_names`` order)."""
+        from geometry_msgs.msg import PointStamped, PoseArray
+        from rclpy.serialization import deserialize_message
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from dual_space_controller import ros_common as rc
+
+        order = rc.JointOrder(joint_names) if joint_names else None
+        raw = self.raw
+        self.joint_states = []
+        for b in raw.get(rc.TOPIC_JOINT_STATES, []):
+            msg = deserialize_message(b, JointState)
+            n = len(msg.name)
+            idx = order.index(msg.name) if order is not None else list(range(n))
+            if idx is None:
+                continue
+            eff = np.array(msg.effort)[idx] if len(msg.effort) == n else np.full(len(idx), math.nan)
+            self.joint_states.append((rc.stamp_ns(msg.header.stamp), np.array(msg.position)[idx],
+                                      np.array(msg.velocity)[idx], eff))
+        self.markers = {}
+        for b in raw.get(rc.TOPIC_MARKER, []):
+            pm = deserialize_message(b, PointStamped)
+            self.markers[rc.stamp_ns(pm.header.stamp)] = rc.point_values(pm)
+        self.images = [(rc.stamp_ns(m.header.stamp), rc.image_values(m)) for m in
+                       (deserialize_message(b, PoseArray) for b in raw.get(rc.TOPIC_IMAGE_POINTS, []))]
+        self.states = []
+        for b in raw.get(rc.TOPIC_CONTROLLER_STATE, []):
+            sm = deserialize_message(b, JointState)
+            if self.state_names is None:
+                self.state_names = list(sm.name)
+            self.states.append((rc.stamp_ns(sm.header.stamp), np.array(sm.position)))
+        self.commands = [np.array(deserialize_message(b, Float64MultiArray).data)
+                         for b in raw.get(rc.TOPIC_COMMANDS, [])]
+
+
+#: What the collector subscribes to: every loop topic (lockstep), the three the time series needs (realtime:
+#: fewer deliveries per period on a 2-core machine; x and tau come from controller_state).
+COLLECT_LOCKSTEP = ('joint_states', 'marker', 'image_points', 'controller_state', 'commands')
+COLLECT_REALTIME = ('joint_states', 'marker', 'controller_state')
+
+
+def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP) -> Any:
+    """The collector node (``experiment_collector``): raw subscriptions that only store the bytes."""
+    from geometry_msgs.msg import PointStamped, PoseArray
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from dual_space_controller import ros_common as rc
+
+    known = {'joint_states': (JointState, rc.TOPIC_JOINT_STATES), 'marker': (PointStamped, rc.TOPIC_MARKER),
+             'image_points': (PoseArray, rc.TOPIC_IMAGE_POINTS),
+             'controller_state': (JointState, rc.TOPIC_CONTROLLER_STATE),
+             'commands': (Float64MultiArray, rc.TOPIC_COMMANDS)}
+
+    class Collector(Node):
+        """Stores the serialized messages the nodes publish (decoded after the run)."""
+
+        def __init__(self) -> None:
+            super().__init__('experiment_collector', context=context)
+            self.rec = Recording()
+            self.subs = []
+            for key in topics:
+                typ, topic = known[key]
+                store = self.rec.raw.setdefault(topic, [])
+                self.subs.append(self.create_subscription(typ, topic, store.append, rc.LOOP_QOS, raw=True))
+
+    return Collector()
+
+
+def _field_slices(names: Sequence[str]) -> dict[str, slice | int]:
+    """``name`` -> index for scalars, ``name`` -> slice for ``name[i]`` vectors."""
+    out: dict[str, slice | int] = {}
+    starts: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        if n.endswith(']') and '[' in n:
+            starts.setdefault(n[:n.index('[')], []).append(i)
+        else:
+            out[n] = i
+    for base, idx in starts.items():
+        out[base] = slice(idx[0], idx[-1] + 1)
+    return out
+
+
+def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The time series (``timeseries_columns``) and meta from a recording; rows where every input is known.
+
+    Row k: controller_state k (its stamp = joint state k's), joint state k (q, q_dot), marker k (r, and the
+    true image point from the scenario's camera), the effort of joint state k + 1 (the torque applied over
+    [t_k, t_k+1)), and V of (28) from the plant model, as :func:`~dual_space_controller.offline.run_offline`.
+    """
+    import pinocchio as pin
+
+    from dual_space_controller.controller_params import build_config
+    from dual_space_controller.core import DualSpaceController, Phase, StepOutput, lyapunov
+    from dual_space_controller.metrics import run_meta
+    from dual_space_controller.offline import row_from_step, timeseries_columns
+    from dual_space_controller.ros_common import period_ns
+    from sim_plant.camera import PsdCamera
+    from sim_plant.plant import ScaraPlant
+
+    if rec.state_names is None or not rec.states:
+        raise DscError('the controller published no controller_state: nothing to report')
+    plant = ScaraPlant.from_params(scn.plant)
+    true_cams = PsdCamera.from_params(scn.camera).cameras
+    ctrl = DualSpaceController(build_config(scn.controller))
+    cfg = ctrl.cfg
+    try:
+        theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
+    except ValueError:
+        theta_true = np.full(cfg.theta_hat0.shape, np.nan)
+    data = plant.model.createData()
+    dt, dt_ns = cfg.dt, period_ns(cfg.dt)
+    f = _field_slices(rec.state_names)
+    js = {s: (q, v, e) for s, q, v, e in rec.joint_states}
+    js_stamps = sorted(js)
+    next_stamp = dict(itertools.pairwise(js_stamps))
+    t0 = js_stamps[0] if js_stamps else 0
+    cols = timeseries_columns(cfg.n, cfg.m, cfg.theta_hat0.shape[0])
+    rows: list[list[float]] = []
+    empty = np.zeros(0)
+    for stamp, vec in rec.states:
+        nxt = next_stamp.get(stamp)
+        if stamp not in js or nxt is None or stamp not in rec.markers:
+            continue
+        q, v, _ = js[stamp]
+        effort = js[nxt][2]
+        r_true = rec.markers[stamp]
+
+        def g(name: str, vec: np.ndarray = vec) -> np.ndarray:
+            return np.asarray(vec[f[name]], dtype=np.float64)
+
+        sc = {k: float(vec[i]) for k, i in f.items() if isinstance(i, int)}
+        out = StepOutput(
+            tau=g('tau'), tau_raw=g('tau_raw'), phase=Phase(int(sc['phase'])), visible=sc['visible'] > 0.5,
+            in_image_region=sc['in_image_region'] > 0.5, running=sc['running'] > 0.5, r=g('r'), x_d=g('x_d'),
+            x_d_dot=g('x_d_dot'), x_a_dot=empty, dxi_h=g('dxi_h'), dxi_l=g('dxi_l'), deps_r=g('deps_r'),
+            f_h=g('f_h'), s=g('s'), q_dot_r=g('q_dot_r'), q_ddot_r=empty, Y_d=np.zeros((0, 0)),
+            theta_dot=g('theta_dot'), P_c=sc['P_c'], P_r=sc['P_r'], V_hat=sc['V_hat'],
+            image_error=sc['image_error'])
+        theta_hat = g('theta_hat')
+        kinetic = pin.computeKineticEnergy(plant.model, data, q, out.s)
+        V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - theta_true, cfg.L_d)
+        t = round(stamp / dt_ns) * dt if mode == 'lockstep' else (stamp - t0) * 1e-9
+        rows.append(row_from_step(t, q, v, true_cams.project(r_true), g('x'), r_true, effort, theta_hat, out, V))
+    if not rows:
+        raise DscError('no complete control step was recorded')
+    arr = np.array(rows, dtype=np.float64)
+    table = {c: arr[:, j] for j, c in enumerate(cols)}
+    return table, run_meta(scn, theta_true)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The run
+
+
+@dataclass
+class ExperimentResult:
+    """A finished run on the graph."""
+
+    status: int
+    table: dict[str, np.ndarray] | None
+    metrics: dict[str, Any] | None
+    meta: dict[str, Any] | None
+    recording: Recording
+    children: dict[str, int]
+    errors: list[str]
+    wall_time: float
+
+
+def _time_limit(mode: str, duration: float) -> float:
+    """Longest wall time the plant may take (lockstep: at >= 0.05x real time; plus start-up)."""
+    return 60.0 + (duration * 1.5 if mode == 'realtime' else duration * 20.0)
+
+
+def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, in_process: bool = False,
+                   extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
+                   log: Any = None) -> ExperimentResult:
+    """Run the three nodes (processes, or in-process) with the collector; return what was recorded."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.utilities import try_shutdown
+
+    from dual_space_controller.ros_common import make_executor
+
+    say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # this process runs ROS 2 code too
+    files = list(scn.files)
+    ctx = Context()
+    init_args = ros_args(files, {}) if in_process else []
+    rclpy.init(args=['experiment', *init_args], context=ctx)
+    executor = make_executor('events', context=ctx)
+    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
+    executor.add_node(collector)
+    children: list[Child] = []
+    statuses: dict[str, int] = {}
+    errors: list[str] = []
+    nodes: list[Any] = []
+    stats_file = run_dir / 'plant_stats.json'
+    if stats_file.exists():
+        stats_file.unlink()
+    t_start = time.monotonic()
+    try:
+        subscribers = 1 + sum(1 for s in extra if s.subscribes)
+        if in_process:
+            nodes = _in_process_nodes(ctx, mode, duration, subscribers, stats_file)
+            for n in nodes:
+                executor.add_node(n)
+            plant = nodes[-1]
+            status = plant.run(executor)
+            statuses = {'scara_plant': status}
+            if status != 0:
+                errors.append(f'scara_plant: {plant.failure or "failed"}')
+        else:
+            environment = child_env(env)
+            specs = [*extra, *node_specs(files, mode, duration, subscribers)]
+            specs[-1].argv += ['-p', f'stats_file:={stats_file}']
+            for spec in specs:
+                children.append(start_child(spec, run_dir, environment))
+            plant_child = children[-1]
+            limit = time.monotonic() + _time_limit(mode, duration)
+            while True:
+                executor.spin_once(timeout_sec=0.05)
+                if plant_child.proc.poll() is not None:
+                    break
+                dead = [c for c in children[:-1] if c.proc.poll() is not None]
+                if dead:
+                    errors.append(f'{dead[0].name} exited early with status {dead[0].proc.returncode} '
+                                  f'(see {run_dir / (dead[0].name + ".log")})')
+                    break
+                if time.monotonic() > limit:
+                    errors.append(f'scara_plant did not finish within {_time_limit(mode, duration):.0f} s')
+                    break
+        _drain(executor, collector.rec)
+    finally:
+        for c in reversed(children):
+            statuses[c.name] = c.stop()
+            if c.signals[1:]:
+                errors.append(f'{c.name} needed {", ".join(c.signals)} to stop')
+        for n in nodes:
+            executor.remove_node(n)
+            n.destroy_node()
+        executor.remove_node(collector)
+        collector.destroy_node()
+        executor.shutdown()
+        try_shutdown(context=ctx)
+    wall = time.monotonic() - t_start
+    for name, rc in statuses.items():
+        if rc != 0:
+            errors.append(f'{name} exited with status {rc}' + ('' if in_process else
+                                                              f' (see {run_dir / (name + ".log")})'))
+    rec = collector.rec
+    rec.decode(list(scn.controller['joint_names']))
+    table = metrics = meta = None
+    if not errors:
+        from dual_space_controller.metrics import compute_metrics
+
+        try:
+            table, meta = build_table(rec, scn, mode)
+            metrics = compute_metrics(table, meta)
+        except DscError as e:
+            errors.append(str(e))
+    if metrics is not None:
+        metrics['mode'] = mode
+        metrics['in_process'] = in_process
+        metrics['wall_time_s'] = wall
+        metrics['steps_per_second'] = metrics['steps'] / wall
+        metrics['messages'] = {'joint_states': len(rec.joint_states), 'image_points': len(rec.images),
+                               'controller_state': len(rec.states), 'commands': len(rec.commands)}
+        if stats_file.exists():
+            metrics['realtime'] = json.loads(stats_file.read_text())
+    for text in errors:
+        say(f'error: {text}')
+    return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall)
+
+
+def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0) -> None:
+    """Spin until no message arrived for ``quiet`` s (the last states and commands in flight)."""
+    count = rec.count
+    end = time.monotonic() + limit
+    last, last_t = count(), time.monotonic()
+    while time.monotonic() < end and time.monotonic() - last_t < quiet:
+        executor.spin_once(timeout_sec=0.02)
+        if count() != last:
+            last, last_t = count(), time.monotonic()
+
+
+def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, stats_file: Path) -> list[Any]:
+    """Controller, camera and plant in this process (plant last: its ``run`` drives the executor)."""
+    from rclpy.parameter import Parameter
+
+    from dual_space_controller.controller_node import ControllerNode
+    from sim_plant.camera_node import CameraNode
+    from sim_plant.plant_node import PlantNode
+
+    p = node_params(mode, duration, subscribers)
+    p['scara_plant']['stats_file'] = str(stats_file)
+
+    def overrides(name: str) -> list[Parameter]:
+        return [Parameter(k, value=v) for k, v in p[name].items()]
+
+    out: list[Any] = []
+    try:
+        out.append(ControllerNode(context=ctx, parameter_overrides=overrides('controller')))
+        out.append(CameraNode(context=ctx, parameter_overrides=overrides('psd_camera')))
+        out.append(PlantNode(context=ctx, parameter_overrides=overrides('scara_plant')))
+    except BaseException:
+        for n in out:
+            n.destroy_node()
+        raise
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``experiment``."""
+    ap = argparse.ArgumentParser(prog='experiment', description='Run a scenario on the ROS 2 graph (plant, '
+                                 'PSD camera and controller nodes) and write the same report as simulate.')
+    ap.add_argument('--scenario', default='line', help="'line', 'ellipse' or a scenario YAML file")
+    ap.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep', help='time mode')
+    ap.add_argument('--duration', type=float, default=None, help='seconds to run (default: the scenario)')
+    ap.add_argument('--params-file', action='append', default=[], metavar='FILE',
+                    help='ROS 2 parameter file applied after the scenario (repeatable; later wins)')
+    ap.add_argument('--out', default=None, help='output directory (default: out/<scenario>-<mode>)')
+    ap.add_argument('--in-process', action='store_true', help='run the three nodes on one executor here')
+    ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``experiment`` executable."""
+    args = build_parser().parse_args(argv)
+    from dual_space_controller.report import write_report
+
+    try:
+        for f in args.params_file:
+            if not Path(f).is_file():
+                raise DscError(f'--params-file {f}: no such file')
+        overrides = {} if args.duration is None else {'experiment': {'duration': args.duration}}
+        scn = load_scenario(args.scenario, [str(Path(f).resolve()) for f in args.params_file], overrides)
+    except (DscError, ValueError, OSError) as e:
+        print(f'experiment: error: {e}', file=sys.stderr)
+        return 1
+    duration = float(scn.experiment['duration'])
+    out = Path(args.out) if args.out else Path('out') / f'{scn.name}-{args.mode}'
+    try:
+        res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process)
+    except (DscError, ValueError, OSError) as e:
+        print(f'experiment: error: {e}', file=sys.stderr)
+        return 1
+    if res.status != 0 or res.table is None or res.metrics is None or res.meta is None:
+        return 1
+    paths = write_report(out, res.table, res.metrics, res.meta, plots=not args.no_plots)
+    m = res.metrics
+    rt = m.get('realtime')
+    extra = '' if not rt else (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 "
+                               f"{rt['latency_p99_ms']} ms, missed periods {rt['missed_share']}")
+    print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
+          f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
+          f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){extra} "
+          f"-> {paths['metrics'].parent}")
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,463 @@
+# mypy: allow-untyped-calls
+"""Shared rclpy helpers of the package's nodes: parameters, QoS, message conversions, executors, ``main()``.
+
+Parameters
+    :func:`declare_params` declares every parameter of a :class:`~dual_space_controller.params.ParamTable` on a
+    node with a ``ParameterDescriptor`` (description with units and rule, ``FloatingPointRange`` /
+    ``IntegerRange`` for bounded scalars, ``read_only``), after validating the values the node got from
+    ``--ros-args --params-file`` / ``-p`` with the table, so a bad value raises
+    :class:`~dual_space_controller.errors.ConfigError` naming the parameter, its value and the rule (the same
+    text as the offline tools). Two ROS quirks are absorbed there: an integer where a double is declared
+    (YAML ``50`` for ``50.0``) is accepted, and an empty YAML list (which rcl passes as "not set") means an
+    empty array. :func:`read_params` reads the values back into the table's flat dict.
+
+QoS (chosen by measurement, see ``bench/bench_ros.py`` and the report of issue 3)
+    Every topic of the control loop (joint states, commands, marker, image points, controller state,
+    desired image points) is :data:`LOOP_QOS`: reliable, keep-last 100, volatile. Reliable + ordered is what
+    lockstep needs (the k-th joint state goes with the k-th image message; nothing may be lost), and the
+    depth of 100 absorbs bursts when a consumer is briefly descheduled. A best-effort depth-1 variant was
+    measured too; it was not faster enough to justify a second profile. ``/clock`` is :data:`CLOCK_QOS`
+    (reliable, keep-last 1), compatible with rclpy's best-effort clock subscription.
+
+Messages
+    Conversions keep float64 end to end (``JointState``, ``PoseArray``, ``Float64MultiArray`` carry float64),
+    so a value crosses the graph bit for bit. Times are integer nanoseconds (``builtin_interfaces/Time``).
+
+Executors
+    :func:`make_executor` makes ``rclpy.experimental.EventsExecutor`` (default; 2-3x faster than the
+    SingleThreadedExecutor for the lockstep loop) or a SingleThreadedExecutor. Nodes are spun with a
+    ``spin_once(timeout)`` loop: the EventsExecutor's own ``spin()`` keeps a core busy while idle.
+
+``main()``
+    :func:`run_node` is the ros2/examples pattern: ``rclpy.init()``, construct, spin inside ``try``,
+    ``KeyboardInterrupt`` / ``ExternalShutdownException`` end the spin, then ``destroy_node()`` and
+    ``rclpy.try_shutdown()`` in ``finally``. A ConfigError during construction is logged (naming the
+    parameter), printed on stderr and gives exit status 1.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import rclpy
+import rclpy.logging
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
+from numpy.typing import NDArray
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import try_shutdown
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from dual_space_controller.errors import ConfigError, DscError
+from dual_space_controller.params import ROS_BUILTIN_PARAMS, ParamSpec, ParamTable
+
+Array = NDArray[np.float64]
+
+# ---------------------------------------------------------------------------------------------------------
+# Topics (absolute names; remap with --ros-args -r OLD:=NEW)
+
+TOPIC_COMMANDS = '/effort_controller/commands'        #: std_msgs/Float64MultiArray, N m per joint
+TOPIC_JOINT_STATES = '/joint_states'                  #: sensor_msgs/JointState (rad, rad/s, N m)
+TOPIC_MARKER = '/scara_plant/marker_position'         #: geometry_msgs/PointStamped, base_link, m
+TOPIC_IMAGE_POINTS = '/psd_camera/image_points'       #: geometry_msgs/PoseArray, psd_image, V
+TOPIC_CONTROLLER_STATE = '/controller/controller_state'  #: sensor_msgs/JointState as a named vector
+TOPIC_DESIRED_POINTS = '/controller/desired_image_points'  #: geometry_msgs/PoseArray, psd_image, V
+TOPIC_CLOCK = '/clock'                                #: rosgraph_msgs/Clock (lockstep mode)
+
+FRAME_BASE = 'base_link'
+FRAME_IMAGE = 'psd_image'
+
+MODES = ('lockstep', 'realtime')
+
+# ---------------------------------------------------------------------------------------------------------
+# QoS
+
+#: Depth of the loop topics' queues (lockstep: FIFO pairing needs every message; see the module docstring).
+LOOP_DEPTH = 100
+
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+#: Realtime mode, the inputs the loop acts on (the controller's joint states, the plant's commands): reliable,
+#: keep-last 1, so a consumer that fell behind acts on the newest sample instead of working through a backlog.
+LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+# ---------------------------------------------------------------------------------------------------------
+# Parameters
+
+_ROS_TYPES = {
+    'bool': Parameter.Type.BOOL,
+    'integer': Parameter.Type.INTEGER,
+    'double': Parameter.Type.DOUBLE,
+    'string': Parameter.Type.STRING,
+    'bool_array': Parameter.Type.BOOL_ARRAY,
+    'integer_array': Parameter.Type.INTEGER_ARRAY,
+    'double_array': Parameter.Type.DOUBLE_ARRAY,
+    'string_array': Parameter.Type.STRING_ARRAY,
+}
+_INT64_MIN = -(1 << 63)
+_INT64_MAX = (1 << 63) - 1
+
+
+def mode_spec() -> ParamSpec:
+    """The ``mode`` parameter every node of the graph has."""
+    return ParamSpec('mode', 'string', 'realtime',
+                     'lockstep: sim time, the plant advances when the controller answered (deterministic, '
+                     'equals the offline loop); realtime: wall clock, the plant steps at 1/control_period',
+                     choices=MODES, read_only=True)
+
+
+def combine_tables(node_name: str, *tables: ParamTable | Iterable[ParamSpec]) -> ParamTable:
+    """One table for declaration: a core's table plus a node's ROS-only specs (names must not clash)."""
+    specs: list[ParamSpec] = []
+    for t in tables:
+        specs.extend(t)
+    return ParamTable(node_name, specs)
+
+
+def descriptor_for(spec: ParamSpec, *, read_only: bool | None = None) -> ParameterDescriptor:
+    """The ``ParameterDescriptor`` of one spec: description with units and rule, range, read-only."""
+    text = spec.description
+    if spec.units:
+        text += f' [{spec.units}]'
+    rule = spec.rule
+    if spec.check is not None:
+        rule = f'{rule}; further rules checked by the node' if rule else 'rules checked by the node'
+    if spec.rule:
+        text += f' (must be {spec.rule})'
+    d = ParameterDescriptor(name=spec.name, type=_ROS_TYPES[spec.type].value, description=text,
+                            additional_constraints=rule,
+                            read_only=spec.read_only if read_only is None else read_only)
+    # Ranges are defined for scalar parameters only (rcl_interfaces/ParameterDescriptor); they are inclusive,
+    # so a strict bound (> 0) is stated in additional_constraints and enforced by the table.
+    if spec.min is not None or spec.max is not None:
+        if spec.type == 'double':
+            d.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.min) if spec.min is not None else -math.inf,
+                to_value=float(spec.max) if spec.max is not None else math.inf, step=0.0)]
+        elif spec.type == 'integer':
+            d.integer_range = [IntegerRange(
+                from_value=math.ceil(spec.min) if spec.min is not None else _INT64_MIN,
+                to_value=math.floor(spec.max) if spec.max is not None else _INT64_MAX, step=1)]
+    return d
+
+
+def _override_value(spec: ParamSpec, p: Parameter) -> Any:
+    """The Python value of an override; rcl gives an empty YAML list as NOT_SET."""
+    if p.type_ == Parameter.Type.NOT_SET:
+        if spec.type.endswith('_array'):
+            return []
+        raise ConfigError(spec.name, None, f'has no value (expected {spec.type})')
+    v = p.value
+    return list(v) if spec.type.endswith('_array') else v
+
+
+def ros_value(spec: ParamSpec, value: Any) -> Any:
+    """A validated value as rclpy wants it for ``spec``'s type (floats for doubles, lists for arrays)."""
+    if spec.type == 'double':
+        return float(value)
+    if spec.type == 'double_array':
+        return [float(x) for x in value]
+    if spec.type.endswith('_array'):
+        return list(value)
+    return value
+
+
+def declare_params(node: Node, table: ParamTable, *, read_only: Callable[[ParamSpec], bool] | None = None,
+                   warn_unknown: bool = True) -> dict[str, Any]:
+    """Declare every parameter of ``table`` on ``node``; return the validated flat values.
+
+    The node's overrides (parameter files, ``-p``) are validated by the table first, so the error names the
+    parameter and the rule; then each parameter is declared with its descriptor and the validated value.
+    ``read_only(spec)`` overrides the descriptors' read-only flag (e.g. everything but the run-time gains).
+    Overrides the table does not know are logged as warnings (they may come from a ``/**`` section).
+    Raises ConfigError.
+    """
+    overrides: Mapping[str, Parameter] = getattr(node, '_parameter_overrides', {}) or {}
+    given: dict[str, Any] = {}
+    for name, p in overrides.items():
+        spec = table.specs.get(name)
+        if spec is None:
+            if warn_unknown and name not in ROS_BUILTIN_PARAMS and not name.startswith('qos_overrides.'):
+                node.get_logger().warning(f"parameter '{name}' is not a parameter of node "
+                                          f"'{table.node_name}': ignored")
+            continue
+        given[name] = _override_value(spec, p)
+    values = table.validate(given)
+    for spec in table:
+        v = values[spec.name]
+        default: Any = _ROS_TYPES[spec.type] if spec.type.endswith('_array') and not v else ros_value(spec, v)
+        ro = spec.read_only if read_only is None else read_only(spec)
+        node.declare_parameter(spec.name, default, descriptor_for(spec, read_only=ro), ignore_override=True)
+    return values
+
+
+def read_params(node: Node, table: ParamTable) -> dict[str, Any]:
+    """The current values of ``table``'s parameters on ``node`` (an unset array reads as empty)."""
+    out: dict[str, Any] = {}
+    for spec in table:
+        p = node.get_parameter(spec.name)
+        out[spec.name] = _override_value(spec, p)
+    return out
+
+
+def parameter_updates(table: ParamTable, params: Sequence[Parameter]) -> tuple[dict[str, Any], str | None]:
+    """The table's parameters among ``params`` as ``{name: python value}``, or an error text.
+
+    Used by on-set callbacks: each value is validated by its spec; names outside the table are skipped.
+    """
+    updates: dict[str, Any] = {}
+    for p in params:
+        spec = table.specs.get(p.name)
+        if spec is None:
+            continue
+        try:
+            updates[p.name] = spec.validate(_override_value(spec, p))
+        except ConfigError as e:
+            return {}, str(e)
+    return updates, None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Time and messages
+
+
+def time_msg(ns: int) -> TimeMsg:
+    """``builtin_interfaces/Time`` of ``ns`` nanoseconds (>= 0)."""
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return TimeMsg(sec=sec, nanosec=nsec)
+
+
+def stamp_ns(stamp: TimeMsg) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time``."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def period_ns(dt: float) -> int:
+    """A control period in whole nanoseconds (lockstep stamps are ``k * period_ns``)."""
+    ns = round(dt * 1e9)
+    if ns <= 0 or abs(ns - dt * 1e9) > 1e-3:
+        raise ConfigError('control_period', dt, 'must be a whole number of nanoseconds > 0 (s)')
+    return ns
+
+
+def joint_state_msg(stamp: int, names: Sequence[str], q: Array, v: Array, effort: Array) -> JointState:
+    """``sensor_msgs/JointState`` (rad, rad/s, N m), header stamped ``stamp`` ns, frame ''."""
+    msg = JointState()
+    msg.header.stamp = time_msg(stamp)
+    msg.name = list(names)
+    msg.position = q.tolist()
+    msg.velocity = v.tolist()
+    msg.effort = effort.tolist()
+    return msg
+
+
+class JointOrder:
+    """Maps the names of JointState messages to a configured joint order (cached per name list)."""
+
+    def __init__(self, joint_names: Sequence[str]) -> None:
+        self.joint_names = tuple(joint_names)
+        self._names: tuple[str, ...] | None = None
+        self._index: list[int] | None = None
+
+    def index(self, names: Sequence[str]) -> list[int] | None:
+        """Positions of the configured joints in ``names``; None if one is missing."""
+        key = tuple(names)
+        if key != self._names:
+            pos = {n: i for i, n in enumerate(key)}
+            idx = [pos.get(n, -1) for n in self.joint_names]
+            self._names, self._index = key, (None if -1 in idx else idx)
+        return self._index
+
+    def extract(self, msg: JointState) -> tuple[Array, Array, str | None]:
+        """(q, v) in the configured order, or an error text when the message cannot be used."""
+        idx = self.index(msg.name)
+        if idx is None:
+            missing = [n for n in self.joint_names if n not in tuple(msg.name)]
+            return _EMPTY, _EMPTY, f'joint state lacks joint(s) {missing} (has {list(msg.name)})'
+        pos = np.frombuffer(msg.position, dtype=np.float64) if len(msg.position) else _EMPTY
+        vel = np.frombuffer(msg.velocity, dtype=np.float64) if len(msg.velocity) else _EMPTY
+        if pos.shape[0] != len(msg.name) or vel.shape[0] != len(msg.name):
+            return _EMPTY, _EMPTY, (f'joint state needs position and velocity for every name '
+                                    f'({len(msg.name)} names, {pos.shape[0]} positions, {vel.shape[0]} velocities)')
+        return pos[idx], vel[idx], None
+
+
+_EMPTY = np.zeros(0)
+
+
+def command_msg(tau: Array) -> Float64MultiArray:
+    """Effort command, one value per joint (N m): the JointGroupEffortController convention."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label='joints', size=tau.shape[0], stride=tau.shape[0])]
+    msg.data = tau.tolist()
+    return msg
+
+
+def command_values(msg: Float64MultiArray) -> Array:
+    """The efforts of a command (N m), float64 (a copy)."""
+    return np.array(msg.data, dtype=np.float64)
+
+
+def point_msg(stamp: int, r: Array, frame: str = FRAME_BASE) -> PointStamped:
+    """``geometry_msgs/PointStamped`` of a planar position r (m); z = r[2] if given, else 0."""
+    msg = PointStamped()
+    msg.header.stamp = time_msg(stamp)
+    msg.header.frame_id = frame
+    msg.point.x = float(r[0])
+    msg.point.y = float(r[1])
+    msg.point.z = float(r[2]) if r.shape[0] > 2 else 0.0
+    return msg
+
+
+def point_values(msg: PointStamped) -> Array:
+    """(x, y) of a PointStamped (m)."""
+    return np.array([msg.point.x, msg.point.y], dtype=np.float64)
+
+
+_IDENTITY = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+
+
+def image_points_msg(stamp: int, values: Array, frame: str = FRAME_IMAGE) -> PoseArray:
+    """PoseArray of m image points: poses[i].position = (x_h, x_v, 0) V; NaN for a point not visible."""
+    msg = PoseArray()
+    msg.header.stamp = time_msg(stamp)
+    msg.header.frame_id = frame
+    vals = values.tolist()
+    msg.poses = [Pose(position=Point(x=vals[i], y=vals[i + 1], z=0.0), orientation=_IDENTITY)
+                 for i in range(0, len(vals), 2)]
+    return msg
+
+
+def image_values(msg: PoseArray) -> Array:
+    """(2m,) V from a PoseArray of image points (x_h, x_v per point; NaN = not visible)."""
+    out: list[float] = []
+    for p in msg.poses:
+        out.append(p.position.x)
+        out.append(p.position.y)
+    return np.array(out, dtype=np.float64)
+
+
+def named_vector_msg(stamp: int, names: Sequence[str], values: Sequence[float]) -> JointState:
+    """A JointState used as a named vector: ``name[i]`` = field, ``position[i]`` = value.
+
+    ``effort`` is filled with zeros (an empty trailing array trips some CDR readers, DESIGN.md section 5).
+    """
+    msg = JointState()
+    msg.header.stamp = time_msg(stamp)
+    msg.name = list(names)
+    msg.position = list(values)
+    msg.effort = [0.0] * len(names)
+    return msg
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Executors and main()
+
+EXECUTORS = ('events', 'single')
+
+
+def steady_clock() -> Clock:
+    """A steady clock for timers that must run whatever the node's time source (start-up gates)."""
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def make_executor(kind: str = 'events', context: Any = None) -> Executor:
+    """``'events'``: rclpy.experimental.EventsExecutor; ``'single'``: SingleThreadedExecutor."""
+    if kind == 'events':
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
+
+
+class RunnableNode(Protocol):
+    """A node with its own main loop (``run``), e.g. the plant; others are spun until shutdown."""
+
+    def run(self, executor: Executor) -> int:
+        """Spin ``executor`` until done; return the exit status."""
+        ...
+
+
+def spin_until_shutdown(executor: Executor, *, timeout_sec: float = 0.1,
+                        until: Callable[[], bool] | None = None) -> None:
+    """``spin_once(timeout)`` until the context shuts down (or ``until()`` is true)."""
+    ctx = executor.context
+    while ctx.ok() and (until is None or not until()):
+        executor.spin_once(timeout_sec=timeout_sec)
+
+
+def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec: float,
+                 poll_sec: float = 0.02) -> bool:
+    """Spin until ``conditions()`` is true; False on timeout or shutdown."""
+    deadline = time.monotonic() + timeout_sec
+    while executor.context.ok():
+        if conditions():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        executor.spin_once(timeout_sec=poll_sec)
+    return False
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
+             executor_kind: str = 'events') -> int:
+    """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
+
+    ``factory()`` builds the node after ``rclpy.init(args)``. A node with a ``run(executor)`` method drives
+    its own loop and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A
+    ConfigError (or another DscError) from the constructor: error log naming the parameter, the same text
+    on stderr, status 1.
+    """
+    try:
+        rclpy.init(args=list(args) if args is not None else None)
+    except Exception as e:   # rcl refuses the arguments (e.g. a parameter file it cannot parse)
+        print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
+        return 1
+    node: Node | None = None
+    executor: Executor | None = None
+    status = 0
+    try:
+        try:
+            node = factory()
+        except DscError as e:
+            rclpy.logging.get_logger(prog or 'dual_space_controller').error(str(e))
+            print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
+            return 1
+        executor = make_executor(executor_kind)
+        executor.add_node(node)
+        runner = getattr(node, 'run', None)
+        try:
+            if callable(runner):
+                status = int(runner(executor))
+            else:
+                spin_until_shutdown(executor)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except DscError as e:
+            node.get_logger().error(str(e))
+            print(f'{prog or node.get_name()}: error: {e}', file=sys.stderr, flush=True)
+            status = 1
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    return status

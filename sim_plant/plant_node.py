@@ -1,0 +1,390 @@
+# mypy: allow-untyped-calls
+"""The ``scara_plant`` node: the simulated SCARA (:class:`sim_plant.plant.ScaraPlant`) on the ROS 2 graph.
+
+Topics
+    subscribes ``/effort_controller/commands`` std_msgs/Float64MultiArray: one effort per joint (N m), in
+    ``joint_names`` order (ros2_control JointGroupEffortController convention); a command of the wrong
+    length or with a non-finite value is rejected and counted (the previous command stays).
+    publishes ``/joint_states`` sensor_msgs/JointState: header.stamp = plant time t_k, ``name``,
+    ``position`` (rad), ``velocity`` (rad/s), ``effort`` = the saturated torque applied over the period that
+    ended at t_k (N m; always filled).
+    publishes ``/scara_plant/marker_position`` geometry_msgs/PointStamped: ground-truth marker position
+    (frame ``base_link``, m), same stamp as the joint state.
+    publishes ``/clock`` rosgraph_msgs/Clock in lockstep mode: t_k = k * control_period as integer ns.
+    QoS: :data:`dual_space_controller.ros_common.LOOP_QOS` (clock: ``CLOCK_QOS``).
+
+Modes (parameter ``mode``)
+    ``lockstep``: publish /clock, the joint state and the marker of step k, wait for the command, apply it
+    with a zero-order hold over one period, advance. The torque of state k is applied over [t_k, t_k+1), as
+    in :func:`dual_space_controller.offline.run_offline`, so the run is bit-identical to the offline loop.
+    With ``duration`` T > 0 the plant answers steps k = 0..K, K = round(T / dt) (the offline loop's
+    steps), publishes the state K + 1 (whose ``effort`` is the last applied torque) and exits 0. A step that
+    gets no command within ``step_timeout`` ends the node with status 1.
+    ``realtime``: step on the wall clock every control_period: at each deadline the latest command is applied
+    over the period that just ended (ZOH), then the new state is published, stamped with the deadline's
+    system time. A deadline reached more than one period late integrates the skipped periods with the held
+    command (the world does not wait) and publishes the latest state only. Loop statistics (late and skipped
+    periods, commands missing at a deadline, state-to-command latency measured at the plant) are logged at
+    the end and written to ``stats_file`` as JSON if set.
+
+Start-up
+    The plant starts stepping only when ``/joint_states`` and the marker topic each have at least
+    ``wait_for_subscribers`` matched subscriptions (and the command topic a publisher), so the first state
+    is not lost; after ``wait_timeout`` s without them it exits with status 1.
+
+Parameters: :data:`sim_plant.params.PLANT_PARAMS` (with descriptors) plus :data:`PLANT_NODE_PARAMS`.
+``integrator_substeps``, ``torque_limit``, ``viscous_friction``, ``initial_position`` and
+``initial_velocity`` may change at run time: a change is validated by building the new plant in the on-set
+callback (rejected with the reason otherwise) and takes effect at the top of the next step.
+
+Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=lockstep -p duration:=3.0``
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import Executor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from dual_space_controller.errors import ConfigError, MeasurementError
+from dual_space_controller.params import ParamSpec
+from dual_space_controller.ros_common import (
+    CLOCK_QOS,
+    LATEST_QOS,
+    LOOP_QOS,
+    TOPIC_CLOCK,
+    TOPIC_COMMANDS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MARKER,
+    combine_tables,
+    command_values,
+    declare_params,
+    joint_state_msg,
+    mode_spec,
+    parameter_updates,
+    period_ns,
+    point_msg,
+    run_node,
+    time_msg,
+)
+from sim_plant.params import PLANT_PARAMS
+from sim_plant.plant import ScaraPlant
+
+#: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
+PLANT_NODE_PARAMS = [
+    mode_spec(),
+    ParamSpec('duration', 'double', 0.0, 'simulated (lockstep) or wall-clock (realtime) time to run, then '
+              'exit 0; 0: run until stopped', 's', min=0.0, read_only=True),
+    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions /joint_states and the marker topic '
+              'must each have before the first step', min=0, read_only=True),
+    ParamSpec('wait_timeout', 'double', 60.0, 'longest wait for those subscriptions, then exit 1', 's',
+              min=0.0, min_exclusive=True, read_only=True),
+    ParamSpec('step_timeout', 'double', 10.0, 'lockstep: longest wait for the command of one step, then '
+              'exit 1; 0: wait forever', 's', min=0.0, read_only=True),
+    ParamSpec('stats_file', 'string', '', 'realtime: write the loop statistics as JSON here at the end; '
+              "'': do not write", read_only=True),
+    ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
+              'this after its deadline counts as missed', 's', min=0.0, read_only=True),
+    ParamSpec('realtime.spin_window', 'double', 0.0003, 'realtime, own process: sleep until this long before '
+              'a deadline, then spin the executor without sleeping', 's', min=0.0, read_only=True),
+]
+
+NODE_TABLE = combine_tables('scara_plant', PLANT_PARAMS, PLANT_NODE_PARAMS)
+
+
+class LoopStats:
+    """Real-time loop statistics: lateness per period, skipped periods, state-to-command latency (ns)."""
+
+    def __init__(self, late_threshold_ns: int) -> None:
+        self.late_threshold_ns = late_threshold_ns
+        self.periods = 0             #: deadlines handled (steps published)
+        self.skipped = 0             #: periods integrated without publishing (loop more than a period late)
+        self.late = 0                #: periods whose step started later than the threshold
+        self.missing_commands = 0    #: deadlines at which the previous state had no command yet
+        self.lateness_ns: list[int] = []
+        self.latency_ns: list[int] = []
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (times in ms)."""
+        lat = np.array(self.latency_ns, dtype=np.float64) * 1e-6
+        late = np.array(self.lateness_ns, dtype=np.float64) * 1e-6
+        scheduled = self.periods + self.skipped
+        missed = self.late + self.skipped
+
+        def pct(a: np.ndarray, q: float) -> float | None:
+            return float(np.percentile(a, q)) if a.size else None
+
+        return {
+            'periods': self.periods, 'skipped_periods': self.skipped, 'late_periods': self.late,
+            'late_threshold_ms': self.late_threshold_ns * 1e-6,
+            'missed_share': missed / scheduled if scheduled else None,
+            'missing_commands': self.missing_commands,
+            'missing_command_share': self.missing_commands / self.periods if self.periods else None,
+            'latency_samples': int(lat.size),
+            'latency_median_ms': pct(lat, 50), 'latency_p99_ms': pct(lat, 99), 'latency_max_ms': pct(lat, 100),
+            'lateness_median_ms': pct(late, 50), 'lateness_p99_ms': pct(late, 99),
+        }
+
+
+class PlantNode(Node):
+    """Adapter: commands -> :class:`ScaraPlant` -> joint states, marker, clock."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__('scara_plant', **node_kwargs)
+        self.values = declare_params(self, NODE_TABLE)
+        self.plant = ScaraPlant.from_params(self._plant_values(self.values))
+        v = self.values
+        self.mode: str = v['mode']
+        self.lockstep = self.mode == 'lockstep'
+        self.dt = float(v['control_period'])
+        self.dt_ns = period_ns(self.dt)
+        self.duration = float(v['duration'])
+        #: lockstep: index of the last step the plant answers (round(T / dt), as the offline loop); -1: no end
+        self.last_k = round(self.duration / self.dt) if self.duration > 0 else -1
+        self.names = list(self.plant.joint_names)
+        self.stats = LoopStats(round(v['realtime.late_threshold'] * 1e9))
+
+        self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
+        self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
+        self.clock_pub = self.create_publisher(Clock, TOPIC_CLOCK, CLOCK_QOS) if self.lockstep else None
+        self.cmd_sub = self.create_subscription(Float64MultiArray, TOPIC_COMMANDS, self._on_command,
+                                                LOOP_QOS if self.lockstep else LATEST_QOS)
+
+        # inputs stored by the callback, consumed by the update step
+        self._command = np.zeros(self.plant.n)   # N m, the held command (ZOH)
+        self._new_command: np.ndarray | None = None
+        self.rejected_commands = 0
+        self._pending_plant: ScaraPlant | None = None
+        self.k = 0                       # index of the state last published
+        self.started = False
+        self.done = False
+        self.failure: str | None = None
+        self._answered = True            # realtime: the last published state has its command
+        self._t_pub_ns = 0               # realtime: perf_counter_ns at the last publish
+        self._last_cmd_time = 0.0
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    @staticmethod
+    def _plant_values(values: dict[str, Any]) -> dict[str, Any]:
+        return {k: values[k] for k in PLANT_PARAMS.specs}
+
+    # -- callbacks: store, then let the update step run ----------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        t_recv = time.perf_counter_ns()
+        tau = command_values(msg)
+        if tau.shape != (self.plant.n,) or not np.isfinite(tau).all():
+            self.rejected_commands += 1
+            self.get_logger().warning(f'command rejected: need {self.plant.n} finite efforts (N m), got '
+                                      f'{tau.tolist()}', throttle_duration_sec=1.0)
+            return
+        self._new_command = tau
+        if self.lockstep:
+            self._lockstep_update()
+        elif not self._answered:
+            self._answered = True
+            self.stats.latency_ns.append(t_recv - self._t_pub_ns)
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        updates, error = parameter_updates(NODE_TABLE, params)
+        if error is not None:
+            return SetParametersResult(successful=False, reason=error)
+        plant_updates = {k: v for k, v in updates.items() if k in PLANT_PARAMS}
+        if not plant_updates:
+            return SetParametersResult(successful=True)
+        try:
+            base = self._plant_values(self.values)
+            candidate = ScaraPlant.from_params(PLANT_PARAMS.validate(base | plant_updates))
+        except ConfigError as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        self.values = self.values | plant_updates
+        self._pending_plant = candidate
+        return SetParametersResult(successful=True)
+
+    # -- the update step ------------------------------------------------------------------------------------
+    def _apply_pending_parameters(self) -> None:
+        """Top of a step: swap in a plant built from changed parameters, keeping the state."""
+        new = self._pending_plant
+        if new is None:
+            return
+        self._pending_plant = None
+        old = self.plant
+        new.reset(old.q, old.v, old.t)
+        new.applied_effort = old.applied_effort
+        self.plant = new
+        self.get_logger().info('plant parameters changed')
+
+    def _advance(self, tau: np.ndarray) -> None:
+        """Apply ``tau`` over one period (ZOH) and move to the next step."""
+        self._apply_pending_parameters()
+        try:
+            self.plant.step(tau)
+        except MeasurementError as e:   # not reachable with the checks in _on_command; kept as a guard
+            self.rejected_commands += 1
+            self.get_logger().error(f'step {self.k}: {e}')
+            self.plant.step(self._command)
+        else:
+            self._command = tau
+        self.k += 1
+
+    def _publish_state(self, stamp: int) -> None:
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=time_msg(stamp)))
+        p = self.plant
+        # the marker first: it starts the longest chain (camera -> image -> controller)
+        self.marker_pub.publish(point_msg(stamp, p.marker_position_3d()))
+        self.js_pub.publish(joint_state_msg(stamp, self.names, p.q, p.v, p.applied_effort))
+
+    def _lockstep_update(self) -> None:
+        if not self.started or self.done or self._new_command is None:
+            return
+        tau, self._new_command = self._new_command, None
+        self._advance(tau)
+        self._last_cmd_time = time.monotonic()
+        self._publish_state(self.k * self.dt_ns)
+        if self.last_k >= 0 and self.k > self.last_k:
+            self.done = True
+
+    # -- main loop ------------------------------------------------------------------------------------------
+    def ready(self) -> bool:
+        """Every consumer of the first state is matched (see the module docstring)."""
+        n = int(self.values['wait_for_subscribers'])
+        return (self.js_pub.get_subscription_count() >= n and self.marker_pub.get_subscription_count() >= n
+                and (n == 0 or self.cmd_sub.get_publisher_count() >= 1))
+
+    def _wait_ready(self, executor: Executor) -> bool:
+        deadline = time.monotonic() + float(self.values['wait_timeout'])
+        while executor.context.ok() and not self.ready():
+            if time.monotonic() > deadline:
+                self.failure = (f"no complete graph after wait_timeout = {self.values['wait_timeout']} s: "
+                                f'{TOPIC_JOINT_STATES} has {self.js_pub.get_subscription_count()} and '
+                                f'{TOPIC_MARKER} {self.marker_pub.get_subscription_count()} matched '
+                                f"subscriptions (need {self.values['wait_for_subscribers']}), "
+                                f'{TOPIC_COMMANDS} {self.cmd_sub.get_publisher_count()} publishers')
+                return False
+            executor.spin_once(timeout_sec=0.02)
+        return executor.context.ok()
+
+    def run(self, executor: Executor) -> int:
+        """Wait for the graph, then step until ``duration`` (or shutdown); the exit status."""
+        if not self._wait_ready(executor):
+            if self.failure:
+                self.get_logger().error(self.failure)
+                print(f'scara_plant: error: {self.failure}', file=sys.stderr, flush=True)
+                return 1
+            return 0
+        self.get_logger().info(f'{self.mode}: stepping at dt = {self.dt} s'
+                               + (f' for {self.duration} s' if self.duration > 0 else ''))
+        status = self._run_lockstep(executor) if self.lockstep else self._run_realtime(executor)
+        if self.rejected_commands:
+            self.get_logger().warning(f'{self.rejected_commands} commands rejected')
+        return status
+
+    def _run_lockstep(self, executor: Executor) -> int:
+        self.started = True
+        self._last_cmd_time = t0 = time.monotonic()
+        self._publish_state(0)
+        timeout = float(self.values['step_timeout'])
+        ctx = executor.context
+        while ctx.ok() and not self.done:
+            executor.spin_once(timeout_sec=0.1)
+            if timeout > 0 and time.monotonic() - self._last_cmd_time > timeout and not self.done:
+                self.failure = f'no command for step {self.k} (t = {self.k * self.dt:.6f} s) within ' \
+                               f'step_timeout = {timeout} s'
+                self.get_logger().error(self.failure)
+                print(f'scara_plant: error: {self.failure}', file=sys.stderr, flush=True)
+                return 1
+        if self.done:
+            wall = time.monotonic() - t0
+            d = {'steps': self.k, 'wall_s': wall, 'steps_per_second': self.k / wall if wall > 0 else None}
+            self.get_logger().info(f'lockstep run finished: {self.k} steps to t = {self.k * self.dt:.6f} s in '
+                                   f'{wall:.3f} s ({self.k / wall:.0f} steps/s)')
+            self._write_stats(d)
+        return 0
+
+    def _run_realtime(self, executor: Executor) -> int:
+        """Deadline loop on the monotonic clock; see the module docstring."""
+        shared = len(executor.get_nodes()) > 1   # in-process: never sleep, the other nodes need the executor
+        window_ns = round(float(self.values['realtime.spin_window']) * 1e9)
+        dt_ns = self.dt_ns
+        stats = self.stats
+        ctx = executor.context
+        clock = self.get_clock()
+        end_k = round(self.duration / self.dt) if self.duration > 0 else -1
+        t0 = time.monotonic_ns()
+        stamp0 = clock.now().nanoseconds
+        k = 0
+        self.started = True
+        while ctx.ok():
+            deadline = t0 + k * dt_ns
+            while True:   # wait for the deadline, serving callbacks
+                remaining = deadline - time.monotonic_ns()
+                if remaining <= 0:
+                    break
+                if shared or remaining <= window_ns:
+                    executor.spin_once(timeout_sec=0.0)
+                else:
+                    time.sleep((remaining - window_ns) * 1e-9)
+                if not ctx.ok():
+                    return 0
+            now = time.monotonic_ns()
+            if k > 0:
+                if not self._answered:
+                    stats.missing_commands += 1
+                behind = (now - deadline) // dt_ns     # whole periods the loop is late: integrate them silently
+                self._step_realtime()
+                for _ in range(int(behind)):
+                    self._step_realtime()
+                stats.skipped += int(behind)
+                k += int(behind)
+                deadline = t0 + k * dt_ns
+                late = now - deadline
+                stats.lateness_ns.append(late)
+                if late > stats.late_threshold_ns:
+                    stats.late += 1
+            stats.periods += 1
+            self._answered = False
+            self._t_pub_ns = time.perf_counter_ns()
+            self._publish_state(stamp0 + k * dt_ns)
+            if end_k >= 0 and k >= end_k:
+                break
+            k += 1
+        self.k = k
+        self._report_stats()
+        return 0
+
+    def _step_realtime(self) -> None:
+        tau = self._new_command if self._new_command is not None else self._command
+        self._new_command = None
+        self._advance(tau)
+
+    def _report_stats(self) -> None:
+        d = self.stats.as_dict()
+        self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
+        self._write_stats(d)
+
+    def _write_stats(self, d: dict[str, Any]) -> None:
+        path = self.values['stats_file']
+        if path:
+            Path(path).write_text(json.dumps({'mode': self.mode} | d, indent=1))
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of the ``scara_plant`` executable."""
+    return run_node(PlantNode, args, prog='scara_plant')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
