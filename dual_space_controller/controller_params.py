@@ -42,7 +42,8 @@ def _even(v: Any) -> str | None:
 RUNTIME_TUNABLE = frozenset({
     'gains.k_p', 'gains.alpha_x', 'gains.alpha_r', 'gains.K_v', 'adaptation.L_d', 'image_region.a_h',
     'image_region.a_l', 'adaptation.enabled', 'torque_limit', 'cartesian_tracking.lambda',
-    'cartesian_tracking.stiffness',
+    'cartesian_tracking.stiffness', 'adaptation.keep_inertia_positive', 'singularity.sigma_threshold',
+    'singularity.damping_max', 'image_timeout', 'latency_compensation',
 })
 
 _SPECS: list[ParamSpec] = [
@@ -117,6 +118,27 @@ _SPECS: list[ParamSpec] = [
               'diagonal of the adaptation gain L_d (25); one value applies to every parameter', '1', min=0.0,
               min_exclusive=True),
     ParamSpec('adaptation.enabled', 'bool', True, 'integrate (25); false holds theta_hat'),
+    ParamSpec('adaptation.theta_min', 'double_array', [],
+              'lower bounds of theta_hat (projection onto a box, a valid projection for diagonal L_d); empty: none',
+              length=0, read_only=True),
+    ParamSpec('adaptation.theta_max', 'double_array', [], 'upper bounds of theta_hat; empty: none', length=0,
+              read_only=True),
+    ParamSpec('adaptation.keep_inertia_positive', 'bool', True,
+              'planar_2link: hold theta_hat where an update would make M(theta_hat, q) indefinite for some q'),
+    # faults and measurement handling
+    ParamSpec('singularity.sigma_threshold', 'double', 0.02,
+              'smallest singular value of J_m below which J_m^+ is damped (0: never)', 'm', min=0.0),
+    ParamSpec('singularity.damping_max', 'double', 0.02,
+              'damping at a singular configuration: |J_m^+| <= 1 / (2 damping_max)', 'm', min=0.0,
+              min_exclusive=True),
+    ParamSpec('image_timeout', 'double', 0.1,
+              'an image measurement older than this (by its stamp) counts as not visible (0: no check)', 's',
+              min=0.0),
+    ParamSpec('latency_compensation', 'bool', False,
+              'move a stamped measurement to the present: x += J_I (h(q_now) - h(q_capture)) with an encoder '
+              'history'),
+    ParamSpec('encoder_history', 'double', 0.25, 'length of the encoder history for latency compensation', 's',
+              min=0.0, max=5.0, read_only=True),
     # desired trajectory (22) and Section IV
     ParamSpec('trajectory.type', 'string', 'line', 'desired image trajectory', choices=TRAJECTORY_TYPES,
               read_only=True),
@@ -170,6 +192,14 @@ class ControllerConfig:
     controller_type: str
     lam: float
     k_c: float
+    theta_min: Array | None
+    theta_max: Array | None
+    keep_pd: bool
+    sigma0: float
+    lambda_max: float
+    image_timeout: float
+    latency_comp: bool
+    history: float
 
     def with_updates(self, updates: Mapping[str, Any]) -> ControllerConfig:
         """A new validated configuration with ``updates`` applied (all rules checked again)."""
@@ -247,6 +277,12 @@ def build_config(values: Mapping[str, Any], *, validated: bool = False, n_params
         dt=float(v['control_period']), use_cartesian=v['controller_type'] == 'dual_space',
         controller_type=v['controller_type'], lam=float(v['cartesian_tracking.lambda']),
         k_c=float(v['cartesian_tracking.stiffness']),
+        theta_min=_arr(v, 'adaptation.theta_min') if v['adaptation.theta_min'] else None,
+        theta_max=_arr(v, 'adaptation.theta_max') if v['adaptation.theta_max'] else None,
+        keep_pd=bool(v['adaptation.keep_inertia_positive']),
+        sigma0=float(v['singularity.sigma_threshold']), lambda_max=float(v['singularity.damping_max']),
+        image_timeout=float(v['image_timeout']), latency_comp=bool(v['latency_compensation']),
+        history=float(v['encoder_history']),
     )
     check_proof_conditions(cfg)
     return cfg

@@ -18,7 +18,9 @@ The adaptation (25) is integrated with the explicit Euler rule over one control 
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -31,12 +33,16 @@ from dual_space_controller.controller_params import ControllerConfig
 from dual_space_controller.errors import ConfigError, MeasurementError
 from dual_space_controller.kinematics import (
     ArmKinematics,
+    damped_right_pinv,
+    damped_right_pinv_rate,
+    damping,
     left_pinv,
     left_pinv_rate,
     load_urdf_model,
     right_pinv,
     right_pinv_rate,
     scale_link_lengths,
+    smallest_singular_value,
 )
 from dual_space_controller.params import resolve_config_path
 from dual_space_controller.regions import cartesian_terms, image_terms
@@ -94,6 +100,9 @@ class StepOutput:
     P_r: float          #: Cartesian potential (19), including k_p α_r
     V_hat: float        #: 1/2 s^T M(θ_hat) s + P_c + P_r (28 without the unknown Δθ term)
     image_error: float  #: ||x - x_d|| (V); NaN when not visible
+    damping: float = 0.0      #: λ of the singularity guard (m); 0 away from singular configurations
+    theta_held: bool = False  #: the update was refused: it would have made M(θ_hat) indefinite
+    x_used: Array | None = None  #: the measurement after the timeout and latency handling
 
 
 class DualSpaceController:
@@ -116,6 +125,21 @@ class DualSpaceController:
         else:
             self._theta0 = cfg.theta_hat0.copy()
         self.n_theta = self.reg.size     #: size of θ_hat in the chosen parameterization
+        for name, box in (('adaptation.theta_min', cfg.theta_min), ('adaptation.theta_max', cfg.theta_max)):
+            if box is not None and box.shape[0] != self.n_theta:
+                raise ConfigError(name, v[name], f'must be empty or have {self.n_theta} values')
+        if cfg.theta_min is not None and cfg.theta_max is not None and np.any(cfg.theta_min > cfg.theta_max):
+            raise ConfigError('adaptation.theta_min', v['adaptation.theta_min'], 'must not exceed adaptation.theta_max')
+        if (cfg.theta_min is not None and np.any(self._theta0 < cfg.theta_min)) or \
+                (cfg.theta_max is not None and np.any(self._theta0 > cfg.theta_max)):
+            raise ConfigError('adaptation.theta_hat0', self._theta0.tolist(),
+                              'must lie inside [adaptation.theta_min, adaptation.theta_max]')
+        self._planar = v['adaptation.parameterization'] == 'planar_2link'
+        if self._planar and not planar_inertia_positive(self._theta0):
+            raise ConfigError('adaptation.theta_hat0', self._theta0.tolist(),
+                              'gives an indefinite inertia M(theta) for some q: needs θ2 > 0 and θ2 (θ1 - θ2) > θ3²')
+        self._hist_t: deque[float] = deque()
+        self._hist_r: deque[Array] = deque()
         if cfg.L_d.shape[0] not in (1, self.reg.size):
             raise ConfigError('adaptation.L_d', v['adaptation.L_d'],
                               f'must have one value or {self.reg.size} (the size of theta_hat)')
@@ -132,6 +156,7 @@ class DualSpaceController:
         self._r_c = tuple(cfg.r_c.tolist())
         self._r_w = tuple(cfg.r_w.tolist())
         self._zero_x = np.zeros(2 * cfg.m)
+        self._nan_x = np.full(2 * cfg.m, np.nan)
         self._zero_p = np.zeros(self.kin.p)
         self._inf_m = np.full(cfg.m, np.inf)
         # (J_I, J_I^T, J_I^+) when every camera is affine (J_I constant, J_I_dot = 0), else None
@@ -150,7 +175,7 @@ class DualSpaceController:
         self._gain_floats = (cfg.alpha_x, cfg.alpha_r, cfg.k_p, *cfg.K_v.tolist())
 
     def _cartesian_tracking(self, J_m: Array, J_m_dot: Array, q_dot: Array, r: Array, r_dot: Array, x_d: Array,
-                            x_d_dot: Array, x_d_ddot: Array) -> tuple[Array, Array, Array, Array]:
+                            x_d_dot: Array, x_d_ddot: Array, lam: float) -> tuple[Array, Array, Array, Array]:
         """Baseline: Slotine-Li adaptive tracking in Cartesian space (Slotine & Li 1987, task-space form).
 
         The desired image trajectory is mapped into the plane through the controller's camera calibration,
@@ -168,10 +193,53 @@ class DualSpaceController:
         e, e_dot = r - r_d, r_dot - r_d_dot
         w = r_d_dot - cfg.lam * e
         w_dot = r_d_ddot - cfg.lam * e_dot
-        J_m_pinv = right_pinv(J_m)
+        J_m_pinv, J_m_pinv_rate = self._task_inverse(J_m, J_m_dot, lam)
         q_dot_r = J_m_pinv @ w
-        q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+        q_ddot_r = J_m_pinv_rate @ w + J_m_pinv @ w_dot
         return q_dot_r, q_ddot_r, q_dot - q_dot_r, -cfg.k_c * (J_m.T @ e)
+
+    def _task_inverse(self, J_m: Array, J_m_dot: Array, lam: float) -> tuple[Array, Array]:
+        """``J_m^+`` and ``d/dt J_m^+``: exact (right) pseudo-inverse, or damped by ``lam`` near a singularity.
+
+        In the damped zone the rate is taken at constant λ (λ changes slowly with σ_min there); the
+        paper's analysis assumes a non-singular J_m, so this zone is a safety net, not part of the proof.
+        """
+        if lam > 0.0:
+            J_pinv, B_inv = damped_right_pinv(J_m, lam)
+            return J_pinv, damped_right_pinv_rate(J_m, J_m_dot, B_inv)
+        J_pinv = right_pinv(J_m)
+        if self._square:   # d/dt J^-1 = -J^-1 J_dot J^-1
+            return J_pinv, -J_pinv @ J_m_dot @ J_pinv
+        return J_pinv, right_pinv_rate(J_m, J_m_dot, J_pinv)
+
+    def _age_and_latency(self, t: float, r: Array, x: Array, x_stamp: float) -> Array:
+        """Stale measurements -> not visible; latency compensation from the encoder history."""
+        cfg = self.cfg
+        age = t - x_stamp
+        if cfg.image_timeout > 0.0 and age > cfg.image_timeout + 1e-12:
+            stale: Array = self._nan_x
+            return stale
+        if not cfg.latency_comp:
+            return x
+        ht, hr = self._hist_t, self._hist_r
+        ht.append(t)
+        hr.append(r)
+        while ht and ht[0] < t - cfg.history:
+            ht.popleft()
+            hr.popleft()
+        if age <= 0.0 or len(ht) < 2 or x_stamp < ht[0]:
+            return x
+        # r at the capture time by linear interpolation in the history
+        i = bisect.bisect_left(ht, x_stamp)
+        if i == 0:
+            r_cap = hr[0]
+        else:
+            t0, t1 = ht[i - 1], ht[i]
+            a = 0.0 if t1 == t0 else (x_stamp - t0) / (t1 - t0)
+            r_cap = hr[i - 1] + a * (hr[i] - hr[i - 1])
+        J_I = self._J_I_const[0] if self._J_I_const is not None else cfg.camera.jacobian(r)
+        out: Array = x + J_I @ (r - r_cap)
+        return out
 
     def _sliding_2x2(self, J_m: Array, J_m_dot: Array, q_dot: Array, xi: Array, xi_dot: Array, x_a_dot: Array,
                      x_a_ddot: Array, eps: Array, eps_dot: Array) -> tuple[Array, Array, Array, Array]:
@@ -212,24 +280,39 @@ class DualSpaceController:
 
     def initial_state(self) -> ControllerState:
         """θ_hat = θ_hat0, clock at zero."""
+        self._hist_t.clear()
+        self._hist_r.clear()
         return ControllerState(theta_hat=self._theta0.copy(), clock=TrajectoryClock())
 
-    def step(self, state: ControllerState, t: float, q: Array, q_dot: Array, x: Array
-             ) -> tuple[Array, ControllerState, StepOutput]:
-        """One control step at time ``t`` (s). ``x`` (2m,) V, NaN where a point is not visible."""
+    def step(self, state: ControllerState, t: float, q: Array, q_dot: Array, x: Array,
+             x_stamp: float | None = None) -> tuple[Array, ControllerState, StepOutput]:
+        """One control step at time ``t`` (s). ``x`` (2m,) V, NaN where a point is not visible.
+
+        ``x_stamp`` (s) is the capture time of ``x`` when known: a measurement older than ``image_timeout`` is
+        treated as not visible (holding an old image point is dangerous), and with ``latency_compensation``
+        it is moved to the present, ``x += J_I (h(q_now) - h(q_capture))``, from the encoder history.
+        """
         cfg = self.cfg
         if q.shape != (cfg.n,) or q_dot.shape != (cfg.n,):
             raise MeasurementError(f'q and q_dot must have shape ({cfg.n},), got {q.shape} and {q_dot.shape}')
         if x.shape != (2 * cfg.m,):
             raise MeasurementError(f'x must have shape ({2 * cfg.m},), got {x.shape}')
         r, J_m, J_m_dot = self.kin.update(q, q_dot)
+        if x_stamp is not None:
+            x = self._age_and_latency(t, r, x, x_stamp)
         fast = self._fast
         if fast:   # n = p = 2, one affine camera: the 2x2 algebra on floats (see _cache)
             j00, j01, j10, j11 = J_m.ravel().tolist()
             v0, v1 = q_dot.tolist()
             r_dot: Any = [j00 * v0 + j01 * v1, j10 * v0 + j11 * v1]
+            tr = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11
+            det = j00 * j11 - j01 * j10
+            sigma = math.sqrt(max(0.0, 0.5 * (tr - math.sqrt(max(0.0, tr * tr - 4.0 * det * det)))))
         else:
             r_dot = J_m @ q_dot
+            sigma = smallest_singular_value(J_m)
+        lam = damping(sigma, cfg.sigma0, cfg.lambda_max)   # singularity guard: 0 away from singularities
+        fast = fast and lam == 0.0
 
         # Cartesian region (18)-(21)
         if cfg.use_cartesian:
@@ -285,7 +368,7 @@ class DualSpaceController:
         #   w = J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε,  q_dot_r = J_m^+ w,  q_ddot_r = d/dt(J_m^+) w + J_m^+ w_dot
         if cfg.controller_type == 'cartesian_only':
             q_dot_r, q_ddot_r, s, force = self._cartesian_tracking(J_m, J_m_dot, q_dot, r, np.asarray(r_dot),
-                                                                   x_d, x_d_dot, x_d_ddot)
+                                                                   x_d, x_d_dot, x_d_ddot, lam)
         elif fast:
             q_dot_r, q_ddot_r, s, force = self._sliding_2x2(J_m, J_m_dot, q_dot, xi, xi_dot, x_a_dot, x_a_ddot,
                                                             eps, eps_dot)
@@ -296,12 +379,9 @@ class DualSpaceController:
             w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
             if J_I_dot is not None:
                 w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
-            J_m_pinv = right_pinv(J_m)
+            J_m_pinv, J_m_pinv_rate = self._task_inverse(J_m, J_m_dot, lam)
             q_dot_r = J_m_pinv @ w
-            if self._square:   # d/dt J_m^-1 w = -J_m^-1 J_m_dot q_dot_r
-                q_ddot_r = J_m_pinv @ (w_dot - J_m_dot @ q_dot_r)
-            else:
-                q_ddot_r = right_pinv_rate(J_m, J_m_dot, J_m_pinv) @ w + J_m_pinv @ w_dot
+            q_ddot_r = J_m_pinv_rate @ w + J_m_pinv @ w_dot
             s = q_dot - q_dot_r
             force = cfg.k_p * (J_m.T @ task_force)         # k_p J_m^T (α_x J_I^T ξ - α_r ε) of (24)
 
@@ -317,8 +397,14 @@ class DualSpaceController:
             phase = Phase.TRACKING if in_cartesian else Phase.TRANSITION
         else:
             phase = Phase.REACHING
+        theta_new = theta_hat + cfg.dt * theta_dot
+        if cfg.theta_min is not None or cfg.theta_max is not None:
+            theta_new = np.clip(theta_new, cfg.theta_min, cfg.theta_max)   # projection onto the box
+        theta_held = cfg.keep_pd and self._planar and not planar_inertia_positive(theta_new)
+        if theta_held:
+            theta_new = theta_hat
         new_state = ControllerState(
-            theta_hat=theta_hat + cfg.dt * theta_dot,
+            theta_hat=theta_new,
             clock=state.clock.advance(t, cfg.dt, running),
             t_v=state.t_v if state.t_v is not None or not in_image else t,
             steps=state.steps + 1,
@@ -326,8 +412,19 @@ class DualSpaceController:
         out = StepOutput(tau=tau, tau_raw=tau_raw, phase=phase, visible=visible, in_image_region=in_image,
                          running=running, r=r, x_d=x_d, x_d_dot=x_d_dot, x_a_dot=x_a_dot, dxi_h=dxi_h,
                          dxi_l=dxi_l, deps_r=eps, f_h=f_h, s=s, q_dot_r=q_dot_r, q_ddot_r=q_ddot_r, Y_d=Y,
-                         theta_dot=theta_dot, P_c=P_c, P_r=P_r, V_hat=V_hat, image_error=image_error)
+                         theta_dot=theta_dot, P_c=P_c, P_r=P_r, V_hat=V_hat, image_error=image_error,
+                         damping=lam, theta_held=theta_held, x_used=x)
         return tau, new_state, out
+
+
+def planar_inertia_positive(theta: Array) -> bool:
+    """Whether the planar 2-link ``M(θ, q)`` is positive definite for every q.
+
+    ``M = [[θ1 + 2θ3 c, θ2 + θ3 c], [θ2 + θ3 c, θ2]]`` with c = cos q2; its determinant is
+    ``θ2 (θ1 - θ2) - θ3² c²``, so: ``θ2 > 0`` and ``θ2 (θ1 - θ2) > θ3²``.
+    """
+    t1, t2, t3 = (float(x) for x in theta)
+    return t2 > 0.0 and t2 * (t1 - t2) > t3 * t3
 
 
 def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:

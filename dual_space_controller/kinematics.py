@@ -7,6 +7,7 @@ coordinates of the end-effector frame in the base frame, m) is used: the paper's
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -91,6 +92,38 @@ def right_pinv(J: Array) -> Array:
         det = a * d - b * c
         return np.array([[d / det, -b / det], [-c / det, a / det]])
     return J.T @ np.linalg.inv(J @ J.T)
+
+
+def smallest_singular_value(J: Array) -> float:
+    """σ_min of a p x n task Jacobian (p <= n); for 2 x n in closed form from ``J J^T``."""
+    if J.shape[0] == 2:
+        (a, b), (_, c) = (J @ J.T).tolist()
+        tr, det = a + c, a * c - b * b
+        return math.sqrt(max(0.0, 0.5 * (tr - math.sqrt(max(0.0, tr * tr - 4.0 * det)))))
+    return float(np.linalg.svd(J, compute_uv=False)[-1])
+
+
+def damping(sigma_min: float, threshold: float, lambda_max: float) -> float:
+    """Damping λ of the singularity guard (Nakamura & Hanafusa 1986; Chiaverini 1997, eq. 17).
+
+    ``λ² = (1 - (σ_min / σ_0)²) λ_max²`` below the threshold σ_0, zero above it: far from singular
+    configurations the pseudo-inverse is exact, near them ``|J^+| <= 1 / (2 λ)`` stays bounded.
+    """
+    if threshold <= 0.0 or sigma_min >= threshold:
+        return 0.0
+    return lambda_max * math.sqrt(1.0 - (sigma_min / threshold) ** 2)
+
+
+def damped_right_pinv(J: Array, lam: float) -> tuple[Array, Array]:
+    """``J^+ = J^T (J J^T + λ² I)^-1`` and ``B^-1 = (J J^T + λ² I)^-1``."""
+    B_inv: Array = np.asarray(np.linalg.inv(J @ J.T + lam * lam * np.eye(J.shape[0])), dtype=np.float64)
+    J_pinv: Array = J.T @ B_inv
+    return J_pinv, B_inv
+
+
+def damped_right_pinv_rate(J: Array, J_dot: Array, B_inv: Array) -> Array:
+    """``d/dt J^+`` of the damped inverse at constant λ: ``J_dot^T B^-1 - J^T B^-1 (J_dot J^T + J J_dot^T) B^-1``."""
+    return J_dot.T @ B_inv - J.T @ B_inv @ (J_dot @ J.T + J @ J_dot.T) @ B_inv
 
 
 def right_pinv_rate(J: Array, J_dot: Array, J_pinv: Array) -> Array:

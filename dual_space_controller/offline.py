@@ -109,7 +109,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
         camera.update(t, r_true)
         frame = camera.latest(t)
         x = nan_x if frame is None else frame.values
-        tau, new_state, out = ctrl.step(state, t, q, q_dot, x)
+        tau, new_state, out = ctrl.step(state, t, q, q_dot, x, None if frame is None else frame.capture_time)
         kinetic = pin.computeKineticEnergy(plant.model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
         V = lyapunov(kinetic, out.P_c, out.P_r, state.theta_hat - theta_true, cfg.L_d)
         plant.step(tau)
