@@ -242,3 +242,13 @@ def test_redundant_three_joint_arm_converges():
 def test_unknown_scenario_lists_the_known_ones():
     with pytest.raises(ConfigError, match='ellipse'):
         load_scenario('spiral')
+
+
+def test_controller_yaml_lists_every_parameter_at_its_default():
+    from dual_space_controller.controller_params import CONTROLLER_PARAMS
+    from dual_space_controller.params import read_param_file
+
+    listed = read_param_file(REPO / 'config' / 'controller.yaml')['controller']
+    for spec in CONTROLLER_PARAMS:
+        assert spec.name in listed, spec.name
+        assert spec.validate(listed[spec.name]) == spec.validate(spec.default), spec.name
