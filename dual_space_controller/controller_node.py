@@ -97,14 +97,14 @@ from dual_space_controller.ros_common import (
     TOPIC_DESIRED_POINTS,
     TOPIC_IMAGE_POINTS,
     TOPIC_JOINT_STATES,
+    CommandWriter,
+    ImagePointsWriter,
     JointOrder,
+    NamedVectorWriter,
     combine_tables,
-    command_msg,
     declare_params,
-    image_points_msg,
     image_values,
     mode_spec,
-    named_vector_msg,
     parameter_updates,
     period_ns,
     run_node,
@@ -177,6 +177,9 @@ class ControllerNode(Node):
         self.names = state_vector_names(cfg.n, cfg.m, self.core.kin.p, cfg.theta_hat0.shape[0])
         self._nan_x = np.full(2 * cfg.m, math.nan)
 
+        self._cmd_writer = CommandWriter(cfg.n)
+        self._state_writer = NamedVectorWriter(self.names)
+        self._desired_writer = ImagePointsWriter(cfg.m)
         self.cmd_pub = self.create_publisher(Float64MultiArray, TOPIC_COMMANDS, LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, LOOP_QOS)
         self.desired_pub = self.create_publisher(PoseArray, TOPIC_DESIRED_POINTS, LOOP_QOS)
@@ -284,11 +287,13 @@ class ControllerNode(Node):
             self.get_logger().info('new gains applied')
         state = self.state
         tau, new_state, out = self.core.step(state, t, q, v, x)
-        self.cmd_pub.publish(command_msg(tau))
-        if publish_state:
-            self.state_pub.publish(named_vector_msg(stamp, self.names, state_vector_values(
-                t, x, state, new_state, out, self.rejected_joint_states)))
-            self.desired_pub.publish(image_points_msg(stamp, out.x_d))
+        self.cmd_pub.publish(self._cmd_writer.fill(tau))
+        if publish_state:   # diagnostics: only serialized when someone listens
+            if self.state_pub.get_subscription_count():
+                self.state_pub.publish(self._state_writer.fill(stamp, state_vector_values(
+                    t, x, state, new_state, out, self.rejected_joint_states)))
+            if self.desired_pub.get_subscription_count():
+                self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
         self.state = new_state
         self.last_output = out
         self.steps += 1

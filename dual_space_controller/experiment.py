@@ -123,19 +123,27 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def node_params(mode: str, duration: float, subscribers: int) -> dict[str, dict[str, Any]]:
-    """The per-node ``-p`` overrides of a run (``subscribers``: loop subscribers besides the node's peer)."""
+def node_params(mode: str, duration: float, extra: int = 0,
+                collect: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """The per-node ``-p`` overrides of a run.
+
+    ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
+    default, the mode's), and ``extra`` subscribers of every loop topic (e.g. a recorder process).
+    """
+    c = set(collect if collect is not None else (COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME))
+    plant_subs = 1 + extra + int('joint_states' in c and 'marker' in c)
     return {
-        'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': 1 + subscribers},
-        'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + subscribers},
-        'controller': {'mode': mode, 'wait_for_subscribers': 1 + subscribers,
-                       'wait_for_state_subscribers': subscribers},
+        'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': plant_subs},
+        'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('image_points' in c)},
+        'controller': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('commands' in c),
+                       'wait_for_state_subscribers': extra + int('controller_state' in c)},
     }
 
 
-def node_specs(files: Sequence[Path], mode: str, duration: float, subscribers: int) -> list[ChildSpec]:
+def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
+               collect: Sequence[str] | None = None) -> list[ChildSpec]:
     """The three node processes of a run (plant last in the list: it starts the loop)."""
-    p = node_params(mode, duration, subscribers)
+    p = node_params(mode, duration, extra, collect)
     py = [sys.executable, '-m']
     return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
@@ -376,7 +384,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         stats_file.unlink()
     t_start = time.monotonic()
     try:
-        subscribers = 1 + sum(1 for s in extra if s.subscribes)
+        subscribers = sum(1 for s in extra if s.subscribes)
         if in_process:
             nodes = _in_process_nodes(ctx, mode, duration, subscribers, stats_file)
             for n in nodes:

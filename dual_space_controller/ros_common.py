@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from array import array
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Protocol
 
@@ -363,6 +364,88 @@ def named_vector_msg(stamp: int, names: Sequence[str], values: Sequence[float]) 
     msg.position = list(values)
     msg.effort = [0.0] * len(names)
     return msg
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Reused messages: the loop fills one message object per topic instead of building a new one every step
+# (publish serializes synchronously, so the object may be refilled right after ``publish``).
+
+
+class JointStateWriter:
+    """One reused ``sensor_msgs/JointState`` with fixed names (rad, rad/s, N m)."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        self.msg = JointState()
+        self.msg.name = list(names)
+
+    def fill(self, stamp: int, q: Array, v: Array, effort: Array) -> JointState:
+        """The message with a new stamp (ns) and values."""
+        m = self.msg
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        m.position = array('d', q.tolist())
+        m.velocity = array('d', v.tolist())
+        m.effort = array('d', effort.tolist())
+        return m
+
+
+class NamedVectorWriter:
+    """One reused named vector (see :func:`named_vector_msg`)."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        self.msg = named_vector_msg(0, names, [0.0] * len(names))
+
+    def fill(self, stamp: int, values: Sequence[float]) -> JointState:
+        """The message with a new stamp (ns) and values."""
+        m = self.msg
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        m.position = array('d', values)
+        return m
+
+
+class PointWriter:
+    """One reused ``geometry_msgs/PointStamped`` (m)."""
+
+    def __init__(self, frame: str = FRAME_BASE) -> None:
+        self.msg = point_msg(0, np.zeros(3), frame)
+
+    def fill(self, stamp: int, r: Array) -> PointStamped:
+        """The message with a new stamp (ns) and position (x, y[, z])."""
+        m = self.msg
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        vals = r.tolist()
+        p = m.point
+        p.x, p.y = vals[0], vals[1]
+        p.z = vals[2] if len(vals) > 2 else 0.0
+        return m
+
+
+class ImagePointsWriter:
+    """One reused ``geometry_msgs/PoseArray`` of m image points (see :func:`image_points_msg`)."""
+
+    def __init__(self, m: int, frame: str = FRAME_IMAGE) -> None:
+        self.msg = image_points_msg(0, np.zeros(2 * m), frame)
+        self._points = [p.position for p in self.msg.poses]
+
+    def fill(self, stamp: int, values: Array) -> PoseArray:
+        """The message with a new stamp (ns) and (x_h, x_v) per point (V, NaN = not visible)."""
+        m = self.msg
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        vals = values.tolist()
+        for i, p in enumerate(self._points):
+            p.x, p.y = vals[2 * i], vals[2 * i + 1]
+        return m
+
+
+class CommandWriter:
+    """One reused effort command (see :func:`command_msg`)."""
+
+    def __init__(self, n: int) -> None:
+        self.msg = command_msg(np.zeros(n))
+
+    def fill(self, tau: Array) -> Float64MultiArray:
+        """The message with new efforts (N m)."""
+        self.msg.data = array('d', tau.tolist())
+        return self.msg
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -43,9 +43,9 @@ from dual_space_controller.ros_common import (
     LOOP_QOS,
     TOPIC_IMAGE_POINTS,
     TOPIC_MARKER,
+    ImagePointsWriter,
     combine_tables,
     declare_params,
-    image_points_msg,
     mode_spec,
     parameter_updates,
     point_values,
@@ -77,6 +77,7 @@ class CameraNode(Node):
         if self.lockstep:
             self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self._nan = np.full(2 * self.camera.m, math.nan)
+        self._writer = ImagePointsWriter(self.camera.m)
         self.image_pub = self.create_publisher(PoseArray, TOPIC_IMAGE_POINTS, LOOP_QOS)
         self.marker_sub: Any = None
         self._pending_updates: dict[str, Any] = {}
@@ -131,9 +132,9 @@ class CameraNode(Node):
         self.camera.update(t, point_values(msg))
         frame = self.camera.latest(t)
         if frame is None:
-            self.image_pub.publish(image_points_msg(stamp, self._nan))
+            self.image_pub.publish(self._writer.fill(stamp, self._nan))
         else:
-            self.image_pub.publish(image_points_msg(round(frame.capture_time * 1e9), frame.values))
+            self.image_pub.publish(self._writer.fill(round(frame.capture_time * 1e9), frame.values))
         self.frames_published += 1
 
     # -- realtime -------------------------------------------------------------------------------------------
@@ -178,7 +179,7 @@ class CameraNode(Node):
         slack = 0.5 / self.camera.frame_rate   # ticks are on the frames' due times: half a period of jitter
         while self._queue and self._queue[0].capture_time + self.camera.latency <= t + slack:
             f = self._queue.popleft()
-            self.image_pub.publish(image_points_msg(self._t0_ns + round(f.capture_time * 1e9), f.values))
+            self.image_pub.publish(self._writer.fill(self._t0_ns + round(f.capture_time * 1e9), f.values))
             self.frames_published += 1
 
 

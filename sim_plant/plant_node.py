@@ -69,14 +69,14 @@ from dual_space_controller.ros_common import (
     TOPIC_COMMANDS,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER,
+    JointStateWriter,
+    PointWriter,
     combine_tables,
     command_values,
     declare_params,
-    joint_state_msg,
     mode_spec,
     parameter_updates,
     period_ns,
-    point_msg,
     run_node,
     time_msg,
 )
@@ -98,11 +98,14 @@ PLANT_NODE_PARAMS = [
               "'': do not write", read_only=True),
     ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
               'this after its deadline counts as missed', 's', min=0.0, read_only=True),
-    ParamSpec('realtime.spin_window', 'double', 0.0003, 'realtime, own process: sleep until this long before '
-              'a deadline, then spin the executor without sleeping', 's', min=0.0, read_only=True),
+    ParamSpec('realtime.spin_window', 'double', 0.0002, 'realtime, own process: wait for commands until this long '
+              'before a deadline, then spin the executor without blocking', 's', min=0.0, read_only=True),
 ]
 
 NODE_TABLE = combine_tables('scara_plant', PLANT_PARAMS, PLANT_NODE_PARAMS)
+
+#: How late ``spin_once(timeout)`` returns when nothing arrives (measured on this machine: 0.1-0.2 ms).
+_SPIN_OVERSHOOT_NS = 250_000
 
 
 class LoopStats:
@@ -160,6 +163,7 @@ class PlantNode(Node):
         self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
         self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
         self.clock_pub = self.create_publisher(Clock, TOPIC_CLOCK, CLOCK_QOS) if self.lockstep else None
+        self._writers = (JointStateWriter(self.names), PointWriter())
         self.cmd_sub = self.create_subscription(Float64MultiArray, TOPIC_COMMANDS, self._on_command,
                                                 LOOP_QOS if self.lockstep else LATEST_QOS)
 
@@ -240,12 +244,14 @@ class PlantNode(Node):
         self.k += 1
 
     def _publish_state(self, stamp: int) -> None:
+        p = self.plant
+        js, mk = self._writers
+        # the marker first: it starts the longest chain (camera -> image -> controller); /clock last (only
+        # logs and timers of the sim-time nodes use it, not the computation)
+        self.marker_pub.publish(mk.fill(stamp, p.marker_position_3d()))
+        self.js_pub.publish(js.fill(stamp, p.q, p.v, p.applied_effort))
         if self.clock_pub is not None:
             self.clock_pub.publish(Clock(clock=time_msg(stamp)))
-        p = self.plant
-        # the marker first: it starts the longest chain (camera -> image -> controller)
-        self.marker_pub.publish(point_msg(stamp, p.marker_position_3d()))
-        self.js_pub.publish(joint_state_msg(stamp, self.names, p.q, p.v, p.applied_effort))
 
     def _lockstep_update(self) -> None:
         if not self.started or self.done or self._new_command is None:
@@ -335,6 +341,9 @@ class PlantNode(Node):
                     break
                 if shared or remaining <= window_ns:
                     executor.spin_once(timeout_sec=0.0)
+                elif remaining > window_ns + _SPIN_OVERSHOOT_NS:
+                    # block in the executor (a command wakes it at once); its timeout overshoots by ~0.2 ms
+                    executor.spin_once(timeout_sec=(remaining - window_ns - _SPIN_OVERSHOOT_NS) * 1e-9)
                 else:
                     time.sleep((remaining - window_ns) * 1e-9)
                 if not ctx.ok():
