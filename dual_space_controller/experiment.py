@@ -20,8 +20,9 @@ is 1 if any node failed (non-zero exit, a crash, or no end within the time limit
 Outputs (as ``simulate``): ``DIR/metrics.json``, ``DIR/timeseries.csv`` (one row per control step, the
 columns of :func:`~dual_space_controller.offline.timeseries_columns`), ``DIR/meta.json``, the plots and
 ``DIR/summary.md``, computed from the published messages; the true Lyapunov function uses the plant model of
-the scenario's plant parameters and θ_true, as the offline loop does. Realtime runs add the plant's loop
-statistics (``metrics.json`` key ``realtime``). Default DIR: ``out/<scenario>-<mode>``.
+the scenario's plant parameters and θ_true, as the offline loop does. ``metrics.json`` also has the plant's
+loop statistics (key ``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime).
+Default DIR: ``out/<scenario>-<mode>``.
 
 Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. a recorder); they
 are started first and, when ``subscribes`` is set, counted in the nodes' ``wait_for_subscribers``.
@@ -451,7 +452,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         metrics['messages'] = {'joint_states': len(rec.joint_states), 'image_points': len(rec.images),
                                'controller_state': len(rec.states), 'commands': len(rec.commands)}
         if stats_file.exists():
-            metrics['realtime'] = json.loads(stats_file.read_text())
+            metrics['plant_loop'] = json.loads(stats_file.read_text())
     for text in errors:
         say(f'error: {text}')
     return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall)
@@ -538,9 +539,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     paths = write_report(out, res.table, res.metrics, res.meta, plots=not args.no_plots)
     m = res.metrics
-    rt = m.get('realtime')
-    extra = '' if not rt else (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 "
-                               f"{rt['latency_p99_ms']} ms, missed periods {rt['missed_share']}")
+    rt = m.get('plant_loop')
+    extra = ''
+    if rt and args.mode == 'realtime':
+        extra = (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 {rt['latency_p99_ms']} ms, "
+                 f"missed periods {rt['missed_share']}")
     print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
           f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){extra} "
