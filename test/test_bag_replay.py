@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import statistics
 import subprocess
 import sys
 import threading
@@ -30,12 +31,16 @@ pytestmark = pytest.mark.ros
 
 T0 = 1_700_000_000_000_000_000  # ns: the bag's first log time
 OFFSETS_MS = [0, 10, 20, 50, 100, 105, 200, 350, 400, 600, 610, 800]  # log times of /a, ms after T0
-# Relative timing tolerance of a received message, s. The replayer sleeps until each due time (overshoot
-# ~0.1 ms idle, a few ms under load); the message then crosses a process boundary (one-way latency ~0.2 ms,
-# p99 ~1 ms, 3-5x worse when the shared host is loaded: PERFORMANCE-NOTES) and is stamped on arrival by the
-# middleware. Measured errors are below 1 ms on an idle machine; 15 ms leaves room for a loaded CI host while
-# still failing clearly for a wrong rate (rate 1 vs 2 differ by 400 ms at the last message).
-TIMING_TOL = 0.015
+# Relative timing of received messages, s. Each message's error is its arrival time (stamped by the
+# listener's middleware) minus its due time (recorded offset / rate), after removing the median offset. The
+# replayer sleeps until each due time (overshoot ~0.1 ms idle), the message crosses a process boundary
+# (one-way latency ~0.2 ms, p99 ~1 ms, 3-5x worse on a loaded shared host: PERFORMANCE-NOTES). Measured on an
+# idle machine: every error < 1 ms. TYPICAL_TOL bounds the median error, MAX_TOL every single one: a
+# loaded 2-core host can deschedule the replayer or the listener for a few tens of ms now and then. The rate
+# is checked by the fitted slope of arrival vs recorded time: rate 1 vs 2 differ by 50 %, RATE_TOL is 3 %.
+TYPICAL_TOL = 0.003
+MAX_TOL = 0.05
+RATE_TOL = 0.03
 
 
 @pytest.fixture
@@ -116,13 +121,25 @@ def _replay(args: list[str], ros_domain: int, timeout: float = 30.0) -> subproce
                           capture_output=True, text=True, timeout=timeout)
 
 
-def _check_timing(received: list[tuple[Any, int, int]], rate: float) -> None:
-    values = [int(m.data[0]) for m, _, _ in received]
-    assert values == list(range(len(OFFSETS_MS)))  # all, in order
-    r0 = received[0][1]
-    for (_, r, _), ms in zip(received, OFFSETS_MS, strict=True):
-        assert abs((r - r0) / 1e9 - ms / 1e3 / rate) <= TIMING_TOL, \
-            f'message at {ms} ms arrived at {(r - r0) / 1e6:.2f} ms (rate {rate})'
+def _wait_for(predicate: Any, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def _check_timing(arrivals_ns: list[int], recorded_ms: list[int], rate: float) -> None:
+    arrival = [a / 1e9 for a in arrivals_ns]
+    due = [ms / 1e3 / rate for ms in recorded_ms]
+    offset = statistics.median(a - d for a, d in zip(arrival, due, strict=True))
+    errors = [a - d - offset for a, d in zip(arrival, due, strict=True)]
+    detail = ', '.join(f'{ms}:{e * 1e3:+.1f}' for ms, e in zip(recorded_ms, errors, strict=True))
+    assert statistics.median(abs(e) for e in errors) <= TYPICAL_TOL, f'errors (ms): {detail}'
+    assert max(abs(e) for e in errors) <= MAX_TOL, f'errors (ms): {detail}'
+    x = [ms / 1e3 for ms in recorded_ms]
+    mx, my = statistics.fmean(x), statistics.fmean(arrival)
+    slope = sum((xi - mx) * (yi - my) for xi, yi in zip(x, arrival, strict=True)) / \
+        sum((xi - mx) ** 2 for xi in x)
+    assert slope == pytest.approx(1.0 / rate, rel=RATE_TOL), f'errors (ms): {detail}'
 
 
 @pytest.mark.parametrize('rate', [1.0, 2.0])
@@ -132,12 +149,11 @@ def test_replay_keeps_order_and_relative_timing(bag: Path, ros_domain: int, list
     proc = _replay([str(bag), '--rate', str(rate), '--topics', '/a', '--remap', '/a:=/replayed/a',
                     '--wait-for-subscribers', '10'], ros_domain)
     assert proc.returncode == 0, proc.stderr
-    time.sleep(0.2)
+    _wait_for(lambda: len(lst.got['/replayed/a']) >= len(OFFSETS_MS))
     received = lst.got['/replayed/a']
-    _check_timing(received, rate)
+    assert [int(m.data[0]) for m, _, _ in received] == list(range(len(OFFSETS_MS)))  # all, in order
+    _check_timing([r for _, r, _ in received], OFFSETS_MS, rate)
     assert lst.got['/b'] == []  # not selected
-    span = (received[-1][1] - received[0][1]) / 1e9
-    assert span == pytest.approx(OFFSETS_MS[-1] / 1e3 / rate, abs=TIMING_TOL)
 
 
 def test_replay_clock_drives_sim_time(bag: Path, ros_domain: int, listener_factory: Any,
@@ -147,20 +163,22 @@ def test_replay_clock_drives_sim_time(bag: Path, ros_domain: int, listener_facto
     proc = _replay([str(bag), '--clock', str(hz), '--start-offset', '0.1', '--wait-for-subscribers', '10'],
                    ros_domain)
     assert proc.returncode == 0, proc.stderr
-    time.sleep(0.2)
-    got_a = lst.got['/a']
     # --start-offset 0.1 skips the messages logged in the first 100 ms (100 ms itself is kept).
     expected = [ms for ms in OFFSETS_MS if ms >= 100]
+    _wait_for(lambda: len(lst.got['/a']) >= len(expected) and len(lst.got['/b']) >= 8)
+    got_a = lst.got['/a']
     assert [int(m.data[0]) for m, _, _ in got_a] == [OFFSETS_MS.index(ms) for ms in expected]
     assert len(lst.got['/b']) == 8  # /b from 103 ms on
+    _check_timing([r for _, r, _ in got_a], expected, 1.0)
     sim = [s for _, _, s in got_a]
     assert sim == sorted(sim)
-    for ms, s in zip(expected, sim, strict=True):
-        log_time = T0 + ms * 1_000_000
-        # The listener's clock shows the last /clock it got: at most one clock period (or two, if the
-        # clock message of this period arrived after the data) behind the message's recorded time.
-        assert log_time - 2e9 / hz - TIMING_TOL * 1e9 <= s <= log_time + TIMING_TOL * 1e9, \
-            f'sim time {(s - T0) / 1e6:.1f} ms at the message of {ms} ms'
+    # When a message arrives, the listener's clock shows the last /clock it got: up to one clock period
+    # behind the message's recorded time (two if that period's clock message came after the data), or ahead
+    # if the listener handled the message late; same typical/maximum bounds as above.
+    lag = [(T0 + ms * 1_000_000 - s) / 1e9 for ms, s in zip(expected, sim, strict=True)]
+    detail = ', '.join(f'{ms}:{x * 1e3:+.1f}' for ms, x in zip(expected, lag, strict=True))
+    assert all(-MAX_TOL <= x <= 2 / hz + MAX_TOL for x in lag), f'sim-time lag (ms): {detail}'
+    assert statistics.median(lag) <= 1 / hz + TYPICAL_TOL, f'sim-time lag (ms): {detail}'
     assert lst.node.get_clock().ros_time_is_active
     # The last clock message carries the time of the last message played (/b at 803 ms).
     assert lst.node.get_clock().now().nanoseconds == T0 + 803_000_000
