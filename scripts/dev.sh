@@ -24,12 +24,21 @@ stamp="$venv/.requirements.sha256"
 want="$(cat requirements.txt setup.py package.xml | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[dev] installing pinned requirements (first run takes about a minute)" >&2
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check -r requirements.txt 2>&1 \
-    | grep -v -E "^WARNING: Location .* is ignored" >&2 || true
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e . 2>&1 \
-    | grep -v -E "^WARNING: Location .* is ignored" >&2 || true
-  "$venv/bin/python" -c "import rclpy, pinocchio, mcap, numpy" \
-    || { echo "[dev] the environment is broken: rclpy/pinocchio/mcap do not import" >&2; exit 1; }
+  quiet_pip() {  # pip, without its harmless "WARNING: Location ... is ignored" lines; fails if pip fails
+    local log rc=0
+    log="$(mktemp)"
+    "$venv/bin/python" -m pip "$@" >"$log" 2>&1 || rc=$?
+    grep -v -E "^WARNING: Location .* is ignored" "$log" >&2 || true
+    rm -f "$log"
+    return "$rc"
+  }
+  quiet_pip install -q --disable-pip-version-check -r requirements.txt \
+    || { echo "[dev] installing requirements.txt failed" >&2; exit 1; }
+  quiet_pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e . \
+    || { echo "[dev] installing this package (pip install -e .) failed" >&2; exit 1; }
+  "$venv/bin/python" -c "import rclpy, pinocchio, mcap, numpy, dual_space_controller, sim_plant" \
+    || { echo "[dev] the environment is broken: rclpy/pinocchio/mcap/this package do not import" >&2; exit 1; }
+  [ -x "$venv/bin/simulate" ] || { echo "[dev] console scripts were not installed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
 
