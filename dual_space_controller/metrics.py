@@ -90,6 +90,8 @@ def compute_metrics(table: Mapping[str, Array], meta: Mapping[str, Any]) -> dict
         'v_rise_at_clock_events': float(max(0.0, np.max(finite_dV[events]))) if events.size else 0.0,
         'clock_event_times': [float(t[i + 1]) for i in events[:20]],
         'theta_hat_bounded': bool(np.all(np.isfinite(theta_hat))),
+        'theta_held_steps': int(np.sum(table['theta_held'] > 0.5)) if 'theta_held' in table else None,
+        'singularity_guard_steps': int(np.sum(table['damping'] > 0.0)) if 'damping' in table else None,
     }
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 

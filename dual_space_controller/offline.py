@@ -40,7 +40,7 @@ def timeseries_columns(n: int, m: int, n_theta: int) -> list[str]:
     cols += [f's{j + 1}' for j in range(n)]
     cols += [f'theta_hat{j + 1}' for j in range(n_theta)]
     cols += ['deps_r_x', 'deps_r_y', 'V', 'V_hat', 'P_c', 'P_r', 'phase', 'in_image', 'in_cartesian',
-             'running', 'visible', 'image_error']
+             'running', 'visible', 'image_error', 'theta_held', 'damping']
     return cols
 
 
@@ -64,7 +64,8 @@ def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array
             *theta_hat.tolist()]
     eps = out.deps_r.tolist()
     row += [eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase), float(out.in_image_region),
-            float(not out.deps_r.any()), float(out.running), float(out.visible), out.image_error]
+            float(not out.deps_r.any()), float(out.running), float(out.visible), out.image_error,
+            float(out.theta_held), out.damping]
     return row
 
 
