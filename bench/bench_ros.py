@@ -102,10 +102,10 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
 
-def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str]) -> dict[str, Any]:
+def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str], priority: int = 0) -> dict[str, Any]:
     """The three nodes as processes (no collector); the plant's statistics."""
-    stats = run_dir / f'plant_stats_{mode}.json'
-    specs = node_specs(scenario_files('line'), mode, duration, collect=())
+    stats = run_dir / f'plant_stats_{mode}_{priority}.json'
+    specs = node_specs(scenario_files('line'), mode, duration, collect=(), priority=priority)
     specs[-1].argv += ['-p', f'stats_file:={stats}']
     children = [start_child(s, run_dir, env) for s in specs]
     try:
@@ -160,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--bare-round-trips', type=int, default=2000)
     ap.add_argument('--skip-lockstep', action='store_true')
     ap.add_argument('--skip-realtime', action='store_true')
+    ap.add_argument('--priorities', type=int, nargs='+', default=[0, 20],
+                    help='realtime runs, one per SCHED_FIFO priority (0: normal scheduling)')
     args = ap.parse_args(argv)
     env = child_env()
     run_dir = Path(tempfile.mkdtemp(prefix='bench-ros-'))
@@ -177,8 +179,9 @@ def main(argv: list[str] | None = None) -> int:
               f'(target >= {TARGET_LOCKSTEP_MULTI}x) {"ok" if m / 1000 >= TARGET_LOCKSTEP_MULTI else "MISSED"}')
         print(f'lockstep, in-process:    {i:7.0f} steps/s = {i / 1000:.2f}x real time at 1 kHz '
               f'(target >= {TARGET_LOCKSTEP_IN}x) {"ok" if i / 1000 >= TARGET_LOCKSTEP_IN else "MISSED"}')
-    if not args.skip_realtime:
-        d = run_graph('realtime', args.realtime_periods / 1000.0, run_dir, env)
+    for prio in ([] if args.skip_realtime else args.priorities):
+        d = run_graph('realtime', args.realtime_periods / 1000.0, run_dir, env, prio)
+        print(f'realtime, SCHED_FIFO priority {prio}' if prio else 'realtime, normal scheduling')
         p99_ok = d['latency_p99_ms'] is not None and d['latency_p99_ms'] < TARGET_P99_MS
         miss_ok = d['missed_share'] is not None and d['missed_share'] < TARGET_MISSED
         print(f"realtime 1 kHz, 3 processes, {d['periods'] + d['skipped_periods']} periods: state-to-command "

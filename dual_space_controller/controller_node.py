@@ -5,7 +5,7 @@ A thin adapter (ros2_controllers style): subscription callbacks only store messa
 accepted parameter changes (top of the cycle), reads the inputs, calls the core's ``step`` and writes the
 outputs. The node never imports sim_plant: it knows the arm only through its own parameters.
 
-Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-last 100, volatile)
+Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-last 1000, volatile)
     subscribes ``/joint_states`` sensor_msgs/JointState: mapped by name to ``joint_names``; a message that
     lacks a configured joint (or position/velocity) is rejected and counted, never a crash.
     subscribes ``/psd_camera/image_points`` geometry_msgs/PoseArray: (x_h, x_v) per point in V; NaN = not
@@ -43,6 +43,8 @@ t_r, t_v                    first time in the Cartesian region / in the image re
 image_error                 ||x - x_d|| (V); NaN when not visible
 V_hat, P_c, P_r             1/2 s^T M(θ_hat) s + P_c + P_r; image and Cartesian potentials (13), (19)
 rejected_joint_states       joint states rejected so far
+input_age                   realtime: system time at the command's publication minus the joint state's
+                            stamp (s); lockstep: 0
 x[0..2m-1]                  measured image points used (x_h, x_v per point, V)
 x_d[0..2m-1]                desired image points (V);  x_d_dot[...] their rate (V/s)
 dxi_h[..], dxi_l[..]        image region errors (16)-(17)
@@ -67,6 +69,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -89,6 +92,7 @@ from dual_space_controller.core import ControllerState, DualSpaceController, Ste
 from dual_space_controller.errors import ConfigError
 from dual_space_controller.params import ParamSpec
 from dual_space_controller.ros_common import (
+    DIAGNOSTICS_QOS,
     LATEST_QOS,
     LOOP_DEPTH,
     LOOP_QOS,
@@ -107,13 +111,16 @@ from dual_space_controller.ros_common import (
     mode_spec,
     parameter_updates,
     period_ns,
+    priority_spec,
     run_node,
+    set_realtime_priority,
     stamp_ns,
     steady_clock,
 )
 
 CONTROLLER_NODE_PARAMS = [
     mode_spec(),
+    priority_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the command topic must have before '
               'the controller takes joint states', min=0, read_only=True),
     ParamSpec('wait_for_state_subscribers', 'integer', 0, 'matched subscriptions the controller_state topic '
@@ -134,7 +141,7 @@ def state_vector_names(n: int, m: int, p: int, n_theta: int) -> list[str]:
         return [f'{name}[{i}]' for i in range(k)]
 
     names = ['phase', 'in_image_region', 'in_cartesian_region', 'running', 'visible', 't', 'clock_tau', 't_r',
-             't_v', 'image_error', 'V_hat', 'P_c', 'P_r', 'rejected_joint_states']
+             't_v', 'image_error', 'V_hat', 'P_c', 'P_r', 'rejected_joint_states', 'input_age']
     names += vec('x', 2 * m) + vec('x_d', 2 * m) + vec('x_d_dot', 2 * m) + vec('dxi_h', 2 * m)
     names += vec('dxi_l', 2 * m) + vec('f_h', m) + vec('deps_r', p) + vec('r', p) + vec('s', n)
     names += vec('q_dot_r', n) + vec('tau', n) + vec('tau_raw', n) + vec('theta_hat', n_theta)
@@ -143,14 +150,14 @@ def state_vector_names(n: int, m: int, p: int, n_theta: int) -> list[str]:
 
 
 def state_vector_values(t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
-                        out: StepOutput, rejected: int) -> list[float]:
+                        out: StepOutput, rejected: int, input_age: float = 0.0) -> list[float]:
     """Values in the order of :func:`state_vector_names` (``state``: before the step)."""
     nan = math.nan
     clk = new_state.clock
     vals = [float(out.phase), float(out.in_image_region), float(not out.deps_r.any()), float(out.running),
             float(out.visible), t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
             nan if new_state.t_v is None else new_state.t_v, out.image_error, out.V_hat, out.P_c, out.P_r,
-            float(rejected)]
+            float(rejected), input_age]
     for a in (x, out.x_d, out.x_d_dot, out.dxi_h, out.dxi_l, out.f_h, out.deps_r, out.r, out.s, out.q_dot_r,
               out.tau, out.tau_raw, state.theta_hat, out.theta_dot):
         vals += a.tolist()
@@ -181,8 +188,8 @@ class ControllerNode(Node):
         self._state_writer = NamedVectorWriter(self.names)
         self._desired_writer = ImagePointsWriter(cfg.m)
         self.cmd_pub = self.create_publisher(Float64MultiArray, TOPIC_COMMANDS, LOOP_QOS)
-        self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, LOOP_QOS)
-        self.desired_pub = self.create_publisher(PoseArray, TOPIC_DESIRED_POINTS, LOOP_QOS)
+        self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, DIAGNOSTICS_QOS)
+        self.desired_pub = self.create_publisher(PoseArray, TOPIC_DESIRED_POINTS, DIAGNOSTICS_QOS)
         self.image_sub = self.create_subscription(PoseArray, TOPIC_IMAGE_POINTS, self._on_image, LOOP_QOS)
         self.js_sub: Any = None
 
@@ -198,6 +205,8 @@ class ControllerNode(Node):
         self.steps = 0
         self.last_output: StepOutput | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        if not self.lockstep:
+            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
         self._check_ready()
 
@@ -290,8 +299,9 @@ class ControllerNode(Node):
         self.cmd_pub.publish(self._cmd_writer.fill(tau))
         if publish_state:   # diagnostics: only serialized when someone listens
             if self.state_pub.get_subscription_count():
+                age = 0.0 if self.lockstep else (time.time_ns() - stamp) * 1e-9
                 self.state_pub.publish(self._state_writer.fill(stamp, state_vector_values(
-                    t, x, state, new_state, out, self.rejected_joint_states)))
+                    t, x, state, new_state, out, self.rejected_joint_states, age)))
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
         self.state = new_state

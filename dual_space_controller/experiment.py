@@ -32,6 +32,7 @@ Exit status 0 on success, 1 on any error, 2 on bad usage.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import math
@@ -46,12 +47,16 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dual_space_controller.errors import DscError
 from dual_space_controller.scenario import Scenario, load_scenario
 
 #: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
 STOP_TIMEOUT = 5.0
+
+#: Realtime mode: SCHED_FIFO priority of the node processes (the machine's 2 cores are shared; see the report).
+REALTIME_PRIORITY = 20
 
 PLANT_MODULE = 'sim_plant.plant_node'
 CAMERA_MODULE = 'sim_plant.camera_node'
@@ -124,27 +129,34 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def node_params(mode: str, duration: float, extra: int = 0,
-                collect: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
-    """The per-node ``-p`` overrides of a run.
+def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[str] | None = None,
+                priority: int = 0) -> dict[str, dict[str, Any]]:
+    """The per-node ``-p`` overrides of a run (``priority``: realtime SCHED_FIFO priority, 0: none).
 
     ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
     default, the mode's), and ``extra`` subscribers of every loop topic (e.g. a recorder process).
     """
     c = set(collect if collect is not None else (COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME))
     plant_subs = 1 + extra + int('joint_states' in c and 'marker' in c)
-    return {
+    out = {
         'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': plant_subs},
         'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('image_points' in c)},
         'controller': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('commands' in c),
-                       'wait_for_state_subscribers': extra + int('controller_state' in c)},
+                       # + the plant's latency probe in realtime
+                       'wait_for_state_subscribers': extra + int('controller_state' in c) + int(mode == 'realtime')},
     }
+    if priority:
+        for p in out.values():
+            p['realtime.priority'] = priority
+    if mode == 'realtime':
+        out['scara_plant']['realtime.measure_latency'] = True
+    return out
 
 
 def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
-               collect: Sequence[str] | None = None) -> list[ChildSpec]:
+               collect: Sequence[str] | None = None, priority: int = 0) -> list[ChildSpec]:
     """The three node processes of a run (plant last in the list: it starts the loop)."""
-    p = node_params(mode, duration, extra, collect)
+    p = node_params(mode, duration, extra, collect, priority)
     py = [sys.executable, '-m']
     return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
@@ -222,6 +234,11 @@ COLLECT_LOCKSTEP = ('joint_states', 'marker', 'image_points', 'controller_state'
 COLLECT_REALTIME = ('joint_states', 'marker', 'controller_state')
 
 
+#: The collector's subscriptions: reliable and deep (10 s at 1 kHz), so a briefly starved collector catches up.
+COLLECTOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10_000, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.VOLATILE)
+
+
 def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP) -> Any:
     """The collector node (``experiment_collector``): raw subscriptions that only store the bytes."""
     from geometry_msgs.msg import PointStamped, PoseArray
@@ -246,7 +263,7 @@ def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP
             for key in topics:
                 typ, topic = known[key]
                 store = self.rec.raw.setdefault(topic, [])
-                self.subs.append(self.create_subscription(typ, topic, store.append, rc.LOOP_QOS, raw=True))
+                self.subs.append(self.create_subscription(typ, topic, store.append, COLLECTOR_QOS, raw=True))
 
     return Collector()
 
@@ -358,13 +375,17 @@ def _time_limit(mode: str, duration: float) -> float:
 
 def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, in_process: bool = False,
                    extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
-                   log: Any = None) -> ExperimentResult:
-    """Run the three nodes (processes, or in-process) with the collector; return what was recorded."""
+                   priority: int = REALTIME_PRIORITY, log: Any = None) -> ExperimentResult:
+    """Run the three nodes (processes, or in-process) with the collector; return what was recorded.
+
+    ``priority``: SCHED_FIFO priority of the node processes in realtime mode (not in-process, where it would
+    apply to this process; 0: normal scheduling).
+    """
     import rclpy
     from rclpy.context import Context
     from rclpy.utilities import try_shutdown
 
-    from dual_space_controller.ros_common import make_executor
+    from dual_space_controller.ros_common import ProcessPriority, make_executor
 
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -384,6 +405,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     if stats_file.exists():
         stats_file.unlink()
     t_start = time.monotonic()
+    stack = contextlib.ExitStack()
     try:
         subscribers = sum(1 for s in extra if s.subscribes)
         if in_process:
@@ -397,14 +419,19 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 errors.append(f'scara_plant: {plant.failure or "failed"}')
         else:
             environment = child_env(env)
-            specs = [*extra, *node_specs(files, mode, duration, subscribers)]
+            specs = [*extra, *node_specs(files, mode, duration, subscribers,
+                                         priority=priority if mode == 'realtime' else 0)]
             specs[-1].argv += ['-p', f'stats_file:={stats_file}']
             for spec in specs:
                 children.append(start_child(spec, run_dir, environment))
             plant_child = children[-1]
+            # realtime with SCHED_FIFO nodes: the collector's threads too (one step lower), else they starve
+            stack.enter_context(ProcessPriority(max(0, priority - 1) if mode == 'realtime' else 0))
             limit = time.monotonic() + _time_limit(mode, duration)
             while True:
-                executor.spin_once(timeout_sec=0.05)
+                next_check = time.monotonic() + 0.05    # serve messages in bursts, look at the children at 20 Hz
+                while time.monotonic() < next_check:
+                    executor.spin_once(timeout_sec=0.05)
                 if plant_child.proc.poll() is not None:
                     break
                 dead = [c for c in children[:-1] if c.proc.poll() is not None]
@@ -417,6 +444,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                     break
         _drain(executor, collector.rec)
     finally:
+        stack.close()
         for c in reversed(children):
             statuses[c.name] = c.stop()
             if c.signals[1:]:
@@ -510,6 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help='ROS 2 parameter file applied after the scenario (repeatable; later wins)')
     ap.add_argument('--out', default=None, help='output directory (default: out/<scenario>-<mode>)')
     ap.add_argument('--in-process', action='store_true', help='run the three nodes on one executor here')
+    ap.add_argument('--priority', type=int, default=REALTIME_PRIORITY,
+                    help=f'realtime: SCHED_FIFO priority of the nodes, 0: normal (default {REALTIME_PRIORITY})')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     return ap
 
@@ -531,7 +561,8 @@ def main(argv: list[str] | None = None) -> int:
     duration = float(scn.experiment['duration'])
     out = Path(args.out) if args.out else Path('out') / f'{scn.name}-{args.mode}'
     try:
-        res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process)
+        res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
+                             priority=args.priority)
     except (DscError, ValueError, OSError) as e:
         print(f'experiment: error: {e}', file=sys.stderr)
         return 1

@@ -12,12 +12,15 @@ Parameters
     empty array. :func:`read_params` reads the values back into the table's flat dict.
 
 QoS (chosen by measurement, see ``bench/bench_ros.py`` and the report of issue 3)
-    Every topic of the control loop (joint states, commands, marker, image points, controller state,
-    desired image points) is :data:`LOOP_QOS`: reliable, keep-last 100, volatile. Reliable + ordered is what
+    Every topic of the control loop (joint states, commands, marker, image points, controller state, desired
+    image points) is published with :data:`LOOP_QOS`: reliable, keep-last 1000, volatile. Reliable + ordered is what
     lockstep needs (the k-th joint state goes with the k-th image message; nothing may be lost), and the
-    depth of 100 absorbs bursts when a consumer is briefly descheduled. A best-effort depth-1 variant was
-    measured too; it was not faster enough to justify a second profile. ``/clock`` is :data:`CLOCK_QOS`
-    (reliable, keep-last 1), compatible with rclpy's best-effort clock subscription.
+    depth of 1000 (1 s at 1 kHz) absorbs bursts when a consumer is descheduled (measured: with 100, the
+    experiment's collector lost samples in realtime runs on this 2-core machine). In realtime mode the two inputs the
+    loop acts on (the controller's joint states, the plant's commands) are subscribed with :data:`LATEST_QOS`
+    (reliable, keep-last 1): a consumer that fell behind acts on the newest sample, not on a backlog.
+    ``/clock`` is :data:`CLOCK_QOS` (reliable, keep-last 1), compatible with rclpy's best-effort clock
+    subscription.
 
 Messages
     Conversions keep float64 end to end (``JointState``, ``PoseArray``, ``Float64MultiArray`` carry float64),
@@ -38,6 +41,7 @@ Executors
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from array import array
@@ -85,11 +89,14 @@ MODES = ('lockstep', 'realtime')
 # ---------------------------------------------------------------------------------------------------------
 # QoS
 
-#: Depth of the loop topics' queues (lockstep: FIFO pairing needs every message; see the module docstring).
-LOOP_DEPTH = 100
+#: Depth of the loop topics' queues (lockstep: FIFO pairing needs every message; realtime: 1 s at 1 kHz, so
+#: a collector or recorder that is starved of CPU for a while catches up instead of losing samples).
+LOOP_DEPTH = 1000
 
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
+#: Diagnostics (controller_state, desired image points): the loop profile.
+DIAGNOSTICS_QOS = LOOP_QOS
 #: Realtime mode, the inputs the loop acts on (the controller's joint states, the plant's commands): reliable,
 #: keep-last 1, so a consumer that fell behind acts on the newest sample instead of working through a backlog.
 LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -120,6 +127,67 @@ def mode_spec() -> ParamSpec:
                      'lockstep: sim time, the plant advances when the controller answered (deterministic, '
                      'equals the offline loop); realtime: wall clock, the plant steps at 1/control_period',
                      choices=MODES, read_only=True)
+
+
+def priority_spec() -> ParamSpec:
+    """The ``realtime.priority`` parameter of the nodes of the control loop."""
+    return ParamSpec('realtime.priority', 'integer', 0, 'realtime: SCHED_FIFO priority of every thread of the '
+                     'process (needs CAP_SYS_NICE; refused: a warning, normal scheduling); 0: normal scheduling',
+                     min=0, max=99, read_only=True)
+
+
+def set_realtime_priority(priority: int, logger: Any) -> bool:
+    """Put every thread of this process (executor and middleware threads) under SCHED_FIFO ``priority``.
+
+    Also sets the timer slack of the calling thread to 1 ns (sleeps end closer to their deadline). Returns
+    False (after a warning) when the system refuses. Linux only.
+    """
+    if priority <= 0:
+        return False
+    try:
+        tids = [int(t) for t in os.listdir('/proc/self/task')]
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        logger.warning(f'realtime.priority = {priority}: SCHED_FIFO refused ({e}); normal scheduling')
+        return False
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)   # PR_SET_TIMERSLACK, 1 ns
+    except (OSError, AttributeError):
+        pass
+    logger.info(f'SCHED_FIFO priority {priority} on {len(tids)} threads')
+    return True
+
+
+class ProcessPriority:
+    """Context manager: SCHED_FIFO ``priority`` on every thread of this process, normal scheduling after.
+
+    For a process that only collects (the experiment runner during a realtime run), so that its middleware
+    threads are not starved by the node processes running under SCHED_FIFO. ``priority`` 0: no change.
+    """
+
+    def __init__(self, priority: int) -> None:
+        self.priority = priority
+        self._tids: list[int] = []
+
+    def __enter__(self) -> ProcessPriority:
+        if self.priority > 0:
+            try:
+                for t in os.listdir('/proc/self/task'):
+                    os.sched_setscheduler(int(t), os.SCHED_FIFO, os.sched_param(self.priority))
+                    self._tids.append(int(t))
+            except (OSError, AttributeError):
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for tid in [int(t) for t in os.listdir('/proc/self/task')] if self._tids else []:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
 
 
 def combine_tables(node_name: str, *tables: ParamTable | Iterable[ParamSpec]) -> ParamTable:

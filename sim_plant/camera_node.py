@@ -49,7 +49,9 @@ from dual_space_controller.ros_common import (
     mode_spec,
     parameter_updates,
     point_values,
+    priority_spec,
     run_node,
+    set_realtime_priority,
     stamp_ns,
     steady_clock,
 )
@@ -58,6 +60,7 @@ from sim_plant.params import CAMERA_PARAMS
 
 CAMERA_NODE_PARAMS = [
     mode_spec(),
+    priority_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
               'before the camera takes marker messages', min=0, read_only=True),
 ]
@@ -94,6 +97,7 @@ class CameraNode(Node):
             self._capture_timer = self.create_timer(1.0 / self.camera.frame_rate, self._capture)
             self._publish_timer: Any = None
             self._offset_timer: Any = None
+            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
 
     # -- parameters -----------------------------------------------------------------------------------------
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:

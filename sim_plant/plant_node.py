@@ -23,9 +23,13 @@ Modes (parameter ``mode``)
     ``realtime``: step on the wall clock every control_period: at each deadline the latest command is applied
     over the period that just ended (ZOH), then the new state is published, stamped with the deadline's
     system time. A deadline reached more than one period late integrates the skipped periods with the held
-    command (the world does not wait) and publishes the latest state only. Loop statistics (late and skipped
-    periods, commands missing at a deadline, state-to-command latency measured at the plant) are logged at
-    the end and written to ``stats_file`` as JSON if set.
+    command (the world does not wait) and publishes the latest state only. Loop statistics are logged at the
+    end and written to ``stats_file`` as JSON if set: late and skipped periods; commands missing at a
+    deadline (the previous state had no answer yet, so the hold kept an older torque); with
+    ``realtime.measure_latency``, the state-to-command latency from publishing state k to receiving the answer
+    to k at the plant. Commands carry no stamp (the ros2_control convention), so the answer is recognized by
+    the ``/controller/controller_state`` message the controller publishes right after each command, whose
+    stamp is that of the state answered: the latency is taken at the last command arrival before that echo.
 
 Start-up
     The plant starts stepping only when ``/joint_states`` and the marker topic each have at least
@@ -43,6 +47,7 @@ Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=loc
 from __future__ import annotations
 
 import json
+import struct
 import sys
 import time
 from collections.abc import Sequence
@@ -67,6 +72,7 @@ from dual_space_controller.ros_common import (
     LOOP_QOS,
     TOPIC_CLOCK,
     TOPIC_COMMANDS,
+    TOPIC_CONTROLLER_STATE,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER,
     JointStateWriter,
@@ -77,7 +83,9 @@ from dual_space_controller.ros_common import (
     mode_spec,
     parameter_updates,
     period_ns,
+    priority_spec,
     run_node,
+    set_realtime_priority,
     time_msg,
 )
 from sim_plant.params import PLANT_PARAMS
@@ -86,6 +94,7 @@ from sim_plant.plant import ScaraPlant
 #: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
 PLANT_NODE_PARAMS = [
     mode_spec(),
+    priority_spec(),
     ParamSpec('duration', 'double', 0.0, 'simulated (lockstep) or wall-clock (realtime) time to run, then '
               'exit 0; 0: run until stopped', 's', min=0.0, read_only=True),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions /joint_states and the marker topic '
@@ -98,6 +107,8 @@ PLANT_NODE_PARAMS = [
               "'': do not write", read_only=True),
     ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
               'this after its deadline counts as missed', 's', min=0.0, read_only=True),
+    ParamSpec('realtime.measure_latency', 'bool', False, 'realtime: measure the state-to-command latency from '
+              "the controller's controller_state echo (one more subscription)", read_only=True),
     ParamSpec('realtime.spin_window', 'double', 0.0002, 'realtime, own process: wait for commands until this long '
               'before a deadline, then spin the executor without blocking', 's', min=0.0, read_only=True),
 ]
@@ -176,8 +187,15 @@ class PlantNode(Node):
         self.started = False
         self.done = False
         self.failure: str | None = None
-        self._answered = True            # realtime: the last published state has its command
-        self._t_pub_ns = 0               # realtime: perf_counter_ns at the last publish
+        # realtime: perf_counter_ns of each published state k, until the controller's echo of k arrives
+        self._pub_times: dict[int, int] = {}
+        self._last_cmd_ns = 0            # perf_counter_ns of the last command arrival
+        self._cmd_since_pub = False      # a command arrived since the last publication
+        self._stamp0 = 0
+        self.echo_sub: Any = None
+        if not self.lockstep and v['realtime.measure_latency']:
+            self.echo_sub = self.create_subscription(JointState, TOPIC_CONTROLLER_STATE, self._on_echo, LOOP_QOS,
+                                                     raw=True)
         self._last_cmd_time = 0.0
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -187,7 +205,6 @@ class PlantNode(Node):
 
     # -- callbacks: store, then let the update step run ----------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
-        t_recv = time.perf_counter_ns()
         tau = command_values(msg)
         if tau.shape != (self.plant.n,) or not np.isfinite(tau).all():
             self.rejected_commands += 1
@@ -197,9 +214,24 @@ class PlantNode(Node):
         self._new_command = tau
         if self.lockstep:
             self._lockstep_update()
-        elif not self._answered:
-            self._answered = True
-            self.stats.latency_ns.append(t_recv - self._t_pub_ns)
+        else:
+            self._cmd_since_pub = True
+            self._last_cmd_ns = time.perf_counter_ns()
+
+    def _on_echo(self, raw: bytes) -> None:
+        """Realtime latency probe: the controller_state the controller publishes right after each command.
+
+        Commands carry no stamp (ros2_control convention); controller_state's header carries the stamp of the
+        joint state answered. Only its stamp is read from the CDR bytes (after the 4-byte encapsulation).
+        """
+        t_recv = time.perf_counter_ns()
+        sec, nsec = struct.unpack_from('<iI', raw, 4)
+        k = (sec * 1_000_000_000 + nsec - self._stamp0) // self.dt_ns
+        t_pub = self._pub_times.pop(k, None)
+        if t_pub is not None:
+            # the command was published just before its echo: its arrival is the last command arrival
+            t_cmd = self._last_cmd_ns if self._last_cmd_ns > t_pub else t_recv
+            self.stats.latency_ns.append(t_cmd - t_pub)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         updates, error = parameter_updates(NODE_TABLE, params)
@@ -293,6 +325,8 @@ class PlantNode(Node):
             return 0
         self.get_logger().info(f'{self.mode}: stepping at dt = {self.dt} s'
                                + (f' for {self.duration} s' if self.duration > 0 else ''))
+        if not self.lockstep:
+            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
         status = self._run_lockstep(executor) if self.lockstep else self._run_realtime(executor)
         if self.rejected_commands:
             self.get_logger().warning(f'{self.rejected_commands} commands rejected')
@@ -330,7 +364,7 @@ class PlantNode(Node):
         clock = self.get_clock()
         end_k = round(self.duration / self.dt) if self.duration > 0 else -1
         t0 = time.monotonic_ns()
-        stamp0 = clock.now().nanoseconds
+        stamp0 = self._stamp0 = clock.now().nanoseconds
         k = 0
         self.started = True
         while ctx.ok():
@@ -350,7 +384,7 @@ class PlantNode(Node):
                     return 0
             now = time.monotonic_ns()
             if k > 0:
-                if not self._answered:
+                if not self._cmd_since_pub:
                     stats.missing_commands += 1
                 behind = (now - deadline) // dt_ns     # whole periods the loop is late: integrate them silently
                 self._step_realtime()
@@ -364,8 +398,10 @@ class PlantNode(Node):
                 if late > stats.late_threshold_ns:
                     stats.late += 1
             stats.periods += 1
-            self._answered = False
-            self._t_pub_ns = time.perf_counter_ns()
+            self._cmd_since_pub = False
+            if self.echo_sub is not None:
+                self._pub_times[k] = time.perf_counter_ns()
+                self._pub_times.pop(k - 200, None)    # never answered: forget it
             self._publish_state(stamp0 + k * dt_ns)
             if end_k >= 0 and k >= end_k:
                 break
