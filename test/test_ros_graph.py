@@ -57,15 +57,15 @@ def offline_line() -> object:
 def max_abs_difference(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> tuple[float, str]:
     """Largest |a - b| over every column (NaN must match NaN); the column where it occurs."""
     assert list(a) == list(b), 'the two time series have different columns'
-    worst, where = 0.0, ''
+    worst, where = 0.0, 'every column equal'
     for c in a:
         x, y = a[c], b[c]
         assert x.shape == y.shape, f'{c}: {x.shape} rows vs {y.shape}'
         nan_x, nan_y = np.isnan(x), np.isnan(y)
         assert np.array_equal(nan_x, nan_y), f'{c}: NaN at different steps'
         d = float(np.max(np.abs(x[~nan_x] - y[~nan_y]), initial=0.0))
-        if d > worst or not where:
-            worst, where = max(worst, d), c if d >= worst else where
+        if d > worst:
+            worst, where = d, c
     return worst, where
 
 
@@ -225,4 +225,41 @@ def test_runtime_gain_change_takes_effect_and_invalid_ones_are_refused(ros_domai
             ex.remove_node(n)
             n.destroy_node()
         ex.shutdown()
+        try_shutdown(context=ctx)
+
+
+def test_plant_and_camera_parameters_are_validated_at_run_time(ros_domain, no_leftover_processes):
+    """The world's nodes: a change is checked against the core's rules; accepted ones apply at the next step."""
+    from sim_plant.camera_node import CameraNode
+    from sim_plant.plant_node import PlantNode
+
+    files = scenario_files('line')
+    ctx = Context()
+    rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
+    nodes: list[Node] = []
+    try:
+        plant = PlantNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
+        camera = CameraNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
+        nodes = [plant, camera]
+        r = plant.set_parameters([Parameter('torque_limit', value=[5.0])])[0]
+        assert not r.successful and "parameter 'torque_limit'" in r.reason and '2 elements' in r.reason, r.reason
+        r = plant.set_parameters([Parameter('control_period', value=0.002)])[0]
+        assert not r.successful and 'read-only' in r.reason, r.reason
+        r = plant.set_parameters([Parameter('torque_limit', value=[5.0, 2.0])])[0]
+        assert r.successful, r.reason
+        assert plant.plant.torque_limit.tolist() == [20.0, 10.0], 'applied only at the top of the next step'
+        plant.started = True
+        plant._new_command = np.array([100.0, -100.0])
+        plant._lockstep_update()                       # one step: the new plant, the saturated torque
+        assert plant.plant.torque_limit.tolist() == [5.0, 2.0]
+        assert plant.plant.applied_effort.tolist() == [5.0, -2.0]
+        r = camera.set_parameters([Parameter('noise_std', value=-1.0)])[0]
+        assert not r.successful and 'noise_std' in r.reason, r.reason
+        r = camera.set_parameters([Parameter('latency', value=0.002)])[0]
+        assert r.successful, r.reason
+        camera._apply_pending_parameters()
+        assert camera.camera.latency == 0.002
+    finally:
+        for n in nodes:
+            n.destroy_node()
         try_shutdown(context=ctx)
