@@ -20,7 +20,9 @@ Modes (parameter ``mode``)
     element (the k-th joint state with the k-th image message), at t = k * control_period with k from the
     joint state's stamp (k * dt as a float, exactly as the offline loop). Uses sim time.
     ``realtime``: one control step per joint state, with the latest image message (NaN before the first);
-    t = time since the first joint state. The state vector is published every ``state_publish_every``-th
+    t = time since the first joint state. The image's capture time (its stamp, in the same time base) goes to
+    the core, which treats an image older than ``image_timeout`` as not visible and, with
+    ``latency_compensation``, moves it to the present. The state vector is published every ``state_publish_every``-th
     step.
 
 Start-up: the joint-state subscription is created only when the command topic has ``wait_for_subscribers``
@@ -67,6 +69,7 @@ Run: ``controller --ros-args --params-file config/controller.yaml -p mode:=realt
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -135,33 +138,56 @@ NODE_TABLE = combine_tables('controller', CONTROLLER_PARAMS, CONTROLLER_NODE_PAR
 QUEUE_ALARM = 10 * LOOP_DEPTH
 
 
-def state_vector_names(n: int, m: int, p: int, n_theta: int) -> list[str]:
-    """Field names of ``/controller/controller_state`` (see the module's index table)."""
-    def vec(name: str, k: int) -> list[str]:
-        return [f'{name}[{i}]' for i in range(k)]
-
-    names = ['phase', 'in_image_region', 'in_cartesian_region', 'running', 'visible', 't', 'clock_tau', 't_r',
-             't_v', 'image_error', 'V_hat', 'P_c', 'P_r', 'rejected_joint_states', 'input_age']
-    names += vec('x', 2 * m) + vec('x_d', 2 * m) + vec('x_d_dot', 2 * m) + vec('dxi_h', 2 * m)
-    names += vec('dxi_l', 2 * m) + vec('f_h', m) + vec('deps_r', p) + vec('r', p) + vec('s', n)
-    names += vec('q_dot_r', n) + vec('tau', n) + vec('tau_raw', n) + vec('theta_hat', n_theta)
-    names += vec('theta_dot', n_theta)
-    return names
+#: The fields of the vector that come from the node, not from :class:`StepOutput` (in this order).
+NODE_FIELDS = ('t', 'clock_tau', 't_r', 't_v', 'in_cartesian_region', 'rejected_joint_states', 'input_age')
 
 
-def state_vector_values(t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
-                        out: StepOutput, rejected: int, input_age: float = 0.0) -> list[float]:
-    """Values in the order of :func:`state_vector_names` (``state``: before the step)."""
-    nan = math.nan
-    clk = new_state.clock
-    vals = [float(out.phase), float(out.in_image_region), float(not out.deps_r.any()), float(out.running),
-            float(out.visible), t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
-            nan if new_state.t_v is None else new_state.t_v, out.image_error, out.V_hat, out.P_c, out.P_r,
-            float(rejected), input_age]
-    for a in (x, out.x_d, out.x_d_dot, out.dxi_h, out.dxi_l, out.f_h, out.deps_r, out.r, out.s, out.q_dot_r,
-              out.tau, out.tau_raw, state.theta_hat, out.theta_dot):
-        vals += a.tolist()
-    return vals
+class StateVector:
+    """The layout of ``/controller/controller_state``: fixed at the first step (see the module's index table).
+
+    After :data:`NODE_FIELDS`, ``x[...]`` (the measurement given to the step) and ``theta_hat[...]`` (the
+    estimate used), every field of :class:`StepOutput` in its order: scalars by name (booleans 0/1, the phase
+    as its number), 1-D arrays as ``name[i]``; 2-D arrays (Y_d) are left out; an optional array that is None
+    is NaN. New fields of the core appear without a change here.
+    """
+
+    def __init__(self, x: np.ndarray, theta_hat: np.ndarray, out: StepOutput) -> None:
+        self.names: list[str] = list(NODE_FIELDS)
+        self.names += [f'x[{i}]' for i in range(x.shape[0])] + [f'theta_hat[{i}]' for i in range(theta_hat.shape[0])]
+        self.fields: list[tuple[str, int]] = []       # (name, 0 for a scalar / size of a vector)
+        for f in dataclasses.fields(out):
+            v = getattr(out, f.name)
+            if v is None:
+                size = x.shape[0]          # the optional arrays are measurement-like (x_used)
+            elif isinstance(v, np.ndarray | list | tuple):
+                a = np.asarray(v)
+                if a.ndim != 1:
+                    continue
+                size = a.shape[0]
+            else:
+                size = 0
+            self.fields.append((f.name, size))
+            self.names += [f.name] if size == 0 else [f'{f.name}[{i}]' for i in range(size)]
+
+    def values(self, t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
+               out: StepOutput, rejected: int, input_age: float) -> list[float]:
+        """Values in the order of :attr:`names` (``state``: before the step, ``new_state``: after)."""
+        nan = math.nan
+        clk = new_state.clock
+        vals = [t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
+                nan if new_state.t_v is None else new_state.t_v, float(not np.asarray(out.deps_r).any()),
+                float(rejected), input_age]
+        vals += x.tolist()
+        vals += state.theta_hat.tolist()
+        for name, size in self.fields:
+            v = getattr(out, name)
+            if size == 0:
+                vals.append(float(v))
+            elif v is None:
+                vals += [nan] * size
+            else:
+                vals += np.asarray(v, dtype=np.float64).tolist()
+        return vals
 
 
 class ControllerNode(Node):
@@ -181,11 +207,11 @@ class ControllerNode(Node):
         self.dt_ns = period_ns(cfg.dt)
         self.order = JointOrder(cfg.values['joint_names'])
         self.state = self.core.initial_state()
-        self.names = state_vector_names(cfg.n, cfg.m, self.core.kin.p, cfg.theta_hat0.shape[0])
+        self.layout: StateVector | None = None          # fixed at the first step
         self._nan_x = np.full(2 * cfg.m, math.nan)
 
         self._cmd_writer = CommandWriter(cfg.n)
-        self._state_writer = NamedVectorWriter(self.names)
+        self._state_writer: NamedVectorWriter | None = None
         self._desired_writer = ImagePointsWriter(cfg.m)
         self.cmd_pub = self.create_publisher(Float64MultiArray, TOPIC_COMMANDS, LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, DIAGNOSTICS_QOS)
@@ -195,8 +221,8 @@ class ControllerNode(Node):
 
         # inputs stored by the callbacks
         self._js_queue: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
-        self._img_queue: deque[np.ndarray] = deque()
-        self._latest_x = self._nan_x
+        self._img_queue: deque[tuple[np.ndarray, int | None]] = deque()   # x (V), capture stamp (ns) or None
+        self._latest_img: tuple[np.ndarray, int | None] = (self._nan_x, None)
         self._t0_ns: int | None = None
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
@@ -260,20 +286,24 @@ class ControllerNode(Node):
             self.get_logger().warning(f'image points rejected: need {self._nan_x.shape[0] // 2} points, got '
                                       f'{x.shape[0] // 2}', throttle_duration_sec=1.0)
             x = self._nan_x
+        # an empty frame_id: the camera has no frame yet (no capture time); see sim_plant.camera_node
+        img = (x, stamp_ns(msg.header.stamp) if msg.header.frame_id else None)
         if self.lockstep:
-            self._img_queue.append(x)
+            self._img_queue.append(img)
             self._update()
         else:
-            self._latest_x = x
+            self._latest_img = img
 
     # -- the update step ------------------------------------------------------------------------------------
     def _update(self) -> None:
         if self.lockstep:
+            dt = self.core.cfg.dt
             while self._js_queue and self._img_queue:
                 stamp, q, v = self._js_queue.popleft()
-                x = self._img_queue.popleft()
-                k = round(stamp / self.dt_ns)
-                self._cycle(stamp, k * self.core.cfg.dt, q, v, x, publish_state=True)
+                x, x_ns = self._img_queue.popleft()
+                # times as the offline loop computes them: k * dt (captures happen at control steps)
+                x_stamp = None if x_ns is None else round(x_ns / self.dt_ns) * dt
+                self._cycle(stamp, round(stamp / self.dt_ns) * dt, q, v, x, x_stamp, publish_state=True)
             if not self._alarmed and max(len(self._js_queue), len(self._img_queue)) > QUEUE_ALARM:
                 self._alarmed = True
                 self.get_logger().error(f'lockstep: {len(self._js_queue)} joint states and {len(self._img_queue)} '
@@ -284,23 +314,28 @@ class ControllerNode(Node):
                 if self._t0_ns is None:
                     self._t0_ns = stamp
                 every = int(self.values['state_publish_every'])
-                self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, self._latest_x,
+                x, x_ns = self._latest_img
+                x_stamp = None if x_ns is None else (x_ns - self._t0_ns) * 1e-9
+                self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, x, x_stamp,
                             publish_state=self.steps % every == 0)
 
-    def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, *,
-               publish_state: bool) -> None:
-        """One control cycle: parameters, core step, outputs."""
+    def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, x_stamp: float | None,
+               *, publish_state: bool) -> None:
+        """One control cycle: parameters, core step (``x_stamp``: capture time of x, s), outputs."""
         if self._pending_cfg is not None:
             self.core.set_config(self._pending_cfg)
             self._pending_cfg = None
             self.get_logger().info('new gains applied')
         state = self.state
-        tau, new_state, out = self.core.step(state, t, q, v, x)
+        tau, new_state, out = self.core.step(state, t, q, v, x, x_stamp)
         self.cmd_pub.publish(self._cmd_writer.fill(tau))
         if publish_state:   # diagnostics: only serialized when someone listens
             if self.state_pub.get_subscription_count():
                 age = 0.0 if self.lockstep else (time.time_ns() - stamp) * 1e-9
-                self.state_pub.publish(self._state_writer.fill(stamp, state_vector_values(
+                if self.layout is None or self._state_writer is None:
+                    self.layout = StateVector(x, state.theta_hat, out)
+                    self._state_writer = NamedVectorWriter(self.layout.names)
+                self.state_pub.publish(self._state_writer.fill(stamp, self.layout.values(
                     t, x, state, new_state, out, self.rejected_joint_states, age)))
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import itertools
 import json
 import math
@@ -282,6 +283,33 @@ def _field_slices(names: Sequence[str]) -> dict[str, slice | int]:
     return out
 
 
+def _step_output(f: Mapping[str, slice | int], vec: np.ndarray) -> Any:
+    """A :class:`~dual_space_controller.core.StepOutput` from one controller_state vector (layout ``f``).
+
+    Every field of StepOutput that the vector carries is taken from it (booleans from 0/1, the phase from its
+    number); a field it does not carry keeps its default, or is empty if it has none (Y_d, which is not
+    published).
+    """
+    from dual_space_controller.core import Phase, StepOutput
+
+    kw: dict[str, Any] = {}
+    for fld in dataclasses.fields(StepOutput):
+        idx = f.get(fld.name)
+        if idx is None:
+            if fld.default is dataclasses.MISSING and fld.default_factory is dataclasses.MISSING:
+                kw[fld.name] = np.zeros((0, 0)) if fld.name == 'Y_d' else np.zeros(0)
+            continue
+        if isinstance(idx, slice):
+            kw[fld.name] = np.asarray(vec[idx], dtype=np.float64)
+        elif fld.name == 'phase':
+            kw[fld.name] = Phase(int(vec[idx]))
+        elif str(fld.type).startswith('bool'):
+            kw[fld.name] = bool(vec[idx] > 0.5)
+        else:
+            kw[fld.name] = float(vec[idx])
+    return StepOutput(**kw)
+
+
 def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The time series (``timeseries_columns``) and meta from a recording; rows where every input is known.
 
@@ -292,7 +320,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
     import pinocchio as pin
 
     from dual_space_controller.controller_params import build_config
-    from dual_space_controller.core import DualSpaceController, Phase, StepOutput, lyapunov
+    from dual_space_controller.core import DualSpaceController, lyapunov
     from dual_space_controller.metrics import run_meta
     from dual_space_controller.offline import row_from_step, timeseries_columns
     from dual_space_controller.ros_common import period_ns
@@ -318,7 +346,6 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
     t0 = js_stamps[0] if js_stamps else 0
     cols = timeseries_columns(cfg.n, cfg.m, cfg.theta_hat0.shape[0])
     rows: list[list[float]] = []
-    empty = np.zeros(0)
     for stamp, vec in rec.states:
         nxt = next_stamp.get(stamp)
         if stamp not in js or nxt is None or stamp not in rec.markers:
@@ -330,14 +357,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
         def g(name: str, vec: np.ndarray = vec) -> np.ndarray:
             return np.asarray(vec[f[name]], dtype=np.float64)
 
-        sc = {k: float(vec[i]) for k, i in f.items() if isinstance(i, int)}
-        out = StepOutput(
-            tau=g('tau'), tau_raw=g('tau_raw'), phase=Phase(int(sc['phase'])), visible=sc['visible'] > 0.5,
-            in_image_region=sc['in_image_region'] > 0.5, running=sc['running'] > 0.5, r=g('r'), x_d=g('x_d'),
-            x_d_dot=g('x_d_dot'), x_a_dot=empty, dxi_h=g('dxi_h'), dxi_l=g('dxi_l'), deps_r=g('deps_r'),
-            f_h=g('f_h'), s=g('s'), q_dot_r=g('q_dot_r'), q_ddot_r=empty, Y_d=np.zeros((0, 0)),
-            theta_dot=g('theta_dot'), P_c=sc['P_c'], P_r=sc['P_r'], V_hat=sc['V_hat'],
-            image_error=sc['image_error'])
+        out = _step_output(f, vec)
         theta_hat = g('theta_hat')
         kinetic = pin.computeKineticEnergy(plant.model, data, q, out.s)
         V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - theta_true, cfg.L_d)

@@ -491,13 +491,18 @@ class ImagePointsWriter:
     """One reused ``geometry_msgs/PoseArray`` of m image points (see :func:`image_points_msg`)."""
 
     def __init__(self, m: int, frame: str = FRAME_IMAGE) -> None:
+        self.frame = frame
         self.msg = image_points_msg(0, np.zeros(2 * m), frame)
         self._points = [p.position for p in self.msg.poses]
 
-    def fill(self, stamp: int, values: Array) -> PoseArray:
-        """The message with a new stamp (ns) and (x_h, x_v) per point (V, NaN = not visible)."""
+    def fill(self, stamp: int, values: Array, *, no_frame: bool = False) -> PoseArray:
+        """The message with a new stamp (ns) and (x_h, x_v) per point (V, NaN = not visible).
+
+        ``no_frame``: the camera has no frame yet: an empty frame_id (no capture time; values NaN).
+        """
         m = self.msg
         m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        m.header.frame_id = '' if no_frame else self.frame
         vals = values.tolist()
         for i, p in enumerate(self._points):
             p.x, p.y = vals[2 * i], vals[2 * i + 1]

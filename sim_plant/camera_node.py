@@ -10,9 +10,10 @@ Topics
 
 Modes (parameter ``mode``)
     ``lockstep``: exactly one PoseArray per marker message: ``update(t_k, r)``, ``latest(t_k)`` (as the offline
-    loop does; t_k from the marker's stamp), the frame's values, or NaN with the marker's stamp if no frame
-    is available yet. The marker subscription is created only once the image topic has
-    ``wait_for_subscribers`` matched subscriptions, so the first frame is never lost.
+    loop does; t_k from the marker's stamp), the frame's values, or, if no frame is available yet (latency),
+    NaN with the marker's stamp and an empty frame_id (there is no capture time). The marker subscription is
+    created only once the image topic has ``wait_for_subscribers`` matched subscriptions, so the first frame
+    is never lost.
     ``realtime``: frames are captured on a timer at ``frame_rate`` from the latest marker position (none yet:
     no frame), with the camera's seeded noise, and each frame is published individually when
     ``capture_time + latency`` is reached (a second timer at the frame rate, offset by the latency).
@@ -136,7 +137,7 @@ class CameraNode(Node):
         self.camera.update(t, point_values(msg))
         frame = self.camera.latest(t)
         if frame is None:
-            self.image_pub.publish(self._writer.fill(stamp, self._nan))
+            self.image_pub.publish(self._writer.fill(stamp, self._nan, no_frame=True))
         else:
             self.image_pub.publish(self._writer.fill(round(frame.capture_time * 1e9), frame.values))
         self.frames_published += 1

@@ -49,9 +49,20 @@ LOCKSTEP_TOL = 0.0
 TORQUE_TOL = 1e-12
 
 
-@functools.lru_cache(maxsize=1)
-def offline_line() -> object:
-    return run_offline(load_scenario('line'), DURATION)
+@functools.lru_cache(maxsize=2)
+def offline_line(extra: tuple[str, ...] = ()) -> object:
+    return run_offline(load_scenario('line', list(extra)), DURATION)
+
+
+#: A camera with 3 ms latency and the controller compensating it: the first frames are "no frame yet" messages,
+#: the capture times reach the core's stale-image check and its encoder history.
+LATENCY_YAML = """psd_camera:
+  ros__parameters:
+    latency: 0.003
+controller:
+  ros__parameters:
+    latency_compensation: true
+"""
 
 
 def max_abs_difference(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> tuple[float, str]:
@@ -69,9 +80,9 @@ def max_abs_difference(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> tu
     return worst, where
 
 
-def _check_equal_to_offline(res: object, label: str) -> None:
+def _check_equal_to_offline(res: object, label: str, extra: tuple[str, ...] = ()) -> None:
     assert res.status == 0, res.errors
-    off = offline_line()
+    off = offline_line(extra)
     diff, col = max_abs_difference(off.table, res.table)
     print(f'{label}: {res.table["t"].shape[0]} steps, largest |lockstep - offline| over every column = {diff!r} '
           f'({col}); t_v = {res.metrics["t_v"]} s, t_r = {res.metrics["t_r"]} s, '
@@ -85,9 +96,14 @@ def _check_equal_to_offline(res: object, label: str) -> None:
     assert m['messages']['image_points'] == m['messages']['joint_states']  # one frame per marker message
 
 
-def test_lockstep_in_process_equals_offline(ros_domain, no_leftover_processes, tmp_path):
-    res = run_experiment(load_scenario('line'), 'lockstep', DURATION, tmp_path, in_process=True)
-    _check_equal_to_offline(res, 'lockstep in-process')
+@pytest.mark.parametrize('variant', ['default', 'camera_latency'])
+def test_lockstep_in_process_equals_offline(ros_domain, no_leftover_processes, tmp_path, variant):
+    extra: tuple[str, ...] = ()
+    if variant == 'camera_latency':
+        (tmp_path / 'latency.yaml').write_text(LATENCY_YAML)
+        extra = (str(tmp_path / 'latency.yaml'),)
+    res = run_experiment(load_scenario('line', list(extra)), 'lockstep', DURATION, tmp_path / 'run', in_process=True)
+    _check_equal_to_offline(res, f'lockstep in-process ({variant})', extra)
 
 
 def test_lockstep_multi_process_equals_offline(ros_domain, no_leftover_processes, tmp_path):
