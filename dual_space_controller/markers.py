@@ -1,0 +1,99 @@
+"""visualization_msgs markers of a run, for RViz and Foxglove (message construction only, no rclpy).
+
+Two frames:
+
+- ``base_link`` (the robot's base, m): the camera's field of view on the plane (the image region's boundary
+  mapped through the controller's camera calibration), the Cartesian region, the desired path (x_d mapped
+  the same way) and the end effector's path (from the controller's kinematics).
+- ``psd_image`` (the image plane, x = x_h, y = x_v, in V drawn as m): the image region (field of view), the
+  desired image path, the measured image path, and the current x and x_d.
+
+Namespaces: ``fov``, ``cartesian_region``, ``desired_path``, ``ee_path`` (base_link); ``image_region``,
+``desired_image_path``, ``image_path``, ``image_point``, ``desired_image_point`` (psd_image).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+BASE_FRAME = 'base_link'
+IMAGE_FRAME = 'psd_image'
+
+_COLORS = {
+    'fov': (1.0, 0.2, 0.2, 0.9), 'cartesian_region': (0.1, 0.7, 0.1, 0.9), 'desired_path': (0.8, 0.1, 0.8, 0.8),
+    'ee_path': (0.1, 0.3, 1.0, 1.0), 'image_region': (1.0, 0.2, 0.2, 0.9),
+    'desired_image_path': (0.8, 0.1, 0.8, 0.8), 'image_path': (0.1, 0.3, 1.0, 1.0),
+    'image_point': (0.1, 0.3, 1.0, 1.0), 'desired_image_point': (0.8, 0.1, 0.8, 1.0),
+}
+
+
+def _marker(ns: str, frame: str, stamp: Any, kind: int, points: Iterable[Sequence[float]], *, width: float,
+            mid: int = 0) -> Any:
+    from geometry_msgs.msg import Point
+    from visualization_msgs.msg import Marker
+
+    m = Marker()
+    m.header.frame_id = frame
+    m.header.stamp = stamp
+    m.ns = ns
+    m.id = mid
+    m.type = kind
+    m.action = Marker.ADD
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = width
+    m.color.r, m.color.g, m.color.b, m.color.a = _COLORS[ns]
+    m.frame_locked = True
+    m.points = [Point(x=float(p[0]), y=float(p[1]), z=0.0) for p in points]
+    return m
+
+
+def _rectangle(lo: Sequence[float], hi: Sequence[float], n: int = 1) -> list[list[float]]:
+    s = np.linspace(0.0, 1.0, n + 1)
+    (x0, y0), (x1, y1) = lo, hi
+    pts = [[x0 + (x1 - x0) * a, y0] for a in s] + [[x1, y0 + (y1 - y0) * a] for a in s[1:]]
+    pts += [[x1 - (x1 - x0) * a, y1] for a in s[1:]] + [[x0, y1 - (y1 - y0) * a] for a in s[1:]]
+    return pts
+
+
+def static_markers(cfg: Any, stamp: Any, horizon_samples: int = 400) -> Any:
+    """The markers that do not change during a run (regions, field of view, desired paths) of point 0."""
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from dual_space_controller.trajectory import sample
+
+    cam = cfg.camera.cameras[0]
+    lower, upper = cfg.lower[:2].tolist(), cfg.upper[:2].tolist()
+    img_rect = _rectangle(lower, upper, 20)
+    arr = MarkerArray()
+    ms = arr.markers
+    ms.append(_marker('image_region', IMAGE_FRAME, stamp, Marker.LINE_STRIP, img_rect, width=0.001))
+    ms.append(_marker('fov', BASE_FRAME, stamp, Marker.LINE_STRIP, [cam.inverse(np.array(p)) for p in img_rect],
+                      width=0.002))
+    c, w = cfg.r_c, cfg.r_w
+    ms.append(_marker('cartesian_region', BASE_FRAME, stamp, Marker.LINE_STRIP,
+                      _rectangle((c - w).tolist(), (c + w).tolist()), width=0.002))
+    horizon = float(cfg.values['trajectory.horizon'])
+    xs = sample(cfg.trajectory, horizon, step=max(horizon / horizon_samples, 1e-3))[:, :2]
+    ms.append(_marker('desired_image_path', IMAGE_FRAME, stamp, Marker.LINE_STRIP, xs, width=0.0006))
+    ms.append(_marker('desired_path', BASE_FRAME, stamp, Marker.LINE_STRIP, [cam.inverse(x) for x in xs],
+                      width=0.001))
+    return arr
+
+
+def path_markers(stamp: Any, ee_path: Sequence[Sequence[float]], image_path: Sequence[Sequence[float]],
+                 x: Sequence[float] | None, x_d: Sequence[float]) -> Any:
+    """The markers that grow with the run: end-effector and image paths, current x and x_d (point 0)."""
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    arr = MarkerArray()
+    ms = arr.markers
+    ms.append(_marker('ee_path', BASE_FRAME, stamp, Marker.LINE_STRIP, ee_path, width=0.0015))
+    finite = [p for p in image_path if np.isfinite(p[0]) and np.isfinite(p[1])]
+    ms.append(_marker('image_path', IMAGE_FRAME, stamp, Marker.LINE_STRIP, finite, width=0.0006))
+    ms.append(_marker('desired_image_point', IMAGE_FRAME, stamp, Marker.SPHERE_LIST, [x_d[:2]], width=0.003))
+    pts = [x[:2]] if x is not None and np.isfinite(x[0]) and np.isfinite(x[1]) else []
+    ms.append(_marker('image_point', IMAGE_FRAME, stamp, Marker.SPHERE_LIST, pts, width=0.003))
+    return arr
