@@ -102,10 +102,11 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
 
-def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str], priority: int = 0) -> dict[str, Any]:
+def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str], priority: int = 0,
+              executor: str = 'events') -> dict[str, Any]:
     """The three nodes as processes (no collector); the plant's statistics."""
-    stats = run_dir / f'plant_stats_{mode}_{priority}.json'
-    specs = node_specs(scenario_files('line'), mode, duration, collect=(), priority=priority)
+    stats = run_dir / f'plant_stats_{mode}_{priority}_{executor}.json'
+    specs = node_specs(scenario_files('line'), mode, duration, collect=(), priority=priority, executor=executor)
     specs[-1].argv += ['-p', f'stats_file:={stats}']
     children = [start_child(s, run_dir, env) for s in specs]
     try:
@@ -117,8 +118,8 @@ def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str], pr
     return json.loads(stats.read_text())
 
 
-def run_in_process(duration: float, run_dir: Path) -> dict[str, Any]:
-    """The three nodes on one EventsExecutor in this process (lockstep, no collector)."""
+def run_in_process(duration: float, run_dir: Path, executor: str = 'events') -> dict[str, Any]:
+    """The three nodes on one executor in this process (lockstep, no collector)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
@@ -135,7 +136,7 @@ def run_in_process(duration: float, run_dir: Path) -> dict[str, Any]:
     p['scara_plant']['stats_file'] = str(stats)
     ctx = Context()
     rclpy.init(args=['bench', *ros_args(scenario_files('line'), {})], context=ctx)
-    ex = make_executor('events', context=ctx)
+    ex = make_executor(executor, context=ctx)
     nodes: list[Any] = []
     try:
         for cls, name in ((ControllerNode, 'controller'), (CameraNode, 'psd_camera'), (PlantNode, 'scara_plant')):
@@ -159,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--repeat', type=int, default=1, help='repeat the lockstep runs, report the median')
     ap.add_argument('--bare-round-trips', type=int, default=2000)
     ap.add_argument('--skip-lockstep', action='store_true')
+    ap.add_argument('--compare-single', action='store_true',
+                    help='also run the lockstep loop with the SingleThreadedExecutor')
     ap.add_argument('--skip-realtime', action='store_true')
     ap.add_argument('--priorities', type=int, nargs='+', default=[0, 20],
                     help='realtime runs, one per SCHED_FIFO priority (0: normal scheduling)')
@@ -175,6 +178,13 @@ def main(argv: list[str] | None = None) -> int:
                  for _ in range(args.repeat)]
         inproc = [run_in_process(args.lockstep_duration, run_dir)['steps_per_second'] for _ in range(args.repeat)]
         m, i = statistics.median(multi), statistics.median(inproc)
+        if args.compare_single:
+            ms = statistics.median(run_graph('lockstep', args.lockstep_duration, run_dir, env, executor='single')
+                                   ['steps_per_second'] for _ in range(args.repeat))
+            ins = statistics.median(run_in_process(args.lockstep_duration, run_dir, 'single')['steps_per_second']
+                                    for _ in range(args.repeat))
+            print(f'lockstep with SingleThreadedExecutor: 3 processes {ms:.0f} steps/s, in-process {ins:.0f} '
+                  f'steps/s (EventsExecutor below: {m / ms:.2f}x and {i / ins:.2f}x of these)')
         print(f'lockstep, 3 processes:   {m:7.0f} steps/s = {m / 1000:.2f}x real time at 1 kHz '
               f'(target >= {TARGET_LOCKSTEP_MULTI}x) {"ok" if m / 1000 >= TARGET_LOCKSTEP_MULTI else "MISSED"}')
         print(f'lockstep, in-process:    {i:7.0f} steps/s = {i / 1000:.2f}x real time at 1 kHz '

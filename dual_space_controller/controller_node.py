@@ -110,6 +110,7 @@ from dual_space_controller.ros_common import (
     NamedVectorWriter,
     combine_tables,
     declare_params,
+    executor_spec,
     image_values,
     mode_spec,
     parameter_updates,
@@ -123,6 +124,7 @@ from dual_space_controller.ros_common import (
 
 CONTROLLER_NODE_PARAMS = [
     mode_spec(),
+    executor_spec(),
     priority_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the command topic must have before '
               'the controller takes joint states', min=0, read_only=True),

@@ -131,7 +131,7 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
 
 
 def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[str] | None = None,
-                priority: int = 0) -> dict[str, dict[str, Any]]:
+                priority: int = 0, executor: str = 'events') -> dict[str, dict[str, Any]]:
     """The per-node ``-p`` overrides of a run (``priority``: realtime SCHED_FIFO priority, 0: none).
 
     ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
@@ -151,13 +151,16 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
             p['realtime.priority'] = priority
     if mode == 'realtime':
         out['scara_plant']['realtime.measure_latency'] = True
+    if executor != 'events':
+        for p in out.values():
+            p['executor'] = executor
     return out
 
 
 def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
-               collect: Sequence[str] | None = None, priority: int = 0) -> list[ChildSpec]:
+               collect: Sequence[str] | None = None, priority: int = 0, executor: str = 'events') -> list[ChildSpec]:
     """The three node processes of a run (plant last in the list: it starts the loop)."""
-    p = node_params(mode, duration, extra, collect, priority)
+    p = node_params(mode, duration, extra, collect, priority, executor)
     py = [sys.executable, '-m']
     return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),

@@ -107,6 +107,8 @@ CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Rel
 # ---------------------------------------------------------------------------------------------------------
 # Parameters
 
+EXECUTORS = ('events', 'single')
+
 _ROS_TYPES = {
     'bool': Parameter.Type.BOOL,
     'integer': Parameter.Type.INTEGER,
@@ -127,6 +129,14 @@ def mode_spec() -> ParamSpec:
                      'lockstep: sim time, the plant advances when the controller answered (deterministic, '
                      'equals the offline loop); realtime: wall clock, the plant steps at 1/control_period',
                      choices=MODES, read_only=True)
+
+
+def executor_spec() -> ParamSpec:
+    """The ``executor`` parameter of the node executables (which rclpy executor spins the process)."""
+    return ParamSpec('executor', 'string', 'events',
+                     'executor of the process: events (rclpy.experimental.EventsExecutor, measured 2-3x faster for '
+                     'the lockstep loop) or single (SingleThreadedExecutor); ignored when nodes share an executor',
+                     choices=EXECUTORS, read_only=True)
 
 
 def priority_spec() -> ParamSpec:
@@ -524,8 +534,6 @@ class CommandWriter:
 # ---------------------------------------------------------------------------------------------------------
 # Executors and main()
 
-EXECUTORS = ('events', 'single')
-
 
 def steady_clock() -> Clock:
     """A steady clock for timers that must run whatever the node's time source (start-up gates)."""
@@ -576,7 +584,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
              executor_kind: str = 'events') -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
 
-    ``factory()`` builds the node after ``rclpy.init(args)``. A node with a ``run(executor)`` method drives
+    ``factory()`` builds the node after ``rclpy.init(args)``; its ``executor`` parameter, if it has one,
+    chooses the executor (else ``executor_kind``). A node with a ``run(executor)`` method drives
     its own loop and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A
     ConfigError (or another DscError) from the constructor: error log naming the parameter, the same text
     on stderr, status 1.
@@ -596,6 +605,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
             rclpy.logging.get_logger(prog or 'dual_space_controller').error(str(e))
             print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
             return 1
+        if node.has_parameter('executor'):
+            executor_kind = str(node.get_parameter('executor').value)
         executor = make_executor(executor_kind)
         executor.add_node(node)
         runner = getattr(node, 'run', None)

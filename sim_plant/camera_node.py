@@ -47,6 +47,7 @@ from dual_space_controller.ros_common import (
     ImagePointsWriter,
     combine_tables,
     declare_params,
+    executor_spec,
     mode_spec,
     parameter_updates,
     point_values,
@@ -61,6 +62,7 @@ from sim_plant.params import CAMERA_PARAMS
 
 CAMERA_NODE_PARAMS = [
     mode_spec(),
+    executor_spec(),
     priority_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
               'before the camera takes marker messages', min=0, read_only=True),

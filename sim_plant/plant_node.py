@@ -80,6 +80,7 @@ from dual_space_controller.ros_common import (
     combine_tables,
     command_values,
     declare_params,
+    executor_spec,
     mode_spec,
     parameter_updates,
     period_ns,
@@ -94,6 +95,7 @@ from sim_plant.plant import ScaraPlant
 #: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
 PLANT_NODE_PARAMS = [
     mode_spec(),
+    executor_spec(),
     priority_spec(),
     ParamSpec('duration', 'double', 0.0, 'simulated (lockstep) or wall-clock (realtime) time to run, then '
               'exit 0; 0: run until stopped', 's', min=0.0, read_only=True),
