@@ -236,6 +236,15 @@ def test_runtime_gain_change_takes_effect_and_invalid_ones_are_refused(ros_domai
         assert got[2].integer_value == 20
         tau3, _ = step(2)
         np.testing.assert_array_equal(tau3, tau2)   # the refused changes did not reach the controller
+
+        # a joint state without a configured joint is rejected and counted; the node goes on
+        probe.js_pub.publish(joint_state_msg(3_000_000, ['joint1'], q[:1], v[:1], np.zeros(1)))
+        _spin_until(ex, lambda: ctrl.rejected_joint_states == 1)
+        tau4, _ = step(3)
+        assert len(probe.cmds) == 4
+        np.testing.assert_array_equal(tau4, tau2)
+        st = probe.states[3]
+        assert st.position[list(st.name).index('rejected_joint_states')] == 1.0
     finally:
         for n in nodes:
             ex.remove_node(n)
