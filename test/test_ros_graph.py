@@ -122,7 +122,7 @@ def test_realtime_reaches_the_cartesian_region_and_sees(ros_domain, no_leftover_
     m, rt = res.metrics, res.metrics['plant_loop']
     print(f"realtime 3 processes: t_v = {m['t_v']} s, t_r = {m['t_r']} s, {m['steps']} rows; plant: "
           f"{rt['periods']} periods, missed {rt['missed_share']:.3%}, latency median {rt['latency_median_ms']} ms, "
-          f"p99 {rt['latency_p99_ms']} ms")
+          f"p99 {rt['latency_p99_ms']} ms; received {m['messages']}")
     assert m['entered_image_region'] and m['reached_cartesian_region']
     assert m['t_v'] is not None and m['t_r'] is not None and 0 < m['t_v'] <= m['t_r'] < 4.0
     assert m['theta_hat_bounded']
