@@ -271,12 +271,15 @@ def resolve_config_path(value: str) -> Path:
 ROS_BUILTIN_PARAMS = frozenset({'use_sim_time', 'start_type_description_service'})
 
 
-def node_overrides(merged: Mapping[str, Mapping[str, Any]], table: ParamTable) -> dict[str, Any]:
+def node_overrides(merged: Mapping[str, Mapping[str, Any]], table: ParamTable,
+                   ignore: frozenset[str] = frozenset()) -> dict[str, Any]:
     """The validated parameters of ``table``'s node from merged files (its section strict, ``/**`` lenient).
 
     A name in the node's own section that the node does not have is a ConfigError (a typo must not pass
-    silently); ``/**`` entries apply only where the node has the parameter, as in ROS.
+    silently), unless it is in ``ignore`` (parameters of the ROS node that the core does not use);
+    ``/**`` entries apply only where the node has the parameter, as in ROS.
     """
-    own = {k: v for k, v in merged.get(table.node_name, {}).items() if k not in ROS_BUILTIN_PARAMS}
+    own = {k: v for k, v in merged.get(table.node_name, {}).items()
+           if k not in ROS_BUILTIN_PARAMS and k not in ignore}
     wild = {k: v for k, v in merged.get('/**', {}).items() if k in table}
     return table.validate(wild | own)

@@ -29,6 +29,17 @@ EXPERIMENT_PARAMS = ParamTable('experiment', [
 ])
 
 NODE_FILES = ('scara_plant.yaml', 'psd_camera.yaml', 'controller.yaml')
+
+#: Parameters that only the ROS nodes have (declared in their ``*_NODE_PARAMS``): accepted in parameter files
+#: and ignored by the offline tools. test_ros_package.py checks these sets against the node tables.
+ROS_ONLY_PARAMS: dict[str, frozenset[str]] = {
+    'scara_plant': frozenset({'mode', 'executor', 'realtime.priority', 'duration', 'wait_for_subscribers',
+                              'wait_timeout', 'step_timeout', 'stats_file', 'realtime.late_threshold',
+                              'realtime.measure_latency', 'realtime.spin_window'}),
+    'psd_camera': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers'}),
+    'controller': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers',
+                             'wait_for_state_subscribers', 'state_publish_every'}),
+}
 SCENARIOS = ('line', 'ellipse')   #: the paper's two experiments (config/scenarios has more)
 
 
@@ -80,8 +91,8 @@ def load_scenario(scenario: str | None, extra: Sequence[str | Path] = (),
     return Scenario(
         name=Path(scenario).stem if scenario else 'default',
         files=tuple(files),
-        plant=node_overrides(merged, PLANT_PARAMS),
-        camera=node_overrides(merged, CAMERA_PARAMS),
-        controller=node_overrides(merged, CONTROLLER_PARAMS),
+        plant=node_overrides(merged, PLANT_PARAMS, ROS_ONLY_PARAMS['scara_plant']),
+        camera=node_overrides(merged, CAMERA_PARAMS, ROS_ONLY_PARAMS['psd_camera']),
+        controller=node_overrides(merged, CONTROLLER_PARAMS, ROS_ONLY_PARAMS['controller']),
         experiment=node_overrides(merged, EXPERIMENT_PARAMS),
     )

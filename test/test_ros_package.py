@@ -75,3 +75,15 @@ def test_colcon_build_installs_a_ros_package_and_its_executables_run(ros_domain,
     assert r.returncode == 0, r.stderr[-3000:]
     d = json.loads(stats.read_text())
     assert d['mode'] == 'realtime' and d['periods'] + d['skipped_periods'] >= 150, d
+
+
+def test_ros_only_parameter_names_match_the_node_tables():
+    """scenario.ROS_ONLY_PARAMS (what the offline loader ignores) equals the nodes' ROS-only parameters."""
+    from dual_space_controller import controller_node
+    from dual_space_controller.scenario import ROS_ONLY_PARAMS
+    from sim_plant import camera_node, plant_node
+
+    for node, specs in (('controller', controller_node.CONTROLLER_NODE_PARAMS),
+                        ('scara_plant', plant_node.PLANT_NODE_PARAMS),
+                        ('psd_camera', camera_node.CAMERA_NODE_PARAMS)):
+        assert ROS_ONLY_PARAMS[node] == {s.name for s in specs}, node
