@@ -102,8 +102,11 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
 
     # Fig. 7 / 10: Cartesian path
     fig, ax = plt.subplots(figsize=(6, 5.5))
-    ax.plot(table['r_x'], table['r_y'], 'b-', lw=1.2, label='end effector r')
-    ax.plot(table['r_x'][0], table['r_y'][0], 'ko', label='start')
+    rx, ry, r_label = table['r_x'], table['r_y'], 'end effector r'
+    if not np.isfinite(rx).any() and 'r_hat_x' in table:     # no ground truth (a real robot's bag)
+        rx, ry, r_label = table['r_hat_x'], table['r_hat_y'], "end effector r (controller's kinematics)"
+    ax.plot(rx, ry, 'b-', lw=1.2, label=r_label)
+    ax.plot(rx[0], ry[0], 'ko', label='start')
     cr = meta.get('cartesian_region')
     if cr:
         (cx, cy), (wx, wy) = cr['center'], cr['half_width']
@@ -151,6 +154,12 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
         pad = 0.03
         ax.set_xlim(min(fov['h_min']) - pad, max(fov['h_max']) + pad)
         ax.set_ylim(min(fov['v_min']) - pad, max(fov['v_max']) + pad)
+    elif meta.get('image_region'):     # no camera parameters (e.g. a real robot's bag): the controller's region
+        reg = meta['image_region']
+        for i in range(len(reg['x_hL'])):
+            h0, h1, v0, v1 = reg['x_hL'][i], reg['x_hR'][i], reg['x_vB'][i], reg['x_vT'][i]
+            ax.add_patch(Rectangle((h0, v0), h1 - h0, v1 - v0, fill=False, ec='r', ls='--', lw=1.2,
+                                   label="image region (controller's)" if i == 0 else None))
     ax.set_xlabel('x_h (V)')
     ax.set_ylabel('x_v (V)')
     ax.set_aspect('equal')
@@ -224,6 +233,27 @@ def make_plots(table: Mapping[str, Array], meta: Mapping[str, Any], out: Path) -
     ax.legend(fontsize=8)
     ax.set_title(f'Lyapunov-like function - {title}')
     files.append(_save(fig, out / 'lyapunov.png'))
+
+    # phase timeline: the phase and the flags that decide it
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True, gridspec_kw={'height_ratios': [1, 1.6]})
+    _shade_phases(a1, t, phase)
+    a1.step(t, phase, 'k-', where='post', lw=1.2)
+    a1.set_yticks(range(len(PHASE_NAMES)), PHASE_NAMES)
+    a1.set_ylim(-0.5, len(PHASE_NAMES) - 0.5)
+    a1.grid(True, alpha=0.3)
+    flags = [(k, label) for k, label in (('visible', 'feature visible'), ('in_image', 'in image region'),
+                                          ('in_cartesian', 'in Cartesian region'),
+                                          ('running', 'trajectory clock runs'),
+                                          ('theta_held', 'adaptation held')) if k in table]
+    for i, (k, _label) in enumerate(flags):
+        on = table[k] > 0.5
+        a2.fill_between(t, i + 0.1, i + 0.9, where=on, step='post', color=f'C{i}', lw=0)
+    a2.set_yticks([i + 0.5 for i in range(len(flags))], [label for _, label in flags])
+    a2.set_ylim(0, max(1, len(flags)))
+    a2.set_xlabel('t (s)')
+    a2.grid(True, axis='x', alpha=0.3)
+    a1.set_title(f'Phase timeline - {title}')
+    files.append(_save(fig, out / 'phases.png'))
     return files
 
 
@@ -261,6 +291,12 @@ def summary_markdown(metrics: Mapping[str, Any], meta: Mapping[str, Any], plots:
         f"| rise of V at trajectory-clock events | {f(metrics.get('v_rise_at_clock_events'), '.3e')} |",
         '',
     ]
+    if meta.get('source'):
+        lines += [f"Source: `{meta['source']}` ({meta.get('mode', '?')}); image error from the "
+                  f"{meta.get('image_truth', 'true projection')} image points.", '']
+    lines += [f'- {note}' for note in meta.get('notes') or []]
+    if meta.get('notes'):
+        lines.append('')
     lines += [f'![{p.stem}]({p.name})' for p in plots]
     return '\n'.join(lines) + '\n'
 
@@ -282,24 +318,79 @@ def write_report(out: Path, table: Mapping[str, Array], metrics: Mapping[str, An
     return paths
 
 
+def default_out(source: Path) -> Path:
+    """Where ``report SOURCE`` writes by default.
+
+    A bag directory: ``SOURCE/report``; a lone ``.mcap`` file: ``<stem>_report`` beside it; a run directory
+    (timeseries.csv): the directory itself.
+    """
+    if source.is_file():
+        return source.with_name(f'{source.stem}_report')
+    if (source / 'timeseries.csv').is_file():
+        return source
+    return source / 'report'
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``report``: the report of a bag (issue 4) or of a ``timeseries.csv`` + ``meta.json`` directory."""
+    """``report``: the report of a bag (issue 4) or of a ``timeseries.csv`` + ``meta.json`` directory.
+
+    ``report SOURCE [--out DIR] [--mode lockstep|realtime] [--csv] [--no-plots]``. SOURCE is a bag (a
+    directory with ``metadata.yaml`` and/or ``.mcap`` files, or one ``.mcap`` file: read with
+    :func:`~dual_space_controller.bag_tools.bag_to_run`) or a run directory with ``timeseries.csv`` and
+    ``meta.json`` (as ``simulate`` and ``experiment`` write). Writes the plots, ``metrics.json``,
+    ``meta.json`` and ``summary.md`` (and, for a bag with ``--csv``, ``timeseries.csv``) into DIR (default:
+    :func:`default_out`). Exit status 0, or 1 with the reason on stderr.
+    """
     import argparse
     import sys
 
-    ap = argparse.ArgumentParser(prog='report', description=__doc__.splitlines()[0])
-    ap.add_argument('source', help='a run directory with timeseries.csv and meta.json')
-    ap.add_argument('--out', help='output directory (default: the source directory)')
+    ap = argparse.ArgumentParser(prog='report', description=(__doc__ or '').splitlines()[0])
+    ap.add_argument('source', help='a bag (directory or .mcap file) or a run directory with timeseries.csv and '
+                    'meta.json')
+    ap.add_argument('--out', help='output directory (default: BAG/report, <stem>_report beside a .mcap file, '
+                    'or the run directory)')
+    ap.add_argument('--mode', choices=('lockstep', 'realtime'), help='time mode of a bag (default: recorded or '
+                    'inferred)')
+    ap.add_argument('--csv', action='store_true', help='bag: also write timeseries.csv')
+    ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     args = ap.parse_args(argv)
     src = Path(args.source)
-    try:
-        table = read_timeseries_csv(src / 'timeseries.csv')
-        meta = json.loads((src / 'meta.json').read_text()) if (src / 'meta.json').exists() else {}
-    except (OSError, ValueError, StopIteration) as e:
-        print(f'report: cannot read {src}: {e}', file=sys.stderr)
-        return 1
+    from dual_space_controller.bag_tools import bag_to_run, is_bag
+    from dual_space_controller.errors import DscError
     from dual_space_controller.metrics import compute_metrics
 
-    metrics = compute_metrics(table, meta)
-    write_report(Path(args.out) if args.out else src, table, metrics, meta, csv_file=False)
+    from_bag = not (src.is_dir() and (src / 'timeseries.csv').is_file())
+    try:
+        if not from_bag:
+            table = read_timeseries_csv(src / 'timeseries.csv')
+            meta = json.loads((src / 'meta.json').read_text()) if (src / 'meta.json').exists() else {}
+        elif is_bag(src):
+            table, meta = bag_to_run(src, mode=args.mode)
+        else:
+            print(f'report: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
+                  'file) nor a run directory with timeseries.csv', file=sys.stderr)
+            return 1
+        metrics = compute_metrics(table, meta)
+    except (OSError, ValueError, StopIteration, DscError) as e:
+        print(f'report: cannot read {src}: {e}', file=sys.stderr)
+        return 1
+    out = Path(args.out) if args.out else default_out(src)
+    if from_bag:
+        metrics['mode'] = meta.get('mode')
+        metrics['source'] = str(src)
+    try:
+        paths = write_report(out, table, metrics, meta, plots=not args.no_plots,
+                             csv_file=from_bag and args.csv)
+    except OSError as e:
+        print(f'report: cannot write {out}: {e}', file=sys.stderr)
+        return 1
+    rms = metrics.get('image_error_rms_last_2s')
+    print(f"report: {src}: {metrics['steps']} steps, t_v = {metrics.get('t_v')} s, t_r = {metrics.get('t_r')} s, "
+          f"image error RMS (last 2 s) = {'n/a' if rms is None else format(rms, '.3e')} V -> {paths['summary'].parent}")
     return 0
+
+
+if __name__ == '__main__':
+    import sys
+
+    sys.exit(main())
