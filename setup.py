@@ -16,6 +16,7 @@ ENTRY_POINTS = {
     'recorder': 'dual_space_controller.bag.recorder_node:main',
     'replay': 'dual_space_controller.bag.replay_node:main',
     'report': 'dual_space_controller.report:main',
+    'rerun': 'dual_space_controller.rerun:main',
     'compare': 'dual_space_controller.study:compare_main',
     'sweep': 'dual_space_controller.study:sweep_main',
 }
