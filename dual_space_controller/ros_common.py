@@ -31,6 +31,21 @@ Executors
     SingleThreadedExecutor for the lockstep loop) or a SingleThreadedExecutor. Nodes are spun with a
     ``spin_once(timeout)`` loop: the EventsExecutor's own ``spin()`` keeps a core busy while idle.
 
+Status (fault reporting)
+    Each node publishes its health on ``/<node>/status`` (:data:`TOPIC_PLANT_STATUS`,
+    :data:`TOPIC_CAMERA_STATUS`, :data:`TOPIC_CONTROLLER_STATUS`) as ``diagnostic_msgs/DiagnosticArray``
+    with one ``DiagnosticStatus`` (level OK / WARN / ERROR, a message saying what is wrong, and every counter
+    of rejected inputs as key-values), every ``status_period`` s and at once when the level or the message
+    changes (:class:`StatusReporter`). QoS :data:`STATUS_QOS` (reliable, transient local, depth 1: a late
+    subscriber gets the current status). Remap to ``/diagnostics`` for the ROS diagnostics tools
+    (``--ros-args -r /scara_plant/status:=/diagnostics``).
+
+Input checks
+    :meth:`JointOrder.check` and :func:`check_image_points` classify a malformed joint state or image message
+    (missing or unknown joints, wrong sizes, NaN / inf other than the camera's all-NaN "not visible" point,
+    values out of range) so the nodes can reject and count it by reason (:data:`JOINT_STATE_REJECTS`,
+    :data:`IMAGE_REJECTS`).
+
 ``main()``
     :func:`run_node` is the ros2/examples pattern: ``rclpy.init()``, construct, spin inside ``try``,
     ``KeyboardInterrupt`` / ``ExternalShutdownException`` end the spin, then ``destroy_node()`` and
@@ -52,6 +67,7 @@ import numpy as np
 import rclpy
 import rclpy.logging
 from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
 from numpy.typing import NDArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -80,6 +96,11 @@ TOPIC_IMAGE_POINTS = '/psd_camera/image_points'       #: geometry_msgs/PoseArray
 TOPIC_CONTROLLER_STATE = '/controller/controller_state'  #: sensor_msgs/JointState as a named vector
 TOPIC_DESIRED_POINTS = '/controller/desired_image_points'  #: geometry_msgs/PoseArray, psd_image, V
 TOPIC_CLOCK = '/clock'                                #: rosgraph_msgs/Clock (lockstep mode)
+TOPIC_PLANT_STATUS = '/scara_plant/status'            #: diagnostic_msgs/DiagnosticArray (watchdog, commands)
+TOPIC_CAMERA_STATUS = '/psd_camera/status'            #: diagnostic_msgs/DiagnosticArray (markers, frames)
+TOPIC_CONTROLLER_STATUS = '/controller/status'        #: diagnostic_msgs/DiagnosticArray (inputs, commands)
+TOPIC_MARKERS = '/controller/markers'                 #: visualization_msgs/MarkerArray, static, transient local
+TOPIC_PATH_MARKERS = '/controller/path_markers'       #: visualization_msgs/MarkerArray, paths (low rate)
 
 FRAME_BASE = 'base_link'
 FRAME_IMAGE = 'psd_image'
@@ -103,6 +124,13 @@ LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Re
                         durability=DurabilityPolicy.VOLATILE)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
+#: Status topics and the static markers: reliable, transient local, depth 1 (a late subscriber, e.g. RViz or
+#: Foxglove started after the run, gets the latest message at once).
+STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = STATUS_QOS
+#: Live visualization (path markers): reliable, keep-last 1, volatile (only the newest path matters).
+VIS_QOS = LATEST_QOS
 
 # ---------------------------------------------------------------------------------------------------------
 # Parameters
@@ -144,6 +172,13 @@ def priority_spec() -> ParamSpec:
     return ParamSpec('realtime.priority', 'integer', 0, 'realtime: SCHED_FIFO priority of every thread of the '
                      'process (needs CAP_SYS_NICE; refused: a warning, normal scheduling); 0: normal scheduling',
                      min=0, max=99, read_only=True)
+
+
+def status_period_spec() -> ParamSpec:
+    """The ``status_period`` parameter of every node (its status topic, see :class:`StatusReporter`)."""
+    return ParamSpec('status_period', 'double', 1.0, 'period of the status topic (diagnostic_msgs/DiagnosticArray); '
+                     'it is also published at once when the level or the message changes', 's', min=0.0,
+                     min_exclusive=True, max=3600.0, read_only=True)
 
 
 def set_realtime_priority(priority: int, logger: Any) -> bool:
@@ -352,6 +387,9 @@ class JointOrder:
         self.joint_names = tuple(joint_names)
         self._names: tuple[str, ...] | None = None
         self._index: list[int] | None = None
+        # cache of check(): the last name list and its (index, reason, text)
+        self._check_names: tuple[str, ...] | None = None
+        self._check_result: tuple[list[int] | None, str | None, str] = (None, None, '')
 
     def index(self, names: Sequence[str]) -> list[int] | None:
         """Positions of the configured joints in ``names``; None if one is missing."""
@@ -374,6 +412,89 @@ class JointOrder:
             return _EMPTY, _EMPTY, (f'joint state needs position and velocity for every name '
                                     f'({len(msg.name)} names, {pos.shape[0]} positions, {vel.shape[0]} velocities)')
         return pos[idx], vel[idx], None
+
+    def check(self, msg: JointState, max_velocity: float = 0.0) -> tuple[Array, Array, str | None, str]:
+        """(q, v) in the configured order, or the reason (one of :data:`JOINT_STATE_REJECTS`) and a text.
+
+        Rejected: a configured joint missing; a name that is not a configured joint (another robot's
+        message on this topic) or a repeated name; position or velocity arrays whose length differs from the
+        names; a NaN or inf position or velocity; ``|velocity| > max_velocity`` (rad/s; 0: no bound). The
+        effort field is not used and not checked.
+        """
+        names = msg.name
+        key = tuple(names)
+        if key != self._check_names:
+            self._check_names = key
+            self._check_result = self._classify_names(key)
+        idx, reason, text = self._check_result
+        if idx is None:
+            return _EMPTY, _EMPTY, reason, text
+        n = len(key)
+        pos = _float_array(msg.position)
+        vel = _float_array(msg.velocity)
+        if pos.shape[0] != n or vel.shape[0] != n:
+            return _EMPTY, _EMPTY, 'wrong_size', (f'{n} names, {pos.shape[0]} positions, {vel.shape[0]} '
+                                                  'velocities: need one position and velocity per name')
+        q, v = pos[idx], vel[idx]
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
+            return _EMPTY, _EMPTY, 'non_finite', f'non-finite position or velocity: q = {q.tolist()}, v = {v.tolist()}'
+        if max_velocity > 0.0 and float(np.abs(v).max()) > max_velocity:
+            return _EMPTY, _EMPTY, 'out_of_range', (f'|velocity| {float(np.abs(v).max()):.6g} rad/s > '
+                                                    f'input_limits.joint_velocity = {max_velocity:g}')
+        return q, v, None, ''
+
+    def _classify_names(self, names: tuple[str, ...]) -> tuple[list[int] | None, str | None, str]:
+        """Index of the configured joints in ``names``, or a reason and text (see :meth:`check`)."""
+        configured = set(self.joint_names)
+        unknown = [x for x in names if x not in configured]
+        if unknown:
+            return None, 'unknown_joint', f'unknown joint name(s) {unknown} (configured: {list(self.joint_names)})'
+        if len(set(names)) != len(names):
+            return None, 'unknown_joint', f'repeated joint name(s) in {list(names)}'
+        missing = [x for x in self.joint_names if x not in names]
+        if missing:
+            return None, 'missing_joint', f'joint state lacks joint(s) {missing} (has {list(names)})'
+        pos = {x: i for i, x in enumerate(names)}
+        return [pos[x] for x in self.joint_names], None, ''
+
+
+#: Reasons for rejecting a joint state (controller), in the order they are checked.
+JOINT_STATE_REJECTS = ('unknown_joint', 'missing_joint', 'wrong_size', 'non_finite', 'out_of_range',
+                       'stamp_backwards', 'stamp_future')
+#: Reasons for rejecting an image-points message (controller).
+IMAGE_REJECTS = ('wrong_size', 'non_finite', 'out_of_range', 'stamp_backwards', 'stamp_future')
+
+
+def _float_array(values: Any) -> Array:
+    """float64 view (array('d') from a deserialized message) or copy (a Python list) of a message array."""
+    if not len(values):
+        return _EMPTY
+    try:
+        return np.frombuffer(values, dtype=np.float64)
+    except TypeError:
+        return np.asarray(values, dtype=np.float64)
+
+
+def check_image_points(x: Array, m: int, limit: float = 0.0) -> tuple[str | None, str]:
+    """Why an image measurement ``x`` (2m,) V cannot be used, as (reason, text); (None, '') if it can.
+
+    A point with both coordinates NaN is the camera's explicit "not visible" and is valid. Rejected: a number
+    of points other than m; a point with one NaN coordinate or an inf; a finite coordinate with ``|x| >
+    limit`` (V; 0: no bound): a PSD's output range is a few volts, and the region potentials of order
+    N_h overflow float arithmetic for absurd values.
+    """
+    if x.shape != (2 * m,):
+        return 'wrong_size', f'need {m} image point(s), got {x.shape[0] / 2:g}'
+    finite = np.isfinite(x)
+    if not finite.all():
+        nan = np.isnan(x).reshape(m, 2)
+        if not (finite.reshape(m, 2).all(axis=1) | nan.all(axis=1)).all():
+            return 'non_finite', f'image point with inf or a single NaN coordinate: {x.tolist()}'
+    if limit > 0.0:
+        big = float(np.max(np.abs(x[finite]), initial=0.0))
+        if big > limit:
+            return 'out_of_range', f'|x| = {big:.6g} V > input_limits.image = {limit:g}'
+    return None, ''
 
 
 _EMPTY = np.zeros(0)
@@ -529,6 +650,71 @@ class CommandWriter:
         """The message with new efforts (N m)."""
         self.msg.data = array('d', tau.tolist())
         return self.msg
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Status (diagnostic_msgs)
+
+#: DiagnosticStatus levels (the message's byte constants as ints).
+LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
+LEVEL_NAMES = {LEVEL_OK: 'OK', LEVEL_WARN: 'WARN', LEVEL_ERROR: 'ERROR', 3: 'STALE'}
+
+#: (level, message, key-values) of a node's health, built by the node on demand.
+StatusSource = Callable[[], tuple[int, str, Mapping[str, Any]]]
+
+
+def _text(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    return str(value)
+
+
+class StatusReporter:
+    """A node's health on its status topic: one ``DiagnosticStatus`` in a ``DiagnosticArray``.
+
+    ``source()`` returns (level, message, key-values). The status is published every ``period`` s (a
+    steady-clock timer: also in lockstep, where the node's clock is sim time), by :meth:`event` at once when a
+    fault is worse than the last status published (so a fault is reported when it happens, and a flood of
+    faults costs one message per period), and by :meth:`publish` when the node wants to report a recovery at
+    once. ``name`` is the DiagnosticStatus name (``<node>: <what>``), ``hardware_id`` the simulated device.
+    """
+
+    def __init__(self, node: Node, topic: str, name: str, hardware_id: str, source: StatusSource,
+                 period: float) -> None:
+        self.node = node
+        self.name = name
+        self.hardware_id = hardware_id
+        self._source = source
+        self.pub = node.create_publisher(DiagnosticArray, topic, STATUS_QOS)
+        self.level = -1          #: level of the last status published (-1: none yet)
+        self.published = 0
+        self.timer = node.create_timer(period, self.publish, clock=steady_clock())
+
+    def publish(self) -> None:
+        """Publish the current status."""
+        level, message, values = self._source()
+        arr = DiagnosticArray()
+        arr.header.stamp = self.node.get_clock().now().to_msg()
+        arr.status = [DiagnosticStatus(level=bytes([level]), name=self.name, message=message,
+                                       hardware_id=self.hardware_id,
+                                       values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])]
+        self.pub.publish(arr)
+        self.level = level
+        self.published += 1
+
+    def event(self, level: int) -> None:
+        """A fault of ``level`` happened: publish now if that is worse than the last status published."""
+        if level > self.level:
+            self.publish()
+
+
+def status_fields(arr: DiagnosticArray) -> tuple[int, str, dict[str, str]]:
+    """(level, message, key-values) of the first status of a DiagnosticArray (for tests and tools)."""
+    st = arr.status[0]
+    level = st.level[0] if isinstance(st.level, bytes | bytearray) else int(st.level)
+    return int(level), str(st.message), {kv.key: kv.value for kv in st.values}
 
 
 # ---------------------------------------------------------------------------------------------------------
