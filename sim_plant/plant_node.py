@@ -11,7 +11,24 @@ Topics
     publishes ``/scara_plant/marker_position`` geometry_msgs/PointStamped: ground-truth marker position
     (frame ``base_link``, m), same stamp as the joint state.
     publishes ``/clock`` rosgraph_msgs/Clock in lockstep mode: t_k = k * control_period as integer ns.
-    QoS: :data:`dual_space_controller.ros_common.LOOP_QOS` (clock: ``CLOCK_QOS``).
+    publishes ``/scara_plant/status`` diagnostic_msgs/DiagnosticArray (:class:`~dual_space_controller.ros_common.
+    StatusReporter`): level OK / ERROR (watchdog tripped) / WARN (commands rejected in the last period), the
+    watchdog state, and the counters ``commands_received``, ``commands_rejected`` (total),
+    ``rejected.non_finite``, ``rejected.wrong_length``, ``commands_saturated`` (accepted, clipped to
+    ``torque_limit``), ``watchdog_trips``.
+    QoS: :data:`dual_space_controller.ros_common.LOOP_QOS` (clock: ``CLOCK_QOS``, status: ``STATUS_QOS``).
+
+Faults
+    Torque saturation: every command is clipped to +-``torque_limit`` (the joint state's ``effort`` is the
+    clipped value); a command with a NaN or inf, or with a length other than the number of joints, is
+    rejected and counted (the previous command stays, and a rejected command does not feed the watchdog).
+    Command watchdog (realtime): when no valid command arrived for longer than ``watchdog.timeout``, the
+    motor torque is set to zero (safe torque off: the held command is dropped, ``effort`` reads 0) and
+    ``watchdog.brake_damping`` acts on every joint as a viscous brake (dynamic braking; integrated with the
+    dynamics, not a command), so a moving arm stops. The trip is logged once per episode and reported on the
+    status topic at once (level ERROR); the next valid command ends the episode (logged with its length, level
+    back to OK). In lockstep the plant never advances without a command (``step_timeout`` ends such a run),
+    so the watchdog does not apply there.
 
 Modes (parameter ``mode``)
     ``lockstep``: publish /clock, the joint state and the marker of step k, wait for the command, apply it
@@ -69,14 +86,19 @@ from dual_space_controller.params import ParamSpec
 from dual_space_controller.ros_common import (
     CLOCK_QOS,
     LATEST_QOS,
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
     LOOP_QOS,
     TOPIC_CLOCK,
     TOPIC_COMMANDS,
     TOPIC_CONTROLLER_STATE,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER,
+    TOPIC_PLANT_STATUS,
     JointStateWriter,
     PointWriter,
+    StatusReporter,
     combine_tables,
     command_values,
     declare_params,
@@ -87,10 +109,19 @@ from dual_space_controller.ros_common import (
     priority_spec,
     run_node,
     set_realtime_priority,
+    status_period_spec,
     time_msg,
 )
 from sim_plant.params import PLANT_PARAMS
 from sim_plant.plant import ScaraPlant
+
+
+def _stats_file_rule(value: Any) -> str | None:
+    """``stats_file``: '' or a path in an existing directory (checked at start-up, not when writing)."""
+    if value and not Path(value).expanduser().resolve().parent.is_dir():
+        return f'the directory {str(Path(value).expanduser().resolve().parent)!r} does not exist'
+    return None
+
 
 #: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
 PLANT_NODE_PARAMS = [
@@ -105,8 +136,15 @@ PLANT_NODE_PARAMS = [
               min=0.0, min_exclusive=True, read_only=True),
     ParamSpec('step_timeout', 'double', 10.0, 'lockstep: longest wait for the command of one step, then '
               'exit 1; 0: wait forever', 's', min=0.0, read_only=True),
-    ParamSpec('stats_file', 'string', '', 'realtime: write the loop statistics as JSON here at the end; '
-              "'': do not write", read_only=True),
+    ParamSpec('stats_file', 'string', '', 'write the loop statistics as JSON here at the end; '
+              "'': do not write", read_only=True, check=_stats_file_rule),
+    ParamSpec('watchdog.timeout', 'double', 0.1, 'realtime: no valid command for longer than this -> zero '
+              'torque and the brake, reported on the status topic; 0: no watchdog', 's', min=0.0, max=60.0,
+              read_only=True),
+    ParamSpec('watchdog.brake_damping', 'double', 1.0, 'viscous brake on every joint while the watchdog is '
+              'tripped (tau_b = -b v, integrated with the dynamics); 0: torque off only', 'N m s/rad', min=0.0,
+              read_only=True),
+    status_period_spec(),
     ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
               'this after its deadline counts as missed', 's', min=0.0, read_only=True),
     ParamSpec('realtime.measure_latency', 'bool', False, 'realtime: measure the state-to-command latency from '
@@ -184,7 +222,18 @@ class PlantNode(Node):
         self._command = np.zeros(self.plant.n)   # N m, the held command (ZOH)
         self._new_command: np.ndarray | None = None
         self.rejected_commands = 0
-        self._pending_plant: ScaraPlant | None = None
+        self.counts = {'commands_received': 0, 'rejected.non_finite': 0, 'rejected.wrong_length': 0,
+                       'commands_saturated': 0, 'watchdog_trips': 0}
+        self._pending_plant: tuple[ScaraPlant, ScaraPlant | None] | None = None
+        # watchdog (realtime): the plant with the brake, swapped in while tripped (built once, here)
+        self._watchdog_ns = round(float(v['watchdog.timeout']) * 1e9)
+        self._normal = self.plant
+        self._braked = self._braked_plant(self._plant_values(v))
+        self.tripped = False
+        self._trip_mono = 0              # monotonic ns of the trip
+        self._last_cmd_mono = 0          # monotonic ns of the last valid command (or of the start)
+        self._rejected_at_status = 0     # commands rejected when the status was last published
+        self._zero = np.zeros(self.plant.n)
         self.k = 0                       # index of the state last published
         self.started = False
         self.done = False
@@ -200,25 +249,63 @@ class PlantNode(Node):
                                                      raw=True)
         self._last_cmd_time = 0.0
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.status = StatusReporter(self, TOPIC_PLANT_STATUS, 'scara_plant: commands and watchdog', 'sim_plant',
+                                     self._status, float(v['status_period']))
 
     @staticmethod
     def _plant_values(values: dict[str, Any]) -> dict[str, Any]:
         return {k: values[k] for k in PLANT_PARAMS.specs}
 
+    def _braked_plant(self, plant_values: dict[str, Any]) -> ScaraPlant | None:
+        """The same plant with ``watchdog.brake_damping`` added to its viscous friction (None: no brake)."""
+        b = float(self.values['watchdog.brake_damping'])
+        if b <= 0.0:
+            return None
+        friction = [f + b for f in plant_values['viscous_friction']]
+        return ScaraPlant.from_params(plant_values | {'viscous_friction': friction})
+
+    # -- status ---------------------------------------------------------------------------------------------
+    def _status(self) -> tuple[int, str, dict[str, Any]]:
+        """Health for the status topic: the watchdog first, then rejected commands since the last status."""
+        c = self.counts
+        rejected = c['rejected.non_finite'] + c['rejected.wrong_length']
+        values: dict[str, Any] = {'mode': self.mode, 'steps': self.k, 'commands_received': c['commands_received'],
+                                  'commands_rejected': rejected, **c}
+        values['watchdog'] = ('inactive (lockstep)' if self.lockstep or self._watchdog_ns == 0
+                              else 'tripped' if self.tripped else 'ok')
+        values['watchdog.timeout'] = self._watchdog_ns * 1e-9
+        if self.tripped:
+            level, text = LEVEL_ERROR, (f'watchdog: no valid command for more than {self._watchdog_ns * 1e-9:g} s: '
+                                        'zero torque, brake on')
+        elif rejected > self._rejected_at_status:
+            level, text = LEVEL_WARN, f'{rejected} commands rejected (NaN, inf or wrong length)'
+        else:
+            level, text = LEVEL_OK, 'ok'
+        self._rejected_at_status = rejected
+        return level, text, values
+
     # -- callbacks: store, then let the update step run ----------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
         tau = command_values(msg)
-        if tau.shape != (self.plant.n,) or not np.isfinite(tau).all():
+        n = self.plant.n
+        if tau.shape != (n,) or not np.isfinite(tau).all():
+            reason = 'rejected.wrong_length' if tau.shape != (n,) else 'rejected.non_finite'
+            self.counts[reason] += 1
             self.rejected_commands += 1
-            self.get_logger().warning(f'command rejected: need {self.plant.n} finite efforts (N m), got '
-                                      f'{tau.tolist()}', throttle_duration_sec=1.0)
+            self.get_logger().warning(f'command rejected ({self.rejected_commands} so far): need {n} finite '
+                                      f'efforts (N m), got {tau.tolist()[:8]}', throttle_duration_sec=1.0)
+            self.status.event(LEVEL_WARN)
             return
+        self.counts['commands_received'] += 1
+        if np.any(np.abs(tau) > self.plant.torque_limit):
+            self.counts['commands_saturated'] += 1
         self._new_command = tau
         if self.lockstep:
             self._lockstep_update()
         else:
             self._cmd_since_pub = True
             self._last_cmd_ns = time.perf_counter_ns()
+            self._last_cmd_mono = time.monotonic_ns()
 
     def _on_echo(self, raw: bytes) -> None:
         """Realtime latency probe: the controller_state the controller publishes right after each command.
@@ -243,8 +330,8 @@ class PlantNode(Node):
         if not plant_updates:
             return SetParametersResult(successful=True)
         try:
-            base = self._plant_values(self.values)
-            candidate = ScaraPlant.from_params(PLANT_PARAMS.validate(base | plant_updates))
+            values = PLANT_PARAMS.validate(self._plant_values(self.values) | plant_updates)
+            candidate = (ScaraPlant.from_params(values), self._braked_plant(values))
         except ConfigError as e:
             return SetParametersResult(successful=False, reason=str(e))
         self.values = self.values | plant_updates
@@ -254,15 +341,22 @@ class PlantNode(Node):
     # -- the update step ------------------------------------------------------------------------------------
     def _apply_pending_parameters(self) -> None:
         """Top of a step: swap in a plant built from changed parameters, keeping the state."""
-        new = self._pending_plant
-        if new is None:
+        pending = self._pending_plant
+        if pending is None:
             return
         self._pending_plant = None
+        self._normal, self._braked = pending
+        self._swap(self._braked if self.tripped and self._braked is not None else self._normal)
+        self.get_logger().info('plant parameters changed')
+
+    def _swap(self, new: ScaraPlant) -> None:
+        """Make ``new`` the active plant, with the state of the current one."""
         old = self.plant
+        if new is old:
+            return
         new.reset(old.q, old.v, old.t)
         new.applied_effort = old.applied_effort
         self.plant = new
-        self.get_logger().info('plant parameters changed')
 
     def _advance(self, tau: np.ndarray) -> None:
         """Apply ``tau`` over one period (ZOH) and move to the next step."""
@@ -330,8 +424,13 @@ class PlantNode(Node):
         if not self.lockstep:
             set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
         status = self._run_lockstep(executor) if self.lockstep else self._run_realtime(executor)
-        if self.rejected_commands:
-            self.get_logger().warning(f'{self.rejected_commands} commands rejected')
+        c = self.counts
+        if self.rejected_commands or c['watchdog_trips']:
+            self.get_logger().warning(f"{self.rejected_commands} commands rejected ({c['rejected.non_finite']} "
+                                      f"non-finite, {c['rejected.wrong_length']} of the wrong length), "
+                                      f"{c['watchdog_trips']} watchdog trips")
+        if executor.context.ok():
+            self.status.publish()
         return status
 
     def _run_lockstep(self, executor: Executor) -> int:
@@ -369,6 +468,7 @@ class PlantNode(Node):
         stamp0 = self._stamp0 = clock.now().nanoseconds
         k = 0
         self.started = True
+        self._last_cmd_mono = t0            # the watchdog is armed from the first step
         while ctx.ok():
             deadline = t0 + k * dt_ns
             while True:   # wait for the deadline, serving callbacks
@@ -413,9 +513,40 @@ class PlantNode(Node):
         return 0
 
     def _step_realtime(self) -> None:
-        tau = self._new_command if self._new_command is not None else self._command
-        self._new_command = None
+        """One period at a deadline: the newest valid command, or the held one, or zero after the watchdog."""
+        now = time.monotonic_ns()
+        if self._new_command is not None:
+            tau, self._new_command = self._new_command, None
+            if self.tripped:
+                self._end_trip(now)
+        else:
+            tau = self._command
+            if self._watchdog_ns and not self.tripped and now - self._last_cmd_mono > self._watchdog_ns:
+                self._trip(now)
+            if self.tripped:
+                tau = self._zero
         self._advance(tau)
+
+    def _trip(self, now: int) -> None:
+        """Watchdog: zero torque (the held command is dropped), the brake on; reported once per episode."""
+        self.tripped = True
+        self._trip_mono = now
+        self.counts['watchdog_trips'] += 1
+        self._command = self._zero
+        if self._braked is not None:
+            self._swap(self._braked)
+        age = (now - self._last_cmd_mono) * 1e-9
+        text = (f'watchdog: no valid command for {age:.3f} s (> watchdog.timeout = {self._watchdog_ns * 1e-9:g} s) '
+                f"at t = {self.plant.t:.3f} s: zero torque, brake {self.values['watchdog.brake_damping']:g} N m s/rad")
+        self.get_logger().error(text)
+        self.status.event(LEVEL_ERROR)
+
+    def _end_trip(self, now: int) -> None:
+        self.tripped = False
+        self._swap(self._normal)
+        text = f'watchdog: commands resumed after {(now - self._trip_mono) * 1e-9:.3f} s without torque'
+        self.get_logger().info(text)
+        self.status.publish()
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
@@ -425,7 +556,10 @@ class PlantNode(Node):
     def _write_stats(self, d: dict[str, Any]) -> None:
         path = self.values['stats_file']
         if path:
-            Path(path).write_text(json.dumps({'mode': self.mode} | d, indent=1))
+            try:
+                Path(path).write_text(json.dumps({'mode': self.mode} | d | {'faults': self.counts}, indent=1))
+            except OSError as e:
+                self.get_logger().error(f'stats_file = {path!r}: cannot write: {e}')
 
 
 def main(args: Sequence[str] | None = None) -> int:
