@@ -18,9 +18,22 @@ Modes (parameter ``mode``)
     no frame), with the camera's seeded noise, and each frame is published individually when
     ``capture_time + latency`` is reached (a second timer at the frame rate, offset by the latency).
 
+Faults
+    A marker message with a NaN or inf coordinate, or (lockstep) a stamp before the previous one, is rejected
+    and counted (lockstep: the frame of that step is published as "no frame" so that the one-message-per-step
+    pairing holds); nothing a topic carries can raise out of a callback.
+    Fault injection: ``fault.dropout_start`` / ``fault.dropout_duration`` (s) make the camera drop out over
+    [start, start + duration) of camera time (lockstep: the marker's sim time; realtime: s since the node
+    started). Lockstep: the frames of the window are published with their capture stamps and all-NaN values
+    (not visible: lockstep needs one message per step); realtime: nothing is published in the window, so
+    the controller sees the image age (its ``image_timeout``).
+    Status on ``/psd_camera/status`` (diagnostic_msgs/DiagnosticArray): ``markers_received``,
+    ``markers_rejected``, ``rejected.non_finite``, ``rejected.stamp_backwards``, ``frames_published``,
+    ``frames_dropped`` (fault injection); level WARN while markers are rejected or during a dropout.
+
 Parameters: :data:`sim_plant.params.CAMERA_PARAMS` (with descriptors) plus :data:`CAMERA_NODE_PARAMS`;
-``noise_std`` and ``latency`` may change at run time (validated in the on-set callback, applied at the next
-frame).
+``noise_std``, ``latency`` and the ``fault.*`` window may change at run time (validated in the on-set
+callback, applied at the next frame).
 
 Run: ``psd_camera --ros-args --params-file config/psd_camera.yaml -p mode:=realtime``
 """
@@ -39,22 +52,27 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from dual_space_controller.errors import MeasurementError
 from dual_space_controller.params import ParamSpec
 from dual_space_controller.ros_common import (
+    LEVEL_OK,
+    LEVEL_WARN,
     LOOP_QOS,
+    TOPIC_CAMERA_STATUS,
     TOPIC_IMAGE_POINTS,
     TOPIC_MARKER,
     ImagePointsWriter,
+    StatusReporter,
     combine_tables,
     declare_params,
     executor_spec,
     mode_spec,
     parameter_updates,
-    point_values,
     priority_spec,
     run_node,
     set_realtime_priority,
     stamp_ns,
+    status_period_spec,
     steady_clock,
 )
 from sim_plant.camera import Frame, PsdCamera
@@ -66,6 +84,11 @@ CAMERA_NODE_PARAMS = [
     priority_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
               'before the camera takes marker messages', min=0, read_only=True),
+    ParamSpec('fault.dropout_start', 'double', 0.0, 'fault injection: start of a camera dropout (camera time)',
+              's', min=0.0),
+    ParamSpec('fault.dropout_duration', 'double', 0.0, 'fault injection: length of the dropout (lockstep: '
+              'frames published as not visible; realtime: no frames); 0: none', 's', min=0.0),
+    status_period_spec(),
 ]
 
 NODE_TABLE = combine_tables('psd_camera', CAMERA_PARAMS, CAMERA_NODE_PARAMS)
@@ -88,7 +111,15 @@ class CameraNode(Node):
         self.marker_sub: Any = None
         self._pending_updates: dict[str, Any] = {}
         self.frames_published = 0
+        self.counts = {'markers_received': 0, 'rejected.non_finite': 0, 'rejected.stamp_backwards': 0,
+                       'rejected.error': 0, 'frames_dropped': 0}
+        self._last_marker_ns = -1            # lockstep: stamp of the last marker accepted
+        self._rejected_at_status = 0
+        self._dropout = (float(self.values['fault.dropout_start']), float(self.values['fault.dropout_duration']))
+        self._in_dropout = False
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.status = StatusReporter(self, TOPIC_CAMERA_STATUS, 'psd_camera: markers and frames', 'sim_plant',
+                                     self._status, float(self.values['status_period']))
         if self.lockstep:
             self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
             self._check_ready()
@@ -120,6 +151,57 @@ class CameraNode(Node):
         if 'latency' in upd:
             self.camera.latency = upd['latency']
         self.values = self.values | upd
+        self._dropout = (float(self.values['fault.dropout_start']), float(self.values['fault.dropout_duration']))
+
+    # -- faults and status ----------------------------------------------------------------------------------
+    def _dropped(self, t: float) -> bool:
+        """Fault injection: whether camera time ``t`` (s) is inside the dropout window."""
+        start, length = self._dropout
+        inside = length > 0.0 and start <= t < start + length
+        if inside != self._in_dropout:
+            self._in_dropout = inside
+            text = f'fault injection: camera dropout from t = {start:g} s for {length:g} s'
+            self.get_logger().warning(text if inside else 'fault injection: dropout ended')
+            if inside:
+                self.status.event(LEVEL_WARN)
+            else:
+                self.status.publish()
+        if inside:
+            self.counts['frames_dropped'] += 1
+        return inside
+
+    def _marker(self, msg: PointStamped) -> np.ndarray | None:
+        """The marker position (m) of a message, or None (rejected and counted) if a coordinate is not finite."""
+        p = msg.point
+        r = np.array([p.x, p.y], dtype=np.float64)
+        if not (math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(p.z)):
+            self._reject('rejected.non_finite', f'non-finite marker position ({p.x}, {p.y}, {p.z})')
+            return None
+        return r
+
+    def _reject(self, reason: str, text: str) -> None:
+        self.counts[reason] += 1
+        n = self._rejected()
+        self.get_logger().warning(f'marker message rejected ({n} so far): {text}', throttle_duration_sec=1.0)
+        self.status.event(LEVEL_WARN)
+
+    def _rejected(self) -> int:
+        c = self.counts
+        return c['rejected.non_finite'] + c['rejected.stamp_backwards'] + c['rejected.error']
+
+    def _status(self) -> tuple[int, str, dict[str, Any]]:
+        rejected = self._rejected()
+        values = {'mode': self.mode, 'frames_published': self.frames_published, 'markers_rejected': rejected,
+                  **self.counts}
+        if self._in_dropout:
+            level, text = LEVEL_WARN, (f'fault injection: camera dropout from t = {self._dropout[0]:g} s for '
+                                       f'{self._dropout[1]:g} s')
+        elif rejected > self._rejected_at_status:
+            level, text = LEVEL_WARN, f'{rejected} marker messages rejected'
+        else:
+            level, text = LEVEL_OK, 'ok'
+        self._rejected_at_status = rejected
+        return level, text, values
 
     # -- lockstep -------------------------------------------------------------------------------------------
     def _check_ready(self) -> None:
@@ -132,12 +214,32 @@ class CameraNode(Node):
             self.get_logger().info('lockstep: image topic matched, taking marker messages')
 
     def _on_marker_lockstep(self, msg: PointStamped) -> None:
-        """One frame per marker message (the update step is this short chain: it only calls the core)."""
+        """One frame per marker message (the update step is this short chain: it only calls the core).
+
+        A rejected marker still gets its message ("no frame", NaN), so the controller's pairing of the k-th
+        joint state with the k-th image message holds.
+        """
         self._apply_pending_parameters()
         stamp = stamp_ns(msg.header.stamp)
-        t = stamp * 1e-9
-        self.camera.update(t, point_values(msg))
-        frame = self.camera.latest(t)
+        r = self._marker(msg)
+        frame = None
+        if r is not None and stamp < self._last_marker_ns:
+            self._reject('rejected.stamp_backwards', f'stamp {stamp} ns before the previous {self._last_marker_ns} ns')
+            r = None
+        if r is not None:
+            self.counts['markers_received'] += 1
+            self._last_marker_ns = stamp
+            t = stamp * 1e-9
+            try:
+                self.camera.update(t, r)
+                frame = self.camera.latest(t)
+            except (MeasurementError, ArithmeticError, ValueError) as e:
+                self._reject('rejected.error', str(e))
+                frame = None
+            if frame is not None and self._dropped(t):
+                self.image_pub.publish(self._writer.fill(round(frame.capture_time * 1e9), self._nan))
+                self.frames_published += 1
+                return
         if frame is None:
             self.image_pub.publish(self._writer.fill(stamp, self._nan, no_frame=True))
         else:
@@ -146,7 +248,10 @@ class CameraNode(Node):
 
     # -- realtime -------------------------------------------------------------------------------------------
     def _on_marker_rt(self, msg: PointStamped) -> None:
-        self._r = point_values(msg)
+        r = self._marker(msg)
+        if r is not None:
+            self.counts['markers_received'] += 1
+            self._r = r
 
     def _now(self) -> float:
         """Camera time (s since the node started)."""
@@ -159,12 +264,16 @@ class CameraNode(Node):
         cam = self.camera
         t = self._now()
         n0 = cam.frames_captured
-        cam.update(t, self._r)
+        try:
+            cam.update(t, self._r)
+        except (MeasurementError, ArithmeticError, ValueError) as e:
+            self._reject('rejected.error', str(e))
+            return
         if cam.frames_captured == n0:
             return
         # The frame just captured (latest() at its own availability time pops it from the core's queue).
         frame = cam.latest(t + cam.latency)
-        if frame is None:
+        if frame is None or self._dropped(t):
             return
         self._queue.append(frame)
         if cam.latency <= 0.0:
