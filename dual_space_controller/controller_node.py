@@ -6,14 +6,38 @@ accepted parameter changes (top of the cycle), reads the inputs, calls the core'
 outputs. The node never imports sim_plant: it knows the arm only through its own parameters.
 
 Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-last 1000, volatile)
-    subscribes ``/joint_states`` sensor_msgs/JointState: mapped by name to ``joint_names``; a message that
-    lacks a configured joint (or position/velocity) is rejected and counted, never a crash.
-    subscribes ``/psd_camera/image_points`` geometry_msgs/PoseArray: (x_h, x_v) per point in V; NaN = not
-    visible.
+    subscribes ``/joint_states`` sensor_msgs/JointState: mapped by name to ``joint_names``.
+    subscribes ``/psd_camera/image_points`` geometry_msgs/PoseArray: (x_h, x_v) per point in V; a point with
+    both coordinates NaN = not visible.
     publishes ``/effort_controller/commands`` std_msgs/Float64MultiArray: tau (N m) in ``joint_names`` order.
     publishes ``/controller/controller_state`` sensor_msgs/JointState used as a named vector (``name[i]`` =
     field, ``position[i]`` = value; ``effort`` zeros; header.stamp = the stamp of the joint state answered).
     publishes ``/controller/desired_image_points`` geometry_msgs/PoseArray: x_d (V), same stamp.
+    publishes ``/controller/status`` diagnostic_msgs/DiagnosticArray (QoS ``STATUS_QOS``): level, what is
+    wrong, and every counter below.
+    publishes ``/controller/markers`` visualization_msgs/MarkerArray, once at start-up, transient local: the
+    field of view, the Cartesian region and the desired paths (:func:`~dual_space_controller.markers.
+    static_markers`, frames ``base_link`` and ``psd_image``).
+    publishes ``/controller/path_markers`` visualization_msgs/MarkerArray every ``markers.period`` s while
+    someone subscribes: the end-effector and image paths (one point per 10 ms of control time, the last
+    ``markers.path_points``), the current x and x_d (:func:`~dual_space_controller.markers.path_markers`).
+
+Bad input (nothing that arrives on a topic can raise out of a callback)
+    A joint state is rejected and counted, by reason, when: it names a joint that is not configured (or
+    repeats one), lacks a configured joint, has position/velocity arrays of the wrong size, a NaN or inf
+    position or velocity, a velocity above ``input_limits.joint_velocity``, a stamp not after the previous
+    accepted one (``stamp_backwards``), or (realtime) a stamp more than ``max_stamp_lead`` ahead of the
+    system clock (``stamp_future``: it would make every later state look old). An image message is rejected
+    when: it has the wrong number of points, an inf or a single NaN coordinate (the camera's explicit "not
+    visible" is both coordinates NaN), a coordinate beyond ``input_limits.image``, or (among messages with a
+    frame) a capture stamp before the previous one or too far ahead. Lockstep keeps its pairing: a rejected
+    image message counts as "not visible" for its step. A stale or not-visible image point is handled by
+    the core (outside the image region, clock frozen), from the capture stamp passed as ``x_stamp``.
+    No torque command is published (the plant's watchdog then stops the arm) when (realtime) the joint state
+    is older than ``joint_state_timeout`` at the step (``stale_joint_state``), the control step raised
+    (``step_error``), or the torque or the new θ_hat is not finite (``non_finite_output``); the controller
+    state is not advanced. Every such event is logged (throttled), counted, reported in the next
+    controller_state (``withheld_commands``, ``last_withheld_reason``) and at once on the status topic.
 
 Modes (parameter ``mode``)
     ``lockstep``: FIFO queues of joint states and image messages; one control step whenever both have an
@@ -44,9 +68,14 @@ clock_tau                   trajectory clock τ before the step (s)
 t_r, t_v                    first time in the Cartesian region / in the image region (s)
 image_error                 ||x - x_d|| (V); NaN when not visible
 V_hat, P_c, P_r             1/2 s^T M(θ_hat) s + P_c + P_r; image and Cartesian potentials (13), (19)
-rejected_joint_states       joint states rejected so far
+rejected_joint_states       joint states rejected so far (every reason)
 input_age                   realtime: system time at the command's publication minus the joint state's
                             stamp (s); lockstep: 0
+rejected_images             image messages rejected so far (every reason)
+stale_joint_states          joint states too old to act on (no command) so far
+withheld_commands           steps without a torque command so far (every reason)
+last_withheld_reason        why the last command was withheld: 0 never, 1 stale joint state, 2 step error,
+                            3 non-finite torque or estimate (:data:`WITHHELD_REASONS`)
 x[0..2m-1]                  measured image points used (x_h, x_v per point, V)
 x_d[0..2m-1]                desired image points (V);  x_d_dot[...] their rate (V/s)
 dxi_h[..], dxi_l[..]        image region errors (16)-(17)
@@ -78,12 +107,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from visualization_msgs.msg import MarkerArray
 
 from dual_space_controller.controller_params import (
     CONTROLLER_PARAMS,
@@ -92,22 +123,35 @@ from dual_space_controller.controller_params import (
     build_config,
 )
 from dual_space_controller.core import ControllerState, DualSpaceController, StepOutput
-from dual_space_controller.errors import ConfigError
+from dual_space_controller.errors import ConfigError, DscError
+from dual_space_controller.markers import path_markers, static_markers
 from dual_space_controller.params import ParamSpec
 from dual_space_controller.ros_common import (
     DIAGNOSTICS_QOS,
+    IMAGE_REJECTS,
+    JOINT_STATE_REJECTS,
+    LATCHED_QOS,
     LATEST_QOS,
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
     LOOP_DEPTH,
     LOOP_QOS,
     TOPIC_COMMANDS,
     TOPIC_CONTROLLER_STATE,
+    TOPIC_CONTROLLER_STATUS,
     TOPIC_DESIRED_POINTS,
     TOPIC_IMAGE_POINTS,
     TOPIC_JOINT_STATES,
+    TOPIC_MARKERS,
+    TOPIC_PATH_MARKERS,
+    VIS_QOS,
     CommandWriter,
     ImagePointsWriter,
     JointOrder,
     NamedVectorWriter,
+    StatusReporter,
+    check_image_points,
     combine_tables,
     declare_params,
     executor_spec,
@@ -119,7 +163,9 @@ from dual_space_controller.ros_common import (
     run_node,
     set_realtime_priority,
     stamp_ns,
+    status_period_spec,
     steady_clock,
+    time_msg,
 )
 
 CONTROLLER_NODE_PARAMS = [
@@ -132,6 +178,20 @@ CONTROLLER_NODE_PARAMS = [
               'must have before the controller takes joint states', min=0, read_only=True),
     ParamSpec('state_publish_every', 'integer', 1, 'realtime: publish controller_state and the desired image '
               'points every N-th control step (lockstep: every step)', min=1, read_only=True),
+    ParamSpec('joint_state_timeout', 'double', 0.05, 'realtime: a joint state older than this (system clock '
+              'minus its stamp) when its step runs gets no torque command; 0: no check', 's', min=0.0, max=10.0,
+              read_only=True),
+    ParamSpec('max_stamp_lead', 'double', 0.01, 'realtime: an input stamped more than this ahead of the system '
+              'clock is rejected; 0: no check', 's', min=0.0, max=10.0, read_only=True),
+    ParamSpec('input_limits.joint_velocity', 'double', 50.0, 'a joint state with |velocity| above this is '
+              'rejected as out of range; 0: no bound', 'rad/s', min=0.0, read_only=True),
+    ParamSpec('input_limits.image', 'double', 10.0, 'an image point with a coordinate beyond +-this is rejected '
+              'as out of range (a PSD gives a few V); 0: no bound', 'V', min=0.0, read_only=True),
+    ParamSpec('markers.period', 'double', 0.1, 'period of the path markers (published only while subscribed); '
+              '0: no markers at all', 's', min=0.0, max=60.0, read_only=True),
+    ParamSpec('markers.path_points', 'integer', 1000, 'points kept per path marker (one per 10 ms of control time)',
+              min=2, max=100_000, read_only=True),
+    status_period_spec(),
 ]
 
 NODE_TABLE = combine_tables('controller', CONTROLLER_PARAMS, CONTROLLER_NODE_PARAMS)
@@ -141,7 +201,14 @@ QUEUE_ALARM = 10 * LOOP_DEPTH
 
 
 #: The fields of the vector that come from the node, not from :class:`StepOutput` (in this order).
-NODE_FIELDS = ('t', 'clock_tau', 't_r', 't_v', 'in_cartesian_region', 'rejected_joint_states', 'input_age')
+NODE_FIELDS = ('t', 'clock_tau', 't_r', 't_v', 'in_cartesian_region', 'rejected_joint_states', 'input_age',
+               'rejected_images', 'stale_joint_states', 'withheld_commands', 'last_withheld_reason')
+
+#: Why a step published no torque command: the code in ``last_withheld_reason`` (0: never happened).
+WITHHELD_REASONS = {'stale_joint_state': 1, 'step_error': 2, 'non_finite_output': 3}
+
+#: Control time between two points of the path markers (s).
+PATH_SAMPLE_PERIOD = 0.01
 
 
 class StateVector:
@@ -172,13 +239,17 @@ class StateVector:
             self.names += [f.name] if size == 0 else [f'{f.name}[{i}]' for i in range(size)]
 
     def values(self, t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
-               out: StepOutput, rejected: int, input_age: float) -> list[float]:
-        """Values in the order of :attr:`names` (``state``: before the step, ``new_state``: after)."""
+               out: StepOutput, counters: Sequence[float], input_age: float) -> list[float]:
+        """Values in the order of :attr:`names` (``state``: before the step, ``new_state``: after).
+
+        ``counters``: rejected_joint_states, rejected_images, stale_joint_states, withheld_commands,
+        last_withheld_reason.
+        """
         nan = math.nan
         clk = new_state.clock
         vals = [t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
                 nan if new_state.t_v is None else new_state.t_v, float(not np.asarray(out.deps_r).any()),
-                float(rejected), input_age]
+                float(counters[0]), input_age, *(float(c) for c in counters[1:])]
         vals += x.tolist()
         vals += state.theta_hat.tolist()
         for name, size in self.fields:
@@ -202,7 +273,8 @@ class ControllerNode(Node):
                                                                  and s.name not in RUNTIME_TUNABLE))
         self.core = DualSpaceController(build_config({k: self.values[k] for k in CONTROLLER_PARAMS.specs}))
         cfg = self.core.cfg
-        self.mode: str = self.values['mode']
+        v = self.values
+        self.mode: str = v['mode']
         self.lockstep = self.mode == 'lockstep'
         if self.lockstep:
             self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
@@ -211,6 +283,11 @@ class ControllerNode(Node):
         self.state = self.core.initial_state()
         self.layout: StateVector | None = None          # fixed at the first step
         self._nan_x = np.full(2 * cfg.m, math.nan)
+        # input checks (ROS-only parameters, read-only)
+        self._max_v = float(v['input_limits.joint_velocity'])
+        self._max_x = float(v['input_limits.image'])
+        self._js_timeout_ns = 0 if self.lockstep else round(float(v['joint_state_timeout']) * 1e9)
+        self._lead_ns = 0 if self.lockstep else round(float(v['max_stamp_lead']) * 1e9)
 
         self._cmd_writer = CommandWriter(cfg.n)
         self._state_writer: NamedVectorWriter | None = None
@@ -225,16 +302,28 @@ class ControllerNode(Node):
         self._js_queue: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
         self._img_queue: deque[tuple[np.ndarray, int | None]] = deque()   # x (V), capture stamp (ns) or None
         self._latest_img: tuple[np.ndarray, int | None] = (self._nan_x, None)
+        self._last_js_ns: int | None = None             # stamp of the last accepted joint state
+        self._last_img_ns: int | None = None            # capture stamp of the last accepted frame
         self._t0_ns: int | None = None
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
-        self.rejected_joint_states = 0
-        self.rejected_images = 0
+        # counters (status topic; totals also in controller_state)
+        self.js_rejects = dict.fromkeys(JOINT_STATE_REJECTS, 0)
+        self.img_rejects = dict.fromkeys(IMAGE_REJECTS, 0)
+        self.withheld = dict.fromkeys(WITHHELD_REASONS, 0)
+        self.joint_states_received = 0
+        self.images_received = 0
+        self.last_withheld = 0                          # code of WITHHELD_REASONS, 0: never
+        self._last_withheld_text = ''
+        self._faults_at_status = (0, 0)                 # (rejected, withheld) when the status was last published
         self.steps = 0
         self.last_output: StepOutput | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.status = StatusReporter(self, TOPIC_CONTROLLER_STATUS, 'controller: inputs and commands',
+                                     'dual_space_controller', self._status, float(v['status_period']))
+        self._setup_markers()
         if not self.lockstep:
-            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
+            set_realtime_priority(int(v['realtime.priority']), self.get_logger())
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
         self._check_ready()
 
@@ -270,26 +359,67 @@ class ControllerNode(Node):
         self._pending_cfg = candidate
         return SetParametersResult(successful=True)
 
-    # -- callbacks: store, then run the update step ---------------------------------------------------------
+    # -- callbacks: check and store, then run the update step -----------------------------------------------
+    @property
+    def rejected_joint_states(self) -> int:
+        """Joint states rejected so far (every reason)."""
+        return sum(self.js_rejects.values())
+
+    @property
+    def rejected_images(self) -> int:
+        """Image messages rejected so far (every reason)."""
+        return sum(self.img_rejects.values())
+
+    def _stamp_problem(self, stamp: int, last: int | None, *, strict: bool) -> tuple[str | None, str]:
+        """``stamp_backwards`` (before the last accepted; ``strict``: also equal) or ``stamp_future``."""
+        if last is not None and (stamp <= last if strict else stamp < last):
+            return 'stamp_backwards', f'stamp {stamp} ns is not after the previous {last} ns'
+        if self._lead_ns:
+            lead = stamp - time.time_ns()
+            if lead > self._lead_ns:
+                return 'stamp_future', (f'stamp {lead * 1e-9:.3f} s ahead of the system clock '
+                                        f"(> max_stamp_lead = {self.values['max_stamp_lead']:g} s)")
+        return None, ''
+
     def _on_joint_state(self, msg: JointState) -> None:
-        q, v, error = self.order.extract(msg)
-        if error is not None:
-            self.rejected_joint_states += 1
-            self.get_logger().warning(f'joint state rejected ({self.rejected_joint_states} so far): {error}',
+        q, v, reason, text = self.order.check(msg, self._max_v)
+        stamp = stamp_ns(msg.header.stamp)
+        if reason is None:
+            reason, text = self._stamp_problem(stamp, self._last_js_ns, strict=True)
+        if reason is not None:
+            self.js_rejects[reason] += 1
+            n = self.rejected_joint_states
+            self.get_logger().warning(f'joint state rejected ({n} so far): {reason}: {text}',
                                       throttle_duration_sec=1.0)
+            self.status.event(LEVEL_WARN)
             return
-        self._js_queue.append((stamp_ns(msg.header.stamp), q, v))
+        self.joint_states_received += 1
+        self._last_js_ns = stamp
+        self._js_queue.append((stamp, q, v))
         self._update()
 
     def _on_image(self, msg: PoseArray) -> None:
         x = image_values(msg)
-        if x.shape != self._nan_x.shape:
-            self.rejected_images += 1
-            self.get_logger().warning(f'image points rejected: need {self._nan_x.shape[0] // 2} points, got '
-                                      f'{x.shape[0] // 2}', throttle_duration_sec=1.0)
-            x = self._nan_x
+        reason, text = check_image_points(x, self.core.cfg.m, self._max_x)
         # an empty frame_id: the camera has no frame yet (no capture time); see sim_plant.camera_node
-        img = (x, stamp_ns(msg.header.stamp) if msg.header.frame_id else None)
+        has_frame = bool(msg.header.frame_id)
+        stamp = stamp_ns(msg.header.stamp)
+        if reason is None and has_frame:
+            reason, text = self._stamp_problem(stamp, self._last_img_ns, strict=False)
+        if reason is not None:
+            self.img_rejects[reason] += 1
+            n = self.rejected_images
+            self.get_logger().warning(f'image points rejected ({n} so far): {reason}: {text}',
+                                      throttle_duration_sec=1.0)
+            self.status.event(LEVEL_WARN)
+            if not self.lockstep:
+                return
+            img: tuple[np.ndarray, int | None] = (self._nan_x, None)   # lockstep: the step's slot, not visible
+        else:
+            self.images_received += 1
+            if has_frame:
+                self._last_img_ns = stamp
+            img = (x, stamp if has_frame else None)
         if self.lockstep:
             self._img_queue.append(img)
             self._update()
@@ -315,11 +445,27 @@ class ControllerNode(Node):
                 stamp, q, v = self._js_queue.popleft()
                 if self._t0_ns is None:
                     self._t0_ns = stamp
+                if self._js_timeout_ns:
+                    age = time.time_ns() - stamp
+                    if age > self._js_timeout_ns:
+                        self._withhold('stale_joint_state', f'joint state {age * 1e-9:.3f} s old (> joint_state_'
+                                       f"timeout = {self.values['joint_state_timeout']:g} s)")
+                        continue
                 every = int(self.values['state_publish_every'])
                 x, x_ns = self._latest_img
                 x_stamp = None if x_ns is None else (x_ns - self._t0_ns) * 1e-9
                 self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, x, x_stamp,
                             publish_state=self.steps % every == 0)
+
+    def _withhold(self, reason: str, text: str) -> None:
+        """No torque command for this step (the state does not advance); counted, logged, on the status."""
+        self.withheld[reason] += 1
+        self.last_withheld = WITHHELD_REASONS[reason]
+        self._last_withheld_text = f'{reason}: {text}'
+        n = sum(self.withheld.values())
+        log = self.get_logger().error if reason != 'stale_joint_state' else self.get_logger().warning
+        log(f'no torque command ({n} withheld so far): {self._last_withheld_text}', throttle_duration_sec=1.0)
+        self.status.event(LEVEL_ERROR)
 
     def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, x_stamp: float | None,
                *, publish_state: bool) -> None:
@@ -329,7 +475,14 @@ class ControllerNode(Node):
             self._pending_cfg = None
             self.get_logger().info('new gains applied')
         state = self.state
-        tau, new_state, out = self.core.step(state, t, q, v, x, x_stamp)
+        try:
+            tau, new_state, out = self.core.step(state, t, q, v, x, x_stamp)
+        except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            self._withhold('step_error', f'{type(e).__name__}: {e}')
+            return
+        if not (np.isfinite(tau).all() and np.isfinite(new_state.theta_hat).all()):
+            self._withhold('non_finite_output', f'tau = {tau.tolist()}, theta_hat = {new_state.theta_hat.tolist()}')
+            return
         self.cmd_pub.publish(self._cmd_writer.fill(tau))
         if publish_state:   # diagnostics: only serialized when someone listens
             if self.state_pub.get_subscription_count():
@@ -337,13 +490,76 @@ class ControllerNode(Node):
                 if self.layout is None or self._state_writer is None:
                     self.layout = StateVector(x, state.theta_hat, out)
                     self._state_writer = NamedVectorWriter(self.layout.names)
+                counters = (self.rejected_joint_states, self.rejected_images, self.withheld['stale_joint_state'],
+                            sum(self.withheld.values()), self.last_withheld)
                 self.state_pub.publish(self._state_writer.fill(stamp, self.layout.values(
-                    t, x, state, new_state, out, self.rejected_joint_states, age)))
+                    t, x, state, new_state, out, counters, age)))
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
+        if self._path_every and self.steps % self._path_every == 0:
+            self._ee_path.append(out.r[:2].tolist())
+            self._image_path.append(x[:2].tolist())
         self.state = new_state
         self.last_output = out
+        self._last_stamp = stamp
+        self._last_x = x
         self.steps += 1
+
+    # -- status ---------------------------------------------------------------------------------------------
+    def _status(self) -> tuple[int, str, dict[str, Any]]:
+        """Health for the status topic: withheld commands (ERROR), rejected inputs (WARN) since the last one."""
+        rejected = self.rejected_joint_states + self.rejected_images
+        withheld = sum(self.withheld.values())
+        values: dict[str, Any] = {
+            'mode': self.mode, 'commands_sent': self.steps, 'joint_states_received': self.joint_states_received,
+            'joint_states_rejected': self.rejected_joint_states, 'images_received': self.images_received,
+            'images_rejected': self.rejected_images, 'commands_withheld': withheld,
+            'stale_joint_states': self.withheld['stale_joint_state']}
+        values |= {f'joint_state.rejected.{k}': n for k, n in self.js_rejects.items()}
+        values |= {f'image.rejected.{k}': n for k, n in self.img_rejects.items()}
+        values |= {f'withheld.{k}': n for k, n in self.withheld.items()}
+        values['last_withheld'] = self._last_withheld_text
+        out = self.last_output
+        if out is not None:
+            values |= {'phase': out.phase.name.lower(), 'visible': out.visible}
+        last_rejected, last_withheld = self._faults_at_status
+        if withheld > last_withheld:
+            level = LEVEL_ERROR
+            text = f'{withheld - last_withheld} torque commands withheld: {self._last_withheld_text}'
+        elif rejected > last_rejected:
+            level, text = LEVEL_WARN, f'{rejected - last_rejected} input messages rejected'
+        else:
+            level, text = LEVEL_OK, 'ok'
+        self._faults_at_status = (rejected, withheld)
+        return level, text, values
+
+    # -- markers (RViz / Foxglove) --------------------------------------------------------------------------
+    def _setup_markers(self) -> None:
+        """Static markers once (transient local); a timer for the path markers (see the module docstring)."""
+        period = float(self.values['markers.period'])
+        cfg = self.core.cfg
+        self._path_every = 0 if period <= 0.0 else max(1, round(PATH_SAMPLE_PERIOD / cfg.dt))
+        npts = int(self.values['markers.path_points'])
+        self._ee_path: deque[list[float]] = deque(maxlen=npts)
+        self._image_path: deque[list[float]] = deque(maxlen=npts)
+        self._last_stamp = 0
+        self._last_x = self._nan_x
+        self.markers_pub: Any = None
+        self.path_pub: Any = None
+        if period <= 0.0:
+            return
+        self.markers_pub = self.create_publisher(MarkerArray, TOPIC_MARKERS, LATCHED_QOS)
+        self.markers_pub.publish(static_markers(cfg, TimeMsg()))
+        self.path_pub = self.create_publisher(MarkerArray, TOPIC_PATH_MARKERS, VIS_QOS)
+        self._path_timer = self.create_timer(period, self._publish_path, clock=steady_clock())
+
+    def _publish_path(self) -> None:
+        """The path markers, only while someone subscribes and after the first step."""
+        out = self.last_output
+        if out is None or not self.path_pub.get_subscription_count():
+            return
+        self.path_pub.publish(path_markers(time_msg(self._last_stamp), list(self._ee_path), list(self._image_path),
+                                           self._last_x.tolist(), out.x_d.tolist()))
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -35,10 +35,14 @@ NODE_FILES = ('scara_plant.yaml', 'psd_camera.yaml', 'controller.yaml')
 ROS_ONLY_PARAMS: dict[str, frozenset[str]] = {
     'scara_plant': frozenset({'mode', 'executor', 'realtime.priority', 'duration', 'wait_for_subscribers',
                               'wait_timeout', 'step_timeout', 'stats_file', 'realtime.late_threshold',
-                              'realtime.measure_latency', 'realtime.spin_window'}),
-    'psd_camera': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers'}),
+                              'realtime.measure_latency', 'realtime.spin_window', 'watchdog.timeout',
+                              'watchdog.brake_damping', 'status_period'}),
+    'psd_camera': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers',
+                             'fault.dropout_start', 'fault.dropout_duration', 'status_period'}),
     'controller': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers',
-                             'wait_for_state_subscribers', 'state_publish_every'}),
+                             'wait_for_state_subscribers', 'state_publish_every', 'joint_state_timeout',
+                             'max_stamp_lead', 'input_limits.joint_velocity', 'input_limits.image',
+                             'markers.period', 'markers.path_points', 'status_period'}),
 }
 SCENARIOS = ('line', 'ellipse')   #: the paper's two experiments (config/scenarios has more)
 
