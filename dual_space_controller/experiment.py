@@ -118,6 +118,9 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
     if root not in paths:
         env['PYTHONPATH'] = os.pathsep.join([root, *paths])
+    prefixes = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    if sys.prefix not in prefixes:     # the pip-installed ROS 2 message packages (ament index) live here
+        env['AMENT_PREFIX_PATH'] = os.pathsep.join([*prefixes, sys.prefix])
     return env
 
 
@@ -566,6 +569,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--priority', type=int, default=REALTIME_PRIORITY,
                     help=f'realtime: SCHED_FIFO priority of the nodes, 0: normal (default {REALTIME_PRIORITY})')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    ap.add_argument('--bag', default=None, metavar='DIR',
+                    help='record every topic of the run into this bag directory (default: '
+                         'bags/<scenario>-<mode>-<timestamp>); the report is computed from the bag')
+    ap.add_argument('--no-record', action='store_true',
+                    help='do not record (the report then comes from the in-process collector)')
     return ap
 
 
@@ -585,16 +593,38 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     duration = float(scn.experiment['duration'])
     out = Path(args.out) if args.out else Path('out') / f'{scn.name}-{args.mode}'
+    record = not args.no_record and not args.in_process
+    if not args.no_record and args.in_process:
+        print('experiment: note: --in-process runs are not recorded (the recorder is a process of the '
+              'multi-process graph)', file=sys.stderr)
+    bag = (Path(args.bag) if args.bag else
+           Path('bags') / f'{scn.name}-{args.mode}-{time.strftime("%Y%m%d-%H%M%S")}').resolve()
+    extra: list[ChildSpec] = []
+    if record:
+        from dual_space_controller.bag_tools import recorder_spec
+
+        if bag.exists() and any(bag.iterdir()):
+            print(f'experiment: error: bag directory {bag} exists and is not empty', file=sys.stderr)
+            return 1
+        bag.parent.mkdir(parents=True, exist_ok=True)
+        extra.append(recorder_spec(bag))
     try:
         res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
-                             priority=args.priority)
+                             priority=args.priority, extra=extra)
     except (DscError, ValueError, OSError) as e:
         print(f'experiment: error: {e}', file=sys.stderr)
         return 1
     if res.status != 0 or res.table is None or res.metrics is None or res.meta is None:
         return 1
-    paths = write_report(out, res.table, res.metrics, res.meta, plots=not args.no_plots)
-    m = res.metrics
+    table, metrics, meta = res.table, res.metrics, res.meta
+    if record:
+        try:
+            table, metrics, meta = report_from_bag(bag, scn, args.mode, res)
+        except (DscError, ValueError, OSError) as e:
+            print(f'experiment: error: the recording {bag} cannot be reported: {e}', file=sys.stderr)
+            return 1
+    paths = write_report(out, table, metrics, meta, plots=not args.no_plots)
+    m = metrics
     rt = m.get('plant_loop')
     extra = ''
     if rt and args.mode == 'realtime':
@@ -603,8 +633,35 @@ def main(argv: list[str] | None = None) -> int:
     print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
           f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){extra} "
-          f"-> {paths['metrics'].parent}")
+          f"-> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
     return 0
+
+
+def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
+                    ) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
+    """Store the run's meta in the bag, then compute the time series and metrics from the bag itself.
+
+    The collector's table is kept as a cross-check: ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder
+    got every message the collector got) over the columns both have.
+    """
+    from dual_space_controller.bag_tools import bag_to_run, write_run_meta
+    from dual_space_controller.metrics import compute_metrics
+
+    assert res.meta is not None and res.metrics is not None and res.table is not None  # checked by the caller
+    write_run_meta(bag, res.meta, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)
+    table, meta = bag_to_run(bag)
+    metrics = compute_metrics(table, meta)
+    for key in ('mode', 'in_process', 'wall_time_s', 'steps_per_second', 'plant_loop'):
+        if key in res.metrics:
+            metrics[key] = res.metrics[key]
+    metrics['bag'] = str(bag)
+    metrics['messages_collected'] = res.metrics.get('messages')
+    n = min(table['t'].shape[0], res.table['t'].shape[0])
+    diffs = [float(np.nanmax(np.abs(table[c][:n] - res.table[c][:n])))
+             for c in table if c in res.table and np.isfinite(table[c][:n]).any()]
+    metrics['bag_vs_collector_rows'] = [int(table['t'].shape[0]), int(res.table['t'].shape[0])]
+    metrics['bag_vs_collector_max_abs_diff'] = max(diffs) if diffs else None
+    return table, metrics, meta
 
 
 if __name__ == '__main__':

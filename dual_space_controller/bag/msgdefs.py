@@ -34,6 +34,7 @@ import hashlib
 import json
 import os
 import re
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +83,12 @@ def normalize_type_name(type_name: str) -> str:
 
 def _prefixes(env: str | None) -> list[Path]:
     raw = os.environ.get('AMENT_PREFIX_PATH', '') if env is None else env
-    return [Path(p) for p in raw.split(os.pathsep) if p]
+    out = [Path(p) for p in raw.split(os.pathsep) if p]
+    # A pip-installed ROS 2 (these wheels) keeps its ament index under the interpreter's prefix: search it
+    # last when AMENT_PREFIX_PATH is not set, so the tools work from a plain venv too.
+    if env is None and not out and (Path(sys.prefix) / 'share' / 'ament_index').is_dir():
+        out.append(Path(sys.prefix))
+    return out
 
 
 def compute_type_hash(type_description_msg: dict[str, Any]) -> str:
