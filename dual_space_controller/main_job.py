@@ -1,5 +1,4 @@
-"""The README's main job: the paper's two experiments on the ROS 2 graph, recorded, reported, and checked
-against the offline loop.
+"""The README's main job: the paper's two experiments on the ROS 2 graph, recorded and checked offline.
 
     scripts/dev.sh experiment [--out DIR] [--duration S] [--bags DIR]
 
@@ -68,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
              '| scenario | t_v (s) | t_r (s) | image error RMS last 2 s (V) | max last 2 s (V) | peak torque (N m) '
              '| largest torque step (N m) | largest V rise | ROS vs offline: max abs diff | bag |',
              '|---|---|---|---|---|---|---|---|---|---|']
-    for name, m, off, diff, n, bag in rows:
+    for name, m, _off, diff, n, bag in rows:
         lines.append(f"| {name} | {m['t_v']} | {m['t_r']} | {m['image_error_rms_last_2s']:.3e} | "
                      f"{m['image_error_max_last_2s']:.3e} | {[round(x, 3) for x in m['tau_peak']]} | "
                      f"{m['tau_jump_max']:.3f} | {m['v_max_rise']:.2e} | {diff:.3g} over {n} steps | {bag} |")
