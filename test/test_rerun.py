@@ -9,6 +9,7 @@ and skips joint states when it falls behind, so the pairing must come from contr
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -110,6 +111,8 @@ def test_rerun_reproduces_a_lockstep_recording_exactly(lockstep_bag: Bag, ros_do
     assert res['mode'] == 'lockstep' and res['pairing_exact'] and res['parameters'] == 'recorded'
     assert res['steps'] == res['recorded_commands'] == res['compared'] == STEPS
     assert res['max_abs_diff'] == EXACT and res['max_abs_diff_per_joint'] == [EXACT, EXACT]
+    assert res['reproduced'] and res['commanded_only_in_rerun'] == res['commanded_only_in_recording'] == 0
+    assert res['rejected_inputs'] == {} and res['withheld_in_rerun'] == {}
     assert 'largest |tau_rerun - tau_recorded| = 0.0 N m' in proc.stdout
     assert res['notes'] == [] and set(res['files']) == {'result'}     # nothing else to show when equal
 
@@ -157,8 +160,10 @@ def test_rerun_reproduces_a_realtime_recording_exactly(realtime_bag: Bag, tmp_pa
         counts = {t: i.message_count for t, i in reader.topics().items()}
     print(f"realtime bag: {counts}; re-run: {res['steps']} steps, largest difference {res['max_abs_diff']!r}")
     assert res['mode'] == 'realtime' and res['pairing_exact'], res['notes']
-    assert res['steps'] == res['recorded_commands'] == counts[rc.TOPIC_CONTROLLER_STATE] > 1000
-    assert res['max_abs_diff'] == EXACT, res
+    # one step per controller_state (the node's realtime steps; under load it skips joint states)
+    assert res['steps'] == res['recorded_commands'] == counts[rc.TOPIC_CONTROLLER_STATE] > 100
+    assert res['steps'] <= counts[rc.TOPIC_JOINT_STATES]
+    assert res['max_abs_diff'] == EXACT and res['reproduced'], res
     # the pairing matters: the lockstep rule (k-th joint state with k-th image) does not reproduce this run
     assert rerun.main([str(realtime_bag.path), '--mode', 'lockstep', '--out', str(tmp_path / 'as_lockstep')]) == 0
     wrong = json.loads((tmp_path / 'as_lockstep' / 'rerun.json').read_text())
@@ -188,3 +193,29 @@ def test_rerun_errors_and_a_bag_without_recorded_parameters(lockstep_bag: Bag, t
     res = json.loads((tmp_path / 'bare_out' / 'rerun.json').read_text())
     assert res['parameters'].startswith('defaults + ') and res['max_abs_diff'] == EXACT
     assert res['steps'] == STEPS
+
+
+def test_a_step_the_node_would_withhold_gets_no_command_and_does_not_advance(lockstep_bag: Bag,
+                                                                             ros_domain: int,
+                                                                             no_leftover_processes: None) -> None:
+    params = dict(lockstep_bag.scn.controller)
+    with BagReader(lockstep_bag.path) as reader:
+        inputs = rerun.load_inputs(reader, params)
+    steps = inputs.steps[:60]
+    bad = 30
+    broken = [*steps[:bad], dataclasses.replace(steps[bad], q=np.full(2, np.nan)), *steps[bad + 1:]]
+    taus, withheld = rerun.run_core(broken, params)
+    assert withheld[bad] in ('step_error', 'non_finite_output')
+    assert [w for k, w in enumerate(withheld) if k != bad] == [None] * (len(steps) - 1)
+    assert np.isnan(taus[bad]).all()
+    # the state did not advance: the steps after it are those of a run without the bad step
+    skipped, _ = rerun.run_core([*steps[:bad], *steps[bad + 1:]], params)
+    assert np.array_equal(np.delete(taus, bad, axis=0), skipped)
+    # compared by stamp with the recorded commands: the bad step is commanded only in the recording, and
+    # the steps before it are reproduced exactly
+    cut = dataclasses.replace(inputs, steps=broken, commands=inputs.commands[:60],
+                              command_stamps=None if inputs.command_stamps is None else inputs.command_stamps[:60])
+    cmp = rerun.compare(cut, taus, withheld)
+    assert cmp.summary['commanded_only_in_recording'] == 1 and cmp.summary['commanded_only_in_rerun'] == 0
+    assert cmp.summary['withheld_in_rerun'] == {withheld[bad]: 1}
+    assert np.array_equal(cmp.recorded[:bad], taus[:bad])
