@@ -46,6 +46,7 @@ from dual_space_controller import report as report_mod
 from dual_space_controller import ros_common as rc
 from dual_space_controller.bag import BagFormatError, BagReader, BagWriter
 from dual_space_controller.bag.qos import load_qos
+from dual_space_controller.bag.replay_node import Replayer
 from dual_space_controller.errors import ConfigError
 from dual_space_controller.experiment import ExperimentResult, build_table, run_experiment
 from dual_space_controller.metrics import compute_metrics
@@ -67,12 +68,13 @@ EXACT = 0.0
 #: behind js k's recorded time (two if that period's clock message arrives after the data, plus the
 #: listener's own delay in handling it: LAG_MIN), and ahead of it by the controller's reaction time plus the
 #: delivery. Idle machine: median about -1/(2 CLOCK_HZ), every lag within a few ms of the clock period; a loaded
-#: 2-core host deschedules processes for tens of ms at times. LAG_TYPICAL bounds the median, LAG_MIN and
-#: LAG_MAX every single message.
+#: 2-core host deschedules processes for tens of ms at times, and for over a second now and then (measured:
+#: 1.26 s at a load average of 12). LAG_TYPICAL bounds the median, LAG_MIN and LAG_MAX every single message
+#: (a wrong time base would be off by the recording's epoch, ~1.8e9 s).
 CLOCK_HZ = 100.0
 LAG_MIN = -2 / CLOCK_HZ - 0.05
 LAG_TYPICAL = 1 / CLOCK_HZ + 0.02
-LAG_MAX = 1.0
+LAG_MAX = 3.0
 
 
 @dataclass
@@ -396,8 +398,15 @@ def _stop(proc: subprocess.Popen[str]) -> str:
     return out
 
 
-def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, tmp_path: Path, ros_domain: int,
+def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, ros_domain: int,
                                                            no_leftover_processes: None) -> None:
+    """The replay node plays the bag's inputs with --clock into a controller process (use_sim_time).
+
+    The replay runs in this process, in the listener's context (one DDS participant): the listener's sim clock
+    then sees the first /clock. A replay process is a new participant that an existing one may discover only
+    after its next announcement (measured here: up to 2.4 s), so the listener would miss the start of the
+    clock; the command-line path of ``replay --clock`` is covered by test_bag_replay.py.
+    """
     with BagReader(recorded.bag) as reader:
         js_log = [m.log_time_ns for m in reader.messages({rc.TOPIC_JOINT_STATES})]
         recorded_commands = [m.data for m in reader.messages({rc.TOPIC_COMMANDS})]
@@ -410,22 +419,20 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, t
     ctrl_argv += ['-p', 'mode:=lockstep', '-p', 'use_sim_time:=true', '-p', 'wait_for_subscribers:=1',
                   '-p', 'wait_for_state_subscribers:=1']
     listener = Listener()
-    controller = replay = None
+    controller: subprocess.Popen[str] | None = None
+    replayer: Replayer | None = None
     try:
         controller = subprocess.Popen(ctrl_argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True)
-        assert _wait(lambda: listener.node.count_publishers(rc.TOPIC_COMMANDS) >= 1 or controller.poll() is not None,
-                     30), 'the controller did not come up'
+        # wait_for_subscribers: /joint_states (the controller takes it once its outputs are matched), the image
+        # points and /clock (the controller's sim-time clock subscribes to it) each have a subscriber
+        replayer = Replayer(context=listener.context, parameter_overrides=[
+            Parameter('bag', value=str(recorded.bag)),
+            Parameter('topics', value=[rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS]),
+            Parameter('clock_hz', value=CLOCK_HZ), Parameter('wait_for_subscribers', value=30.0),
+            Parameter('queue_depth', value=2 * STEPS), Parameter('wait_for_all_acked', value=10.0)])
+        stats = replayer.play()
         assert controller.poll() is None, _stop(controller)
-        # --wait-for-subscribers: /joint_states (the controller takes it once its outputs are matched), the
-        # image points and /clock (the controller's sim-time clock subscribes to it) each have a subscriber;
-        # --delay 1: the listener's clock subscription is matched too before the first /clock goes out
-        replay = subprocess.run(
-            [sys.executable, '-m', 'dual_space_controller.bag.replay_node', str(recorded.bag), '--topics',
-             rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS, '--clock', str(CLOCK_HZ), '--wait-for-subscribers', '30',
-             '--delay', '1', '--queue-depth', str(2 * STEPS), '--wait-for-all-acked', '10'],
-            env=env, capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
         assert _wait(lambda: len(listener.commands) >= STEPS and len(listener.states) >= STEPS, 30), \
             (len(listener.commands), len(listener.states))
         time.sleep(0.2)      # nothing more may come
@@ -435,9 +442,12 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, t
         controller_out = _stop(controller) if controller is not None else ''
         sim_now = listener.node.get_clock().now().nanoseconds
         sim_active = listener.node.get_clock().ros_time_is_active
+        if replayer is not None:
+            replayer.destroy_node()
         listener.close()
     assert controller is not None and controller.returncode == 0, controller_out
-    assert f'played {2 * STEPS} messages' in replay.stderr + replay.stdout
+    assert stats.published == {rc.TOPIC_JOINT_STATES: STEPS, rc.TOPIC_IMAGE_POINTS: STEPS} and not stats.stopped
+    assert stats.clocks > 0
     # the controller runs on the replayed /clock: its clock subscribes to /clock (use_sim_time)
     assert 'controller' in clock_subscribers, clock_subscribers
     # one command per replayed joint state: tolerance 0 -- lockstep pairs the k-th joint state with the k-th
