@@ -277,7 +277,8 @@ def _override_value(spec: ParamSpec, p: Parameter) -> Any:
             return []
         raise ConfigError(spec.name, None, f'has no value (expected {spec.type})')
     v = p.value
-    return list(v) if spec.type.endswith('_array') else v
+    # an array parameter given a scalar (a string is iterable!) stays a scalar: the table says 'must be a list'
+    return list(v) if spec.type.endswith('_array') and isinstance(v, list | tuple | array) else v
 
 
 def ros_value(spec: ParamSpec, value: Any) -> Any:
