@@ -248,6 +248,29 @@ def recording_from_bag(reader: BagReader, joint_names: Sequence[str] = (),
     return rec
 
 
+def publishers_per_topic(reader: BagReader, topics: Iterable[str]) -> dict[str, int]:
+    """How many publishers each topic had, from the publication sequence numbers the recorder stored.
+
+    Each publisher numbers its messages 1, 2, ...; when a number occurs k times on a topic, k publishers
+    wrote to it (e.g. another process on the same ROS_DOMAIN_ID). 0 where the bag has no sequence numbers
+    (the writer stored none). Complete files only (a recovered file is not scanned here: 0).
+    """
+    from collections import Counter
+
+    from mcap.reader import make_reader
+
+    wanted = list(topics)
+    counts: dict[str, Counter[int]] = {t: Counter() for t in wanted}
+    if not reader.complete:
+        return dict.fromkeys(wanted, 0)
+    for path in reader.files:
+        with open(path, 'rb') as f:
+            for _, channel, message in make_reader(f).iter_messages(topics=wanted):
+                if message.sequence:
+                    counts[channel.topic][message.sequence] += 1
+    return {t: (max(c.values()) if c else 0) for t, c in counts.items()}
+
+
 def _first_joint_names(reader: BagReader) -> list[str]:
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
@@ -416,6 +439,10 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
         rec = recording_from_bag(reader, joint_names)
         notes = list(info.notes) + ([f'incomplete bag: {r}' for r in reader.recovery] if not reader.complete
                                     else [])
+        crowded = {t: k for t, k in publishers_per_topic(reader, RECORDING_TOPICS).items() if k > 1}
+        if crowded:
+            notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID '
+                         'was recorded too; the table mixes them')
     stored = dict(info.meta or {})
     run_mode = mode or stored.get('mode') or infer_mode(rec, counts)
     if run_mode not in rc.MODES:

@@ -21,11 +21,13 @@ Pairing (which image message went with which joint state)
     ``lockstep``: the controller's FIFO rule: the k-th accepted joint state with the k-th image message;
     time ``t = k dt`` with k from the joint state's stamp, capture time likewise (as the node computes them).
     ``realtime``: one step per recorded ``controller_state``: its stamp names the joint state answered and
-    its ``x[..]`` the measurement used, i.e. the latest image message the controller had; that message (for
-    its capture stamp) is the last one received before the step's command whose values equal ``x``
-    bit for bit. ``t`` and capture times count from the first answered joint state. When the bag has no
-    controller_state for every command (``state_publish_every`` > 1, or not recorded), the pairing is
-    approximate: every joint state, with the latest image received before it, and ``pairing_exact`` is false.
+    its ``x[..]`` the measurement used, i.e. the latest image message the controller had taken. The node
+    takes image messages in order, so that message (for its capture stamp) is the first one after the
+    previous step's whose values equal ``x`` bit for bit; among repeated values, the first whose age agrees
+    with the staleness the node reported (``x_used``). ``t`` and capture times count from the node's first
+    joint state, found from the first step's ``t``. When the bag has no controller_state for every command
+    (``state_publish_every`` > 1, or not recorded), the pairing is approximate: every joint state, with the
+    latest image received before it, and ``pairing_exact`` is false.
     Inputs the node rejects are rejected here by the node's own checks
     (:meth:`~dual_space_controller.ros_common.JointOrder.check`,
     :func:`~dual_space_controller.ros_common.check_image_points`, stamps that go backwards), with its
@@ -72,6 +74,7 @@ from dual_space_controller.bag_tools import (
     BagRunError,
     bag_name,
     infer_mode,
+    publishers_per_topic,
     read_run_info,
     recording_from_bag,
 )
@@ -237,6 +240,11 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
         raise BagRunError(f'{reader.path}: commands must have {cfg.n} efforts (joints {list(params["joint_names"])})')
     commands = np.array(cmds, dtype=np.float64).reshape(len(cmds), cfg.n)
     rec = recording_from_bag(reader, params['joint_names'], topics=(rc.TOPIC_CONTROLLER_STATE,))
+    crowded = {t: k for t, k in publishers_per_topic(reader, (*NEEDED_TOPICS, rc.TOPIC_CONTROLLER_STATE)).items()
+               if k > 1}
+    if crowded:
+        notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID was '
+                     'recorded too; the recording mixes them and cannot be reproduced')
     run_mode = mode or recorded_mode or infer_mode(rec, counts)
     if run_mode not in rc.MODES:
         raise ConfigError('mode', run_mode, f'must be one of {", ".join(rc.MODES)}')
@@ -271,6 +279,7 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
     else:
         accepted = [(log, x, x_ns) for log, x, x_ns, ok in images if ok]
         steps, pairing, exact = _realtime_steps(rec, joints, accepted, cmd_log, m2, nan_x, cfg, notes)
+    exact = exact and not crowded
     return RecordedInputs(run_mode, steps, commands, command_stamps, pairing, exact, rejected, notes)
 
 
@@ -291,14 +300,18 @@ def _realtime_steps(rec: Any, joints: list[tuple[int, int, Array, Array]],
                     cfg: Any, notes: list[str]) -> tuple[list[RecordedStep], str, bool]:
     """Realtime pairing (module docstring): from controller_state when it was recorded for every command.
 
-    Step k's image is found by its values (``x[..]`` of controller_state k, compared bit for bit) among the
-    image messages the recorder received before command k, at or after step k-1's image (the node takes its
-    images in order). The camera may publish several frames with the same values (the marker did not move
-    between two captures) but different capture stamps; of such a run the latest one is taken whose age is
-    consistent with what the node reported (``x_used[..]`` NaN where the image was too old for
-    ``image_timeout``), which fixes the core's inputs up to stamps that give the same result -- except
-    with latency compensation, where the stamp moves x_used (then ``pairing_exact`` is false).
+    The node takes its image messages in order (a reliable FIFO, which may lag the camera by seconds when
+    the node is starved), so the index of the image it used never decreases from step to step. Step k's
+    image is the first one at or after step k-1's whose values equal ``x[..]`` of controller_state k, bit
+    for bit (the earliest feasible choice keeps every later step feasible). The camera may publish several
+    frames with the same values (the marker did not move between two captures) but different capture
+    stamps; of such a run the first one is taken whose age is consistent with what the node reported
+    (``x_used[..]`` NaN where the image was too old for ``image_timeout``): then the core's inputs are
+    fixed up to stamps that give the same result -- except with latency compensation, where the stamp moves
+    x_used (then ``pairing_exact`` is false).
     """
+    import bisect
+
     names = rec.state_names or []
     if not (rec.states and len(rec.states) == len(cmd_log) and 'x[0]' in names):
         return _approximate_steps(rec, joints, images, cmd_log, nan_x, notes)
@@ -307,60 +320,66 @@ def _realtime_steps(rec: Any, joints: list[tuple[int, int, Array, Array]],
     by_stamp: dict[int, tuple[Array, Array]] = {}
     for _, stamp, q, v in joints:
         by_stamp.setdefault(stamp, (q, v))
-    keys = [x.tobytes() for _, x, _ in images]
+    where: dict[bytes, list[int]] = {}       # values -> indices of the images that have them, ascending
+    for i, (_, x, _) in enumerate(images):
+        where.setdefault(x.tobytes(), []).append(i)
     timeout = float(cfg.image_timeout)
     t_index = names.index('t') if 't' in names else None
     t0 = rec.states[0][0] if t_index is None else _time_origin(rec.states[0][0], float(rec.states[0][1][t_index]),
                                                                   joints)
     steps: list[RecordedStep] = []
     exact = True
-    j = 0                         # images[:j] were received before the current command
-    lo = 0                        # the earliest image the current step may have used
-    for k, ((stamp, vec), c_log) in enumerate(zip(rec.states, cmd_log, strict=True)):
+    problems: dict[str, list[int]] = {}      # what went wrong -> the steps where it did
+    lo = 0                                   # the earliest image the current step may have used
+    for k, (stamp, vec) in enumerate(rec.states):
         if stamp not in by_stamp:
             notes.append(f'step {k}: no recorded joint state has the stamp {stamp} ns of its controller_state')
             return steps, 'realtime: joint state and image message named by each controller_state', False
         t = (stamp - t0) * 1e-9
-        while j < len(images) and images[j][0] <= c_log:
-            j += 1
         x_given = np.asarray(vec[i0:i0 + m2], dtype=np.float64)
-        key = x_given.tobytes()
-        run: list[int] = []       # the (latest) run of images with these values, newest first
-        for i in range(j - 1, lo - 1, -1):
-            if keys[i] == key:
-                run.append(i)
-            elif run:
-                break
-        if not run:               # received by the recorder only after the command
-            first = next((i for i in range(max(j, lo), len(images)) if keys[i] == key), None)
-            if first is not None:
-                run = [i for i in range(first, len(images)) if keys[i] == key][:1]
-        if not run:
-            if np.isfinite(x_given).any():
-                notes.append(f'step {k}: no image message has the values the controller used')
+        visible = bool(np.isfinite(x_given).any())
+        reported_stale = visible and u0 is not None and bool(np.isnan(np.asarray(vec[u0:u0 + m2])).all())
+
+        def consistent(i: int, t: float = t, reported_stale: bool = reported_stale, visible: bool = visible) -> bool:
+            if not visible or u0 is None:     # not visible anyway: stale or not, the core sees NaN
+                return True
+            ns = images[i][2]
+            stale = ns is not None and timeout > 0.0 and t - (ns - t0) * 1e-9 > timeout + 1e-12
+            return stale == reported_stale
+
+        idx = where.get(x_given.tobytes(), [])
+        pos = bisect.bisect_left(idx, lo)
+        chosen: int | None = None
+        run: list[int] = []                   # the consistent images of the first run that has one
+        first_any: int | None = idx[pos] if pos < len(idx) else None
+        while pos < len(idx) and chosen is None:
+            run = [idx[pos]]                  # a run of consecutive images with these values
+            while pos + 1 < len(idx) and idx[pos + 1] == idx[pos] + 1:
+                pos += 1
+                run.append(idx[pos])
+            pos += 1
+            run = [i for i in run if consistent(i)]
+            chosen = run[0] if run else None
+        if chosen is None and first_any is not None:
+            problems.setdefault('no image with the values used has the age the controller reported', []).append(k)
+            exact = False
+            chosen = first_any
+        if chosen is None:
+            if visible:
+                problems.setdefault('no image message has the values the controller used', []).append(k)
                 exact = False
             x, x_ns = nan_x, None                  # before the first image: the node's NaN, no stamp
         else:
-            def stale(i: int, t: float = t) -> bool:
-                ns = images[i][2]
-                return ns is not None and timeout > 0.0 and t - (ns - t0) * 1e-9 > timeout + 1e-12
-            if not np.isfinite(x_given).any() or u0 is None:
-                consistent = run          # not visible anyway: stale or not, the core sees NaN
-            else:
-                reported_stale = bool(np.isnan(np.asarray(vec[u0:u0 + m2])).all())
-                consistent = [i for i in run if stale(i) == reported_stale]
-            if not consistent:
-                notes.append(f'step {k}: no image with the values used has the age the controller reported')
-                exact = False
-                consistent = run[:1]
-            if cfg.latency_comp and len({images[i][2] for i in consistent}) > 1 and exact:
+            if cfg.latency_comp and len({images[i][2] for i in run}) > 1 and exact:
                 notes.append(f'step {k} (and maybe later): repeated image values with latency compensation: the '
                              'capture stamp is ambiguous')
                 exact = False
-            x, x_ns = images[consistent[0]][1], images[consistent[0]][2]
-            lo = consistent[-1]
+            x, x_ns = images[chosen][1], images[chosen][2]
+            lo = chosen
         q, v = by_stamp[stamp]
         steps.append(RecordedStep(stamp, t, q, v, x, None if x_ns is None else (x_ns - t0) * 1e-9))
+    for what, ks in problems.items():
+        notes.append(f'{len(ks)} steps: {what} (steps {", ".join(map(str, ks[:5]))}{", ..." if len(ks) > 5 else ""})')
     return steps, 'realtime: joint state and image message named by each controller_state', exact
 
 

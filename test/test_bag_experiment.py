@@ -94,12 +94,16 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
     bag = run_dir / 'bag'
     scn = load_scenario('line')
     with pytest.MonkeyPatch.context() as mp:      # a domain of its own (module scope: no ros_domain fixture)
-        mp.setenv('ROS_DOMAIN_ID', str(next_domain_id()))
+        domain = next_domain_id()
+        mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
         res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[bag_tools.recorder_spec(bag)])
     assert res.status == 0, (res.errors, (run_dir / 'recorder.log').read_text())
     assert res.children == {'recorder': 0, 'scara_plant': 0, 'psd_camera': 0, 'controller': 0}, res.children
+    with BagReader(bag) as reader:    # one publisher per topic: nothing else ran on this domain
+        crowded = {t: k for t, k in bag_tools.publishers_per_topic(reader, bag_tools.PACKAGE_TOPICS).items() if k != 1}
+    assert not crowded, f'publishers per topic {crowded}: another process used ROS_DOMAIN_ID {domain}'
     before = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert res.meta is not None
     bag_tools.write_run_meta(bag, res.meta, scn.controller, mode='lockstep', plant_params=scn.plant,
@@ -207,6 +211,23 @@ def test_run_meta_in_custom_data_keeps_the_bag_readable(recorded: Recorded, tmp_
     with pytest.raises(ConfigError, match=r"'gains\.k_p'"):
         bag_tools.write_run_meta(copy, {}, {**recorded.scn.controller, 'gains.k_p': -1.0})
     assert (copy / 'metadata.yaml').read_text() == (bag / 'metadata.yaml').read_text()   # left unchanged
+
+
+def test_publishers_per_topic_from_the_sequence_numbers(tmp_path: Path, ros_domain: int,
+                                                        no_leftover_processes: None) -> None:
+    data = b'\x00\x01\x00\x00' + bytes(8)     # any payload: only the sequence numbers are read
+    with BagWriter(tmp_path / 'two') as w:
+        w.add_topic('/one', 'std_msgs/msg/Float64MultiArray')
+        w.add_topic('/two', 'std_msgs/msg/Float64MultiArray')
+        w.add_topic('/none', 'std_msgs/msg/Float64MultiArray')
+        for k in range(1, 6):
+            w.write('/one', data, 1000 * k, sequence=k)
+            w.write('/two', data, 1000 * k, sequence=k)          # two publishers, interleaved
+            w.write('/two', data, 1000 * k + 1, sequence=k)
+            w.write('/none', data, 1000 * k)                     # no sequence numbers stored
+    with BagReader(tmp_path / 'two') as reader:
+        assert bag_tools.publishers_per_topic(reader, ['/one', '/two', '/none']) == {'/one': 1, '/two': 2,
+                                                                                     '/none': 0}
 
 
 # ---------------------------------------------------------------------------------------------------------

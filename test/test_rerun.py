@@ -54,12 +54,16 @@ class Bag:
 def _record(tmp: Path, scenario: str, mode: str) -> Bag:
     scn = load_scenario(scenario)
     with pytest.MonkeyPatch.context() as mp:      # a domain of its own (module scope: no ros_domain fixture)
-        mp.setenv('ROS_DOMAIN_ID', str(next_domain_id()))
+        domain = next_domain_id()
+        mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
         res = run_experiment(scn, mode, DURATION, tmp, extra=[bag_tools.recorder_spec(tmp / 'bag')], priority=0)
     assert res.status == 0, res.errors
     assert res.meta is not None
+    with BagReader(tmp / 'bag') as reader:    # one publisher per topic: nothing else ran on this domain
+        crowded = {t: k for t, k in bag_tools.publishers_per_topic(reader, bag_tools.PACKAGE_TOPICS).items() if k > 1}
+    assert not crowded, f'publishers per topic {crowded}: another process used ROS_DOMAIN_ID {domain}'
     bag_tools.write_run_meta(tmp / 'bag', res.meta, scn.controller, mode=mode, plant_params=scn.plant,
                              camera_params=scn.camera)
     return Bag(scn, tmp / 'bag', mode)
