@@ -463,8 +463,12 @@ class ControllerNode(Node):
         self.last_withheld = WITHHELD_REASONS[reason]
         self._last_withheld_text = f'{reason}: {text}'
         n = sum(self.withheld.values())
-        log = self.get_logger().error if reason != 'stale_joint_state' else self.get_logger().warning
-        log(f'no torque command ({n} withheld so far): {self._last_withheld_text}', throttle_duration_sec=1.0)
+        text = f'no torque command ({n} withheld so far): {self._last_withheld_text}'
+        # two call sites: rclpy's throttled logging keys on the call site and refuses a change of severity
+        if reason == 'stale_joint_state':
+            self.get_logger().warning(text, throttle_duration_sec=1.0)
+        else:
+            self.get_logger().error(text, throttle_duration_sec=1.0)
         self.status.event(LEVEL_ERROR)
 
     def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, x_stamp: float | None,
