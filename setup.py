@@ -19,6 +19,7 @@ ENTRY_POINTS = {
     'rerun': 'dual_space_controller.rerun:main',
     'compare': 'dual_space_controller.study:compare_main',
     'sweep': 'dual_space_controller.study:sweep_main',
+    'faults': 'dual_space_controller.faults:main',
 }
 
 setup(
