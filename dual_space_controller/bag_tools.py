@@ -448,7 +448,11 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
     if run_mode not in rc.MODES:
         raise ConfigError('mode', run_mode, f'must be one of {", ".join(rc.MODES)}')
     plant_params, camera_params = stored.get('plant_params'), stored.get('camera_params')
-    if params is not None and plant_params and camera_params and rec.markers:
+    # build_table sizes θ_hat by adaptation.theta_hat0, which is empty when the estimate comes from the URDF
+    # (its columns would then be shifted): such bags take the general builder, which sizes it by the layout
+    n_theta = sum(1 for name in rec.state_names or [] if name.startswith('theta_hat['))
+    if params is not None and plant_params and camera_params and rec.markers \
+            and len(params['adaptation.theta_hat0']) == n_theta:
         from dual_space_controller.scenario import EXPERIMENT_PARAMS, Scenario
         from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS
 

@@ -263,6 +263,30 @@ def test_bag_to_run_equals_the_experiment_and_the_offline_loop(recorded: Recorde
     assert m['t_v'] == recorded.offline.metrics['t_v'] and m['t_r'] == recorded.offline.metrics['t_r']
 
 
+#: The 3R arm on the graph and in the offline loop differ by float rounding (measured: 3e-17 rad in q, 1e-16
+#: rad/s in q_dot after 0.2 s, relative ~1e-16 elsewhere, e.g. deps_r ~ 3e3); the recording's time series
+#: must follow the offline one to well below the scale of any real error, relative to each column's size.
+PLANAR3_TOL = 1e-12
+
+
+def test_table_of_a_run_whose_estimate_comes_from_the_urdf(tmp_path: Path, ros_domain: int,
+                                                          no_leftover_processes: None) -> None:
+    # planar3: adaptation.theta_hat0 is empty (θ_hat0 from the URDF, 7 base parameters): the columns are sized
+    # by the controller_state layout, not by theta_hat0
+    scn = load_scenario('planar3')
+    assert list(scn.controller['adaptation.theta_hat0']) == []
+    res = run_experiment(scn, 'lockstep', 0.2, tmp_path / 'run', in_process=True)
+    assert res.status == 0, res.errors
+    off = run_offline(scn, 0.2)
+    table, theta_true = bag_tools.table_from_recording(res.recording, 'lockstep', controller_params=scn.controller,
+                                                       plant_params=scn.plant, true_camera=off.meta['true_camera'])
+    assert list(table) == list(off.table) and 'theta_hat7' in table
+    for c in off.table:
+        assert np.allclose(table[c], off.table[c], rtol=PLANAR3_TOL, atol=PLANAR3_TOL, equal_nan=True), c
+    # θ_true in the numerically found base set: the same to rounding (the base is computed per controller)
+    assert np.allclose(theta_true, off.meta['theta_true'], rtol=PLANAR3_TOL, atol=PLANAR3_TOL)
+
+
 def test_report_of_the_bag(recorded: Recorded, tmp_path: Path, ros_domain: int,
                            no_leftover_processes: None) -> None:
     env = ros_env(ros_domain)
