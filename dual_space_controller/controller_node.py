@@ -550,6 +550,7 @@ class ControllerNode(Node):
         self._last_x = self._nan_x
         self.markers_pub: Any = None
         self.path_pub: Any = None
+        self.path_markers_published = 0
         if period <= 0.0:
             return
         self.markers_pub = self.create_publisher(MarkerArray, TOPIC_MARKERS, LATCHED_QOS)
@@ -564,6 +565,7 @@ class ControllerNode(Node):
             return
         self.path_pub.publish(path_markers(time_msg(self._last_stamp), list(self._ee_path), list(self._image_path),
                                            self._last_x.tolist(), out.x_d.tolist()))
+        self.path_markers_published += 1
 
 
 def main(args: Sequence[str] | None = None) -> int:
