@@ -344,7 +344,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
     try:
         theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
     except ValueError:
-        theta_true = np.full(cfg.theta_hat0.shape, np.nan)
+        theta_true = np.full(ctrl.n_theta, np.nan)
     data = plant.model.createData()
     dt, dt_ns = cfg.dt, period_ns(cfg.dt)
     f = _field_slices(rec.state_names)
@@ -352,7 +352,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
     js_stamps = sorted(js)
     next_stamp = dict(itertools.pairwise(js_stamps))
     t0 = js_stamps[0] if js_stamps else 0
-    cols = timeseries_columns(cfg.n, cfg.m, cfg.theta_hat0.shape[0])
+    cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
     rows: list[list[float]] = []
     for stamp, vec in rec.states:
         nxt = next_stamp.get(stamp)
