@@ -22,13 +22,14 @@ Faults
     Torque saturation: every command is clipped to +-``torque_limit`` (the joint state's ``effort`` is the
     clipped value); a command with a NaN or inf, or with a length other than the number of joints, is
     rejected and counted (the previous command stays, and a rejected command does not feed the watchdog).
-    Command watchdog (realtime): when no valid command arrived for longer than ``watchdog.timeout``, the
-    motor torque is set to zero (safe torque off: the held command is dropped, ``effort`` reads 0) and
-    ``watchdog.brake_damping`` acts on every joint as a viscous brake (dynamic braking; integrated with the
-    dynamics, not a command), so a moving arm stops. The trip is logged once per episode and reported on the
-    status topic at once (level ERROR); the next valid command ends the episode (logged with its length, level
-    back to OK). In lockstep the plant never advances without a command (``step_timeout`` ends such a run),
-    so the watchdog does not apply there.
+    Command watchdog (realtime): when no valid command arrived for longer than ``watchdog.timeout`` after
+    the first state published since the last command (a plant that was late itself, and published nothing
+    the controller could answer, does not trip it), the motor torque is set to zero (safe torque off: the
+    held command is dropped, ``effort`` reads 0) and ``watchdog.brake_damping`` acts on every joint as a
+    viscous brake (dynamic braking; integrated with the dynamics, not a command), so a moving arm stops. The
+    trip is logged once per episode and reported on the status topic at once (level ERROR); the next valid
+    command ends the episode (logged with its length, level back to OK). In lockstep the plant never advances
+    without a command (``step_timeout`` ends such a run), so the watchdog does not apply there.
 
 Modes (parameter ``mode``)
     ``lockstep``: publish /clock, the joint state and the marker of step k, wait for the command, apply it
@@ -138,8 +139,9 @@ PLANT_NODE_PARAMS = [
               'exit 1; 0: wait forever', 's', min=0.0, read_only=True),
     ParamSpec('stats_file', 'string', '', 'write the loop statistics as JSON here at the end; '
               "'': do not write", read_only=True, check=_stats_file_rule),
-    ParamSpec('watchdog.timeout', 'double', 0.1, 'realtime: no valid command for longer than this -> zero '
-              'torque and the brake, reported on the status topic; 0: no watchdog', 's', min=0.0, max=60.0,
+    ParamSpec('watchdog.timeout', 'double', 0.1, 'realtime: no valid command for longer than this after a '
+              'published state -> zero torque and the brake, reported on the status topic; 0: no watchdog', 's',
+              min=0.0, max=60.0,
               read_only=True),
     ParamSpec('watchdog.brake_damping', 'double', 1.0, 'viscous brake on every joint while the watchdog is '
               'tripped (tau_b = -b v, integrated with the dynamics); 0: torque off only', 'N m s/rad', min=0.0,
@@ -231,7 +233,8 @@ class PlantNode(Node):
         self._braked = self._braked_plant(self._plant_values(v))
         self.tripped = False
         self._trip_mono = 0              # monotonic ns of the trip
-        self._last_cmd_mono = 0          # monotonic ns of the last valid command (or of the start)
+        self._last_cmd_mono = 0          # monotonic ns of the last valid command
+        self._waiting_since = 0          # monotonic ns of the first state published after it (0: none yet)
         self._rejected_at_status = 0     # commands rejected when the status was last published
         self._zero = np.zeros(self.plant.n)
         self.k = 0                       # index of the state last published
@@ -306,6 +309,7 @@ class PlantNode(Node):
             self._cmd_since_pub = True
             self._last_cmd_ns = time.perf_counter_ns()
             self._last_cmd_mono = time.monotonic_ns()
+            self._waiting_since = 0
 
     def _on_echo(self, raw: bytes) -> None:
         """Realtime latency probe: the controller_state the controller publishes right after each command.
@@ -468,7 +472,7 @@ class PlantNode(Node):
         stamp0 = self._stamp0 = clock.now().nanoseconds
         k = 0
         self.started = True
-        self._last_cmd_mono = t0            # the watchdog is armed from the first step
+        self._last_cmd_mono = t0            # the watchdog is armed from the first state published
         while ctx.ok():
             deadline = t0 + k * dt_ns
             while True:   # wait for the deadline, serving callbacks
@@ -505,6 +509,8 @@ class PlantNode(Node):
                 self._pub_times[k] = time.perf_counter_ns()
                 self._pub_times.pop(k - 200, None)    # never answered: forget it
             self._publish_state(stamp0 + k * dt_ns)
+            if not self._waiting_since:
+                self._waiting_since = time.monotonic_ns()
             if end_k >= 0 and k >= end_k:
                 break
             k += 1
@@ -521,7 +527,8 @@ class PlantNode(Node):
                 self._end_trip(now)
         else:
             tau = self._command
-            if self._watchdog_ns and not self.tripped and now - self._last_cmd_mono > self._watchdog_ns:
+            waiting = self._waiting_since
+            if self._watchdog_ns and not self.tripped and waiting and now - waiting > self._watchdog_ns:
                 self._trip(now)
             if self.tripped:
                 tau = self._zero
@@ -535,8 +542,9 @@ class PlantNode(Node):
         self._command = self._zero
         if self._braked is not None:
             self._swap(self._braked)
-        age = (now - self._last_cmd_mono) * 1e-9
-        text = (f'watchdog: no valid command for {age:.3f} s (> watchdog.timeout = {self._watchdog_ns * 1e-9:g} s) '
+        age = (now - self._waiting_since) * 1e-9
+        text = (f'watchdog: no valid command for {age:.3f} s after a published state (> watchdog.timeout = '
+                f'{self._watchdog_ns * 1e-9:g} s; last command {(now - self._last_cmd_mono) * 1e-9:.3f} s ago) '
                 f"at t = {self.plant.t:.3f} s: zero torque, brake {self.values['watchdog.brake_damping']:g} N m s/rad")
         self.get_logger().error(text)
         self.status.event(LEVEL_ERROR)
