@@ -27,7 +27,8 @@ Which columns a bag yields
     * everything (bit-identical to the experiment's own table): controller parameters, plant and camera
       parameters, and the marker topic. Then the table *is* :func:`~dual_space_controller.experiment.build_table`
       of a :class:`~dual_space_controller.experiment.Recording` filled from the bag (one code path).
-    * otherwise (a real robot, or a bag without ``custom_data``) what can be derived: ``r_x``, ``r_y`` are the
+    * otherwise (a real robot, or a bag without ``custom_data``) :func:`table_from_recording`, build_table
+      generalised (the same rows when nothing is missing; tested), with what can be derived: ``r_x``, ``r_y`` are the
       marker if it was recorded, else NaN; ``x_h``, ``x_v`` (the "true" image point) are the projection of
       the marker through the true camera when both are known, else the **measured** image point (the only
       image truth a real robot has; ``meta['image_truth']`` says which); ``V`` (28) needs the true
@@ -36,7 +37,9 @@ Which columns a bag yields
       when they are known.
 
 The time of row k: lockstep ``k dt`` (k from the joint state's stamp, as the controller computes it), realtime
-the time since the first joint state.
+the time since the first joint state. A bag in which a topic had several publishers (another graph on the
+same ROS_DOMAIN_ID, seen from the recorded sequence numbers: :func:`publishers_per_topic`) is read, with a
+note in the meta.
 """
 
 from __future__ import annotations
@@ -448,11 +451,7 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
     if run_mode not in rc.MODES:
         raise ConfigError('mode', run_mode, f'must be one of {", ".join(rc.MODES)}')
     plant_params, camera_params = stored.get('plant_params'), stored.get('camera_params')
-    # build_table sizes θ_hat by adaptation.theta_hat0, which is empty when the estimate comes from the URDF
-    # (its columns would then be shifted): such bags take the general builder, which sizes it by the layout
-    n_theta = sum(1 for name in rec.state_names or [] if name.startswith('theta_hat['))
-    if params is not None and plant_params and camera_params and rec.markers \
-            and len(params['adaptation.theta_hat0']) == n_theta:
+    if params is not None and plant_params and camera_params and rec.markers:
         from dual_space_controller.scenario import EXPERIMENT_PARAMS, Scenario
         from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS
 
