@@ -626,13 +626,13 @@ def main(argv: list[str] | None = None) -> int:
     paths = write_report(out, table, metrics, meta, plots=not args.no_plots)
     m = metrics
     rt = m.get('plant_loop')
-    extra = ''
+    rt_info = ''
     if rt and args.mode == 'realtime':
-        extra = (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 {rt['latency_p99_ms']} ms, "
-                 f"missed periods {rt['missed_share']}")
+        rt_info = (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 {rt['latency_p99_ms']} ms, "
+                   f"missed periods {rt['missed_share']}")
     print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
-          f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){extra} "
+          f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){rt_info} "
           f"-> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
     return 0
 
