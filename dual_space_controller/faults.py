@@ -1011,9 +1011,9 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     points, inf or a single NaN, 1e6 V, stamps in the past or future; commands of the wrong length, NaN, inf and
     (4 per second) 1e9 N m; marker positions with NaN or inf.
     Holds: no node crashes or logs a traceback; every rejected message is counted by reason on the status topics
-    (image and marker messages, which are queued, exactly as many as were sent; joint states and commands, kept-
-    last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque within
-    the limit); after the flood the arm tracks again below 1.3 mV.
+    (image and marker messages, which are queued, exactly as many as were sent; joint states and commands,
+    kept-last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque
+    within the limit); after the flood the arm tracks again below 1.3 mV.
     """
     from dual_space_controller import experiment as ex
 
