@@ -124,8 +124,10 @@ def base_parameter_map(model: pin.Model, samples: int = 60, seed: int = 0) -> tu
     n = model.nv
     rows = []
     for _ in range(samples):
-        q = pin.randomConfiguration(model) if np.all(np.isfinite(model.upperPositionLimit)) \
-            else rng.uniform(-np.pi, np.pi, model.nq)
+        # seeded (not pinocchio's global generator): the same model always gives the same map
+        lo = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -np.pi)
+        hi = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, np.pi)
+        q = rng.uniform(lo, hi)
         v, a = rng.uniform(-2, 2, (2, n))
         rows.append(np.array(pin.computeJointTorqueRegressor(model, data, q, v, a)))
     W = np.vstack(rows)
