@@ -746,12 +746,34 @@ class RunnableNode(Protocol):
         ...
 
 
+#: Executor errors survived by :func:`spin_once_guarded` in this process (see there).
+SPIN_ERRORS = {'count': 0}
+
+
+def spin_once_guarded(executor: Executor, timeout_sec: float) -> bool:
+    """``executor.spin_once(timeout)``, surviving an error raised inside the executor itself.
+
+    rclpy's experimental EventsExecutor can raise ``RuntimeError: Unable to convert call argument ...``
+    from its C++ dispatch when a peer process dies mid-message (seen when the controller was SIGKILLed while
+    the plant ran at 1 kHz). A node must not crash on what arrives from the middleware: the error is counted
+    in :data:`SPIN_ERRORS`, logged to stderr (first few only), and the loop goes on. Returns False then.
+    """
+    try:
+        executor.spin_once(timeout_sec=timeout_sec)
+    except RuntimeError as e:
+        SPIN_ERRORS['count'] += 1
+        if SPIN_ERRORS['count'] <= 5:
+            print(f'executor error survived ({SPIN_ERRORS["count"]}): {e}', file=sys.stderr, flush=True)
+        return False
+    return True
+
+
 def spin_until_shutdown(executor: Executor, *, timeout_sec: float = 0.1,
                         until: Callable[[], bool] | None = None) -> None:
     """``spin_once(timeout)`` until the context shuts down (or ``until()`` is true)."""
     ctx = executor.context
     while ctx.ok() and (until is None or not until()):
-        executor.spin_once(timeout_sec=timeout_sec)
+        spin_once_guarded(executor, timeout_sec)
 
 
 def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec: float,
@@ -763,7 +785,7 @@ def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec
             return True
         if time.monotonic() > deadline:
             return False
-        executor.spin_once(timeout_sec=poll_sec)
+        spin_once_guarded(executor, poll_sec)
     return False
 
 

@@ -110,6 +110,7 @@ from dual_space_controller.ros_common import (
     priority_spec,
     run_node,
     set_realtime_priority,
+    spin_once_guarded,
     status_period_spec,
     time_msg,
 )
@@ -412,7 +413,7 @@ class PlantNode(Node):
                                 f"subscriptions (need {self.values['wait_for_subscribers']}), "
                                 f'{TOPIC_COMMANDS} {self.cmd_sub.get_publisher_count()} publishers')
                 return False
-            executor.spin_once(timeout_sec=0.02)
+            spin_once_guarded(executor, 0.02)
         return executor.context.ok()
 
     def run(self, executor: Executor) -> int:
@@ -444,7 +445,7 @@ class PlantNode(Node):
         timeout = float(self.values['step_timeout'])
         ctx = executor.context
         while ctx.ok() and not self.done:
-            executor.spin_once(timeout_sec=0.1)
+            spin_once_guarded(executor, 0.1)
             if timeout > 0 and time.monotonic() - self._last_cmd_time > timeout and not self.done:
                 self.failure = f'no command for step {self.k} (t = {self.k * self.dt:.6f} s) within ' \
                                f'step_timeout = {timeout} s'
@@ -480,10 +481,10 @@ class PlantNode(Node):
                 if remaining <= 0:
                     break
                 if shared or remaining <= window_ns:
-                    executor.spin_once(timeout_sec=0.0)
+                    spin_once_guarded(executor, 0.0)
                 elif remaining > window_ns + _SPIN_OVERSHOOT_NS:
                     # block in the executor (a command wakes it at once); its timeout overshoots by ~0.2 ms
-                    executor.spin_once(timeout_sec=(remaining - window_ns - _SPIN_OVERSHOOT_NS) * 1e-9)
+                    spin_once_guarded(executor, (remaining - window_ns - _SPIN_OVERSHOOT_NS) * 1e-9)
                 else:
                     time.sleep((remaining - window_ns) * 1e-9)
                 if not ctx.ok():
