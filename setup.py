@@ -8,24 +8,24 @@ PACKAGE = 'dual_space_controller'
 
 # Executables: `ros2 run dual_space_controller <name>` after colcon build; console scripts after pip install.
 ENTRY_POINTS = {
-    'simulate': 'dual_space_controller.simulate:main',
-    'controller': 'dual_space_controller.controller_node:main',
+    'simulate': 'dual_space_controller.tools.simulate:main',
+    'controller': 'dual_space_controller.ros.controller_node:main',
     'scara_plant': 'sim_plant.plant_node:main',
     'psd_camera': 'sim_plant.camera_node:main',
-    'experiment': 'dual_space_controller.experiment:main',
+    'experiment': 'dual_space_controller.tools.experiment:main',
     'recorder': 'dual_space_controller.bag.recorder_node:main',
     'replay': 'dual_space_controller.bag.replay_node:main',
-    'report': 'dual_space_controller.report:main',
-    'rerun': 'dual_space_controller.rerun:main',
-    'compare': 'dual_space_controller.study:compare_main',
-    'sweep': 'dual_space_controller.study:sweep_main',
-    'faults': 'dual_space_controller.faults:main',
+    'report': 'dual_space_controller.tools.report:main',
+    'rerun': 'dual_space_controller.tools.rerun:main',
+    'compare': 'dual_space_controller.tools.study:compare_main',
+    'sweep': 'dual_space_controller.tools.study:sweep_main',
+    'faults': 'dual_space_controller.tools.faults:main',
 }
 
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=[PACKAGE, f'{PACKAGE}.bag', 'sim_plant'],
+    packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools', 'sim_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

@@ -22,10 +22,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.core import DualSpaceController
-from dual_space_controller.offline import run_offline
-from dual_space_controller.scenario import load_scenario
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.controller import DualSpaceController
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-# Dual task-space adaptive controller (dual_space_controller.core): every parameter at its default.
+# Dual task-space adaptive controller (dual_space_controller.core.controller): every parameter at its default.
 # Defined in dual_space_controller/controller_params.py (CONTROLLER_PARAMS). Gains (gains.*, image_region.a_*,
 # adaptation.L_d, adaptation.enabled, torque_limit) can change at run time; the rest is read-only.
 # The camera.* block is the CONTROLLER'S OWN calibration estimate (here equal to the true camera).

@@ -54,7 +54,7 @@ export PATH="$venv/bin:$PATH"
 cmd="${1:-}"; shift || true
 case "$cmd" in
   experiment)
-    exec "$venv/bin/python" -m dual_space_controller.main_job "$@"
+    exec "$venv/bin/python" -m dual_space_controller.tools.main_job "$@"
     ;;
   test)
     echo "[dev] ruff" >&2

@@ -2,7 +2,7 @@
 
 A position-sensitive detector (the paper's Hamamatsu C5949) reports the light spot's position on its sensor
 as two voltages per feature point. Here each point is the TRUE camera geometry of
-:mod:`dual_space_controller.camera_model` plus what makes a real sensor different from the geometry:
+:mod:`dual_space_controller.core.camera_model` plus what makes a real sensor different from the geometry:
 
 - a sensor window (field of view) [h_min, h_max] x [v_min, v_max] (V) per point: outside it, or behind the
   camera, the PSD gives no valid position, and the point's two coordinates are NaN (never a clipped value);
@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dual_space_controller.camera_model import StackedCameras, camera_from_params
-from dual_space_controller.errors import ConfigError, MeasurementError
+from dual_space_controller.core.camera_model import StackedCameras, camera_from_params
+from dual_space_controller.core.errors import ConfigError, MeasurementError
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

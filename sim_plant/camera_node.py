@@ -6,7 +6,7 @@ Topics
     publishes ``/psd_camera/image_points`` geometry_msgs/PoseArray: header.stamp = capture time of the frame,
     frame_id ``psd_image``; ``poses[i].position`` = (x_h, x_v, 0) of feature point i in V (float64),
     orientation w = 1; x = y = NaN: point i is not visible (explicit, never silence).
-    QoS: :data:`dual_space_controller.ros_common.LOOP_QOS`.
+    QoS: :data:`dual_space_controller.ros.topics.LOOP_QOS`.
 
 Modes (parameter ``mode``)
     ``lockstep``: exactly one PoseArray per marker message: ``update(t_k, r)``, ``latest(t_k)`` (as the offline
@@ -52,29 +52,21 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from dual_space_controller.errors import MeasurementError
-from dual_space_controller.params import ParamSpec
-from dual_space_controller.ros_common import (
-    LEVEL_OK,
-    LEVEL_WARN,
-    LOOP_QOS,
-    TOPIC_CAMERA_STATUS,
-    TOPIC_IMAGE_POINTS,
-    TOPIC_MARKER,
-    ImagePointsWriter,
-    StatusReporter,
+from dual_space_controller.core.errors import MeasurementError
+from dual_space_controller.core.params import ParamSpec
+from dual_space_controller.ros.diagnostics import LEVEL_OK, LEVEL_WARN, StatusReporter
+from dual_space_controller.ros.messages import ImagePointsWriter, stamp_ns
+from dual_space_controller.ros.params import (
     combine_tables,
     declare_params,
     executor_spec,
     mode_spec,
     parameter_updates,
     priority_spec,
-    run_node,
-    set_realtime_priority,
-    stamp_ns,
     status_period_spec,
-    steady_clock,
 )
+from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
+from dual_space_controller.ros.topics import LOOP_QOS, TOPIC_CAMERA_STATUS, TOPIC_IMAGE_POINTS, TOPIC_MARKER
 from sim_plant.camera import Frame, PsdCamera
 from sim_plant.params import CAMERA_PARAMS
 

@@ -1,6 +1,6 @@
 """Parameter tables of the simulated world's nodes: ``scara_plant`` and ``psd_camera``.
 
-One :class:`~dual_space_controller.params.ParamTable` per node is the single definition of its parameters
+One :class:`~dual_space_controller.core.params.ParamTable` per node is the single definition of its parameters
 (name, type, default, units, range, read-only); the ROS nodes declare them from here, the offline loop
 validates with the same tables, and ``config/scara_plant.yaml`` / ``config/psd_camera.yaml`` list every one
 at its default. Cross-parameter rules (lengths that must match the URDF or the number of feature points,
@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import math
 
-from dual_space_controller.camera_model import camera_param_specs
-from dual_space_controller.params import ParamSpec, ParamTable
+from dual_space_controller.core.camera_model import camera_param_specs
+from dual_space_controller.core.params import ParamSpec, ParamTable
 
 __all__ = ['CAMERA_PARAMS', 'PLANT_PARAMS']
 

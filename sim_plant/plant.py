@@ -25,8 +25,8 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.params import resolve_config_path
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.params import resolve_config_path
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -11,12 +11,12 @@ Topics
     publishes ``/scara_plant/marker_position`` geometry_msgs/PointStamped: ground-truth marker position
     (frame ``base_link``, m), same stamp as the joint state.
     publishes ``/clock`` rosgraph_msgs/Clock in lockstep mode: t_k = k * control_period as integer ns.
-    publishes ``/scara_plant/status`` diagnostic_msgs/DiagnosticArray (:class:`~dual_space_controller.ros_common.
+    publishes ``/scara_plant/status`` diagnostic_msgs/DiagnosticArray (:class:`~dual_space_controller.ros.
     StatusReporter`): level OK / ERROR (watchdog tripped) / WARN (commands rejected in the last period), the
     watchdog state, and the counters ``commands_received``, ``commands_rejected`` (total),
     ``rejected.non_finite``, ``rejected.wrong_length``, ``commands_saturated`` (accepted, clipped to
     ``torque_limit``), ``watchdog_trips``.
-    QoS: :data:`dual_space_controller.ros_common.LOOP_QOS` (clock: ``CLOCK_QOS``, status: ``STATUS_QOS``).
+    QoS: :data:`dual_space_controller.ros.topics.LOOP_QOS` (clock: ``CLOCK_QOS``, status: ``STATUS_QOS``).
 
 Faults
     Torque saturation: every command is clipped to +-``torque_limit`` (the joint state's ``effort`` is the
@@ -34,7 +34,7 @@ Faults
 Modes (parameter ``mode``)
     ``lockstep``: publish /clock, the joint state and the marker of step k, wait for the command, apply it
     with a zero-order hold over one period, advance. The torque of state k is applied over [t_k, t_k+1), as
-    in :func:`dual_space_controller.offline.run_offline`, so the run is bit-identical to the offline loop.
+    in :func:`dual_space_controller.tools.offline.run_offline`, so the run is bit-identical to the offline loop.
     With ``duration`` T > 0 the plant answers steps k = 0..K, K = round(T / dt) (the offline loop's
     steps), publishes the state K + 1 (whose ``effort`` is the last applied torque) and exits 0. A step that
     gets no command within ``step_timeout`` ends the node with status 1.
@@ -82,14 +82,23 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.params import ParamSpec
-from dual_space_controller.ros_common import (
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.params import ParamSpec
+from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
+from dual_space_controller.ros.messages import JointStateWriter, PointWriter, command_values, period_ns, time_msg
+from dual_space_controller.ros.params import (
+    combine_tables,
+    declare_params,
+    executor_spec,
+    mode_spec,
+    parameter_updates,
+    priority_spec,
+    status_period_spec,
+)
+from dual_space_controller.ros.process import run_node, set_realtime_priority, spin_once_guarded
+from dual_space_controller.ros.topics import (
     CLOCK_QOS,
     LATEST_QOS,
-    LEVEL_ERROR,
-    LEVEL_OK,
-    LEVEL_WARN,
     LOOP_QOS,
     TOPIC_CLOCK,
     TOPIC_COMMANDS,
@@ -97,22 +106,6 @@ from dual_space_controller.ros_common import (
     TOPIC_JOINT_STATES,
     TOPIC_MARKER,
     TOPIC_PLANT_STATUS,
-    JointStateWriter,
-    PointWriter,
-    StatusReporter,
-    combine_tables,
-    command_values,
-    declare_params,
-    executor_spec,
-    mode_spec,
-    parameter_updates,
-    period_ns,
-    priority_spec,
-    run_node,
-    set_realtime_priority,
-    spin_once_guarded,
-    status_period_spec,
-    time_msg,
 )
 from sim_plant.params import PLANT_PARAMS
 from sim_plant.plant import ScaraPlant

@@ -3,8 +3,8 @@ and the bag replayed with /clock into a controller node in sim time.
 
 One 3 s lockstep run of the line scenario (past t_r ~ 2.2 s, so all three phases occur) is recorded once for
 the module: plant, camera and controller run as processes with the scenario's parameter files
-(:func:`~dual_space_controller.experiment.run_experiment`), a ``recorder`` process records every package topic
-(:func:`~dual_space_controller.bag_tools.recorder_spec`), and the experiment's in-process collector keeps what
+(:func:`~dual_space_controller.tools.experiment.run_experiment`), a ``recorder`` process records every package topic
+(:func:`~dual_space_controller.tools.bag_tools.recorder_spec`), and the experiment's in-process collector keeps what
 the nodes published, which is the reference for counts and payloads. Launch-free; every ROS process on
 loopback with a domain of its own.
 """
@@ -41,17 +41,18 @@ from rosbags.rosbag2 import Reader as Rosbag2Reader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller import bag_tools
-from dual_space_controller import report as report_mod
-from dual_space_controller import ros_common as rc
 from dual_space_controller.bag import BagFormatError, BagReader, BagWriter
 from dual_space_controller.bag.qos import load_qos
 from dual_space_controller.bag.replay_node import Replayer
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.experiment import ExperimentResult, build_table, run_experiment
-from dual_space_controller.metrics import compute_metrics
-from dual_space_controller.offline import RunResult, run_offline
-from dual_space_controller.scenario import Scenario, load_scenario
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools import bag_tools
+from dual_space_controller.tools import report as report_mod
+from dual_space_controller.tools.experiment import ExperimentResult, build_table, run_experiment
+from dual_space_controller.tools.metrics import compute_metrics
+from dual_space_controller.tools.offline import RunResult, run_offline
+from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.ros
 
@@ -141,14 +142,15 @@ def test_bag_has_every_topic_with_the_published_messages(recorded: Recorded, ros
     # the bytes the recorder stored are the bytes the experiment's collector received from the same publishers
     for topic, published in rec.raw.items():
         assert raw[topic] == [bytes(b) for b in published], topic
-    js = got[rc.TOPIC_JOINT_STATES]
+    js = got[ros_topics.TOPIC_JOINT_STATES]
     assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in js] == [k * 10**6 for k in range(STEPS)]
     q_bag = np.array([m.position for m in js])
-    cmd_bag = np.array([m.data for m in got[rc.TOPIC_COMMANDS]])
+    cmd_bag = np.array([m.data for m in got[ros_topics.TOPIC_COMMANDS]])
     assert np.max(np.abs(q_bag[:-1] - q_off)) <= EXACT           # joint states 0..K = the offline q_k
     assert np.max(np.abs(cmd_bag[:-1] - tau_off)) <= EXACT       # commands 0..K = the offline tau_k
-    assert [c.clock.sec * 10**9 + c.clock.nanosec for c in got[rc.TOPIC_CLOCK]] == [k * 10**6 for k in range(STEPS)]
-    xd_bag = np.array([[p.position.x, p.position.y] for m in got[rc.TOPIC_DESIRED_POINTS] for p in m.poses])
+    clocks = [c.clock.sec * 10**9 + c.clock.nanosec for c in got[ros_topics.TOPIC_CLOCK]]
+    assert clocks == [k * 10**6 for k in range(STEPS)]
+    xd_bag = np.array([[p.position.x, p.position.y] for m in got[ros_topics.TOPIC_DESIRED_POINTS] for p in m.poses])
     assert np.max(np.abs(xd_bag[:-1] - np.column_stack([off.table['x_dh'], off.table['x_dv']]))) <= EXACT
 
     # mcap + mcap-ros2-support on the .mcap file alone
@@ -158,9 +160,9 @@ def test_bag_has_every_topic_with_the_published_messages(recorded: Recorded, ros
     for m in read_ros2_messages(str(_mcap_file(bag))):
         counts[m.channel.topic] += 1
         assert m.channel.message_encoding == 'cdr' and m.schema.encoding == 'ros2msg'
-        if m.channel.topic == rc.TOPIC_JOINT_STATES:
+        if m.channel.topic == ros_topics.TOPIC_JOINT_STATES:
             q_mcap.append(list(m.ros_msg.position))
-        elif m.channel.topic == rc.TOPIC_COMMANDS:
+        elif m.channel.topic == ros_topics.TOPIC_COMMANDS:
             cmd_mcap.append(list(m.ros_msg.data))
     assert counts == expected
     assert np.array_equal(np.array(q_mcap), q_bag) and np.array_equal(np.array(cmd_mcap), cmd_bag)
@@ -291,7 +293,7 @@ def test_report_of_the_bag(recorded: Recorded, tmp_path: Path, ros_domain: int,
                            no_leftover_processes: None) -> None:
     env = ros_env(ros_domain)
     env['PYTHONPATH'] = str(REPO)
-    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.report', str(recorded.bag)], env=env,
+    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.report', str(recorded.bag)], env=env,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     out = recorded.bag / 'report'
@@ -314,7 +316,7 @@ def test_report_of_the_bag(recorded: Recorded, tmp_path: Path, ros_domain: int,
     shutil.rmtree(beside)
     # not a bag
     (tmp_path / 'empty').mkdir()
-    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.report', str(tmp_path / 'empty')],
+    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.report', str(tmp_path / 'empty')],
                           env=env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and 'neither a bag' in proc.stderr
 
@@ -334,8 +336,9 @@ def test_report_of_a_bag_without_the_simulators_truth(recorded: Recorded, tmp_pa
                                                       no_leftover_processes: None) -> None:
     # what a real robot's bag has: no marker, no /clock, no custom_data (no regions, no plant, no camera)
     robot = tmp_path / 'robot'
-    _copy_topics(recorded.bag, robot, {rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_COMMANDS,
-                                       rc.TOPIC_CONTROLLER_STATE}, custom=False)
+    _copy_topics(recorded.bag, robot, {ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS,
+                                       ros_topics.TOPIC_COMMANDS,
+                                       ros_topics.TOPIC_CONTROLLER_STATE}, custom=False)
     table, meta = bag_tools.bag_to_run(robot)
     full = recorded.offline.table
     assert list(table) == list(full)
@@ -361,15 +364,16 @@ def test_report_of_a_bag_without_the_simulators_truth(recorded: Recorded, tmp_pa
     assert 'measured image points' in (out / 'summary.md').read_text()
     # the recorded parameters alone (no plant, no camera) bring back the regions
     with_params = tmp_path / 'robot_with_params'
-    _copy_topics(robot, with_params, {rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_COMMANDS,
-                                      rc.TOPIC_CONTROLLER_STATE}, custom=False)
+    _copy_topics(robot, with_params, {ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS,
+                                      ros_topics.TOPIC_COMMANDS,
+                                      ros_topics.TOPIC_CONTROLLER_STATE}, custom=False)
     bag_tools.write_run_meta(with_params, {'scenario': 'line-on-robot'}, recorded.scn.controller)
     _, meta2 = bag_tools.bag_to_run(with_params)
     assert meta2['image_region'] == recorded.offline.meta['image_region']
     assert meta2['scenario'] == 'line-on-robot' and meta2['dt'] == DT
     # a bag without controller_state cannot be reported, and says why
     inputs_only = tmp_path / 'inputs_only'
-    _copy_topics(recorded.bag, inputs_only, {rc.TOPIC_JOINT_STATES, rc.TOPIC_COMMANDS}, custom=True)
+    _copy_topics(recorded.bag, inputs_only, {ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_COMMANDS}, custom=True)
     with pytest.raises(bag_tools.BagRunError, match='/controller/controller_state'):
         bag_tools.bag_to_run(inputs_only)
     assert report_mod.main([str(inputs_only)]) == 1
@@ -392,8 +396,8 @@ class Listener:
         self.commands: list[bytes] = []
         self.states: list[tuple[bytes, int]] = []   # (serialized controller_state, sim time at arrival, ns)
         self.lock = threading.Lock()
-        self.node.create_subscription(Float64MultiArray, rc.TOPIC_COMMANDS, self._on_command, qos, raw=True)
-        self.node.create_subscription(JointState, rc.TOPIC_CONTROLLER_STATE, self._on_state, qos, raw=True)
+        self.node.create_subscription(Float64MultiArray, ros_topics.TOPIC_COMMANDS, self._on_command, qos, raw=True)
+        self.node.create_subscription(JointState, ros_topics.TOPIC_CONTROLLER_STATE, self._on_state, qos, raw=True)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -453,12 +457,13 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
     clock; the command-line path of ``replay --clock`` is covered by test_bag_replay.py.
     """
     with BagReader(recorded.bag) as reader:
-        js_log = [m.log_time_ns for m in reader.messages({rc.TOPIC_JOINT_STATES})]
-        recorded_commands = [m.data for m in reader.messages({rc.TOPIC_COMMANDS})]
-        last_played = max(m.log_time_ns for m in reader.messages({rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS}))
+        js_log = [m.log_time_ns for m in reader.messages({ros_topics.TOPIC_JOINT_STATES})]
+        recorded_commands = [m.data for m in reader.messages({ros_topics.TOPIC_COMMANDS})]
+        last_played = max(m.log_time_ns for m in
+                          reader.messages({ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS}))
     env = ros_env(ros_domain)
     env['PYTHONPATH'] = str(REPO)
-    ctrl_argv = [sys.executable, '-m', 'dual_space_controller.controller_node', '--ros-args']
+    ctrl_argv = [sys.executable, '-m', 'dual_space_controller.ros.controller_node', '--ros-args']
     for f in recorded.scn.files:
         ctrl_argv += ['--params-file', str(f)]
     ctrl_argv += ['-p', 'mode:=lockstep', '-p', 'use_sim_time:=true', '-p', 'wait_for_subscribers:=1',
@@ -473,7 +478,7 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
         # points and /clock (the controller's sim-time clock subscribes to it) each have a subscriber
         replayer = Replayer(context=listener.context, parameter_overrides=[
             Parameter('bag', value=str(recorded.bag)),
-            Parameter('topics', value=[rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS]),
+            Parameter('topics', value=[ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS]),
             Parameter('clock_hz', value=CLOCK_HZ), Parameter('wait_for_subscribers', value=30.0),
             Parameter('queue_depth', value=2 * STEPS), Parameter('wait_for_all_acked', value=10.0)])
         stats = replayer.play()
@@ -491,7 +496,8 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
             replayer.destroy_node()
         listener.close()
     assert controller is not None and controller.returncode == 0, controller_out
-    assert stats.published == {rc.TOPIC_JOINT_STATES: STEPS, rc.TOPIC_IMAGE_POINTS: STEPS} and not stats.stopped
+    assert stats.published == {ros_topics.TOPIC_JOINT_STATES: STEPS, ros_topics.TOPIC_IMAGE_POINTS: STEPS}
+    assert not stats.stopped
     assert stats.clocks > 0
     # the controller runs on the replayed /clock: its clock subscribes to /clock (use_sim_time)
     assert 'controller' in clock_subscribers, clock_subscribers
@@ -502,7 +508,7 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
     assert listener.commands == recorded_commands
     # the stamps follow the recorded times: each controller_state carries its joint state's recorded stamp,
     # and arrives when the replayed clock is at that joint state's recorded (log) time
-    stamps = [rc.stamp_ns(deserialize_message(d, JointState).header.stamp) for d, _ in listener.states]
+    stamps = [ros_messages.stamp_ns(deserialize_message(d, JointState).header.stamp) for d, _ in listener.states]
     assert stamps == [k * 10**6 for k in range(STEPS)]
     sim = [s for _, s in listener.states]
     assert sim == sorted(sim)

@@ -24,7 +24,7 @@ from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.bag import BagReader
 from dual_space_controller.bag.recorder_node import Recorder, make_executor
-from dual_space_controller.errors import ConfigError
+from dual_space_controller.core.errors import ConfigError
 
 pytestmark = pytest.mark.ros
 

@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.bag import BagWriter, QosProfile
 from dual_space_controller.bag.replay_node import Replayer
-from dual_space_controller.errors import ConfigError
+from dual_space_controller.core.errors import ConfigError
 
 pytestmark = pytest.mark.ros
 

@@ -1,4 +1,4 @@
-"""Tests of the camera geometry (dual_space_controller.camera_model) and the simulated PSD camera."""
+"""Tests of the camera geometry (dual_space_controller.core.camera_model) and the simulated PSD camera."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from dual_space_controller.camera_model import (
+from dual_space_controller.core.camera_model import (
     AffineCamera,
     CameraModel,
     PinholeCamera,
@@ -19,8 +19,8 @@ from dual_space_controller.camera_model import (
     camera_from_params,
     camera_param_specs,
 )
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.params import ParamTable, read_param_file
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.params import ParamTable, read_param_file
 from sim_plant.camera import Frame, PsdCamera
 from sim_plant.params import CAMERA_PARAMS
 

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.core import DualSpaceController, Phase
-from dual_space_controller.errors import MeasurementError
-from dual_space_controller.regions import (
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.controller import DualSpaceController, Phase
+from dual_space_controller.core.errors import MeasurementError
+from dual_space_controller.core.regions import (
     cartesian_potential,
     cartesian_region,
     cartesian_region_error,
@@ -26,7 +26,7 @@ from dual_space_controller.regions import (
     region_function,
     u_rate,
 )
-from dual_space_controller.trajectory import TrajectoryClock
+from dual_space_controller.core.trajectory import TrajectoryClock
 
 LOWER = np.array([-0.635, 0.625, -0.64, 0.62])
 UPPER = np.array([-0.505, 0.755, -0.50, 0.76])

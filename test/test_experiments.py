@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from conftest import REPO
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.offline import run_offline
-from dual_space_controller.params import write_param_file
-from dual_space_controller.scenario import load_scenario
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import write_param_file
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
 
 # The issue's convergence figure: RMS of ||x - x_d|| over the last 2 s of a 20 s run.
 RMS_TARGET = 1e-4   # V
@@ -90,7 +90,7 @@ def test_vision_only_variant_converges_when_started_in_view():
 
 
 def _ik(target):
-    from dual_space_controller.kinematics import ArmKinematics, load_urdf_model
+    from dual_space_controller.core.kinematics import ArmKinematics, load_urdf_model
 
     kin = ArmKinematics(load_urdf_model(REPO / 'config' / 'scara.urdf', ['joint1', 'joint2']), 'tool')
     q = np.array([0.0, 1.2])
@@ -143,7 +143,7 @@ def test_garbage_parameter_file(tmp_path):
 
 def test_simulate_cli_writes_the_interface_files(tmp_path):
     out = tmp_path / 'run'
-    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.simulate', '--scenario', 'ellipse',
+    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.simulate', '--scenario', 'ellipse',
                         '--duration', '2.5', '--out', str(out)], cwd=REPO, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
@@ -164,10 +164,10 @@ def test_simulate_cli_writes_the_interface_files(tmp_path):
 def test_simulate_cli_fails_with_the_parameter_on_stderr(tmp_path):
     f = tmp_path / 'bad.yaml'
     write_param_file(f, {'controller': {'image_region.N_h': 19}})
-    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.simulate', '--params-file', str(f),
+    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.simulate', '--params-file', str(f),
                         '--out', str(tmp_path / 'o')], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and 'image_region.N_h' in r.stderr
-    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.simulate', '--params-file',
+    r = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.simulate', '--params-file',
                         str(tmp_path / 'missing.yaml')], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and 'missing.yaml' in r.stderr
 
@@ -176,7 +176,7 @@ def _pinhole_overrides():
     """A tilted pinhole camera (depth varies over the plane, so J_I depends on r and J_I_dot != 0)."""
     import math
 
-    from dual_space_controller.camera_model import PinholeCamera
+    from dual_space_controller.core.camera_model import PinholeCamera
 
     rpy = [math.pi + 0.03, -0.02, -math.radians(20.0)]
     cam = PinholeCamera([1.0, -1.0], [-0.57, 0.69], [0.42, 0.18, 1.0], rpy)
@@ -200,7 +200,7 @@ def test_tilted_pinhole_camera_converges(name):
 
 def test_two_feature_points_from_two_cameras_converge():
     """m = 2: two cameras of the same marker; x_d of the second is the first's mapped through the plane."""
-    from dual_space_controller.camera_model import AffineCamera
+    from dual_space_controller.core.camera_model import AffineCamera
 
     c1 = AffineCamera(1.0, np.radians(20.0), (0.42, 0.18), (-0.57, 0.69))
     c2 = AffineCamera(1.0, 0.0, (0.42, 0.18), (0.0, 0.0))
@@ -245,8 +245,8 @@ def test_unknown_scenario_lists_the_known_ones():
 
 
 def test_controller_yaml_lists_every_parameter_at_its_default():
-    from dual_space_controller.controller_params import CONTROLLER_PARAMS
-    from dual_space_controller.params import read_param_file
+    from dual_space_controller.core.config import CONTROLLER_PARAMS
+    from dual_space_controller.core.params import read_param_file
 
     listed = read_param_file(REPO / 'config' / 'controller.yaml')['controller']
     for spec in CONTROLLER_PARAMS:

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.core import DualSpaceController, planar_inertia_positive
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.offline import run_offline
-from dual_space_controller.scenario import load_scenario
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.controller import DualSpaceController, planar_inertia_positive
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
 
 
 def _ellipse(camera=None, controller=None, duration=12.0):

@@ -1,7 +1,7 @@
 """Fault injection on the ROS 2 graph (launch-free): each case states what it injects and what must hold.
 
-The cases are the functions of :data:`dual_space_controller.faults.CASES` (``python -m
-dual_space_controller.faults`` runs the same functions and writes the README table); each returns its checks
+The cases are the functions of :data:`dual_space_controller.tools.faults.CASES` (``python -m
+dual_space_controller.tools.faults`` runs the same functions and writes the README table); each returns its checks
 with the measured values, and a test passes when every check held. Common to every case that runs nodes: no
 node raised (no ``Traceback`` in a node log, no exception in-process) and the torque applied by the plant
 stayed within its ``torque_limit``. Every test has its own ROS_DOMAIN_ID, DDS on loopback, and
@@ -29,9 +29,12 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller import faults
-from dual_space_controller import ros_common as rc
-from dual_space_controller.scenario import scenario_files
+from dual_space_controller.ros import diagnostics as ros_diagnostics
+from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import process as ros_process
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools import faults
+from dual_space_controller.tools.scenario import scenario_files
 
 pytestmark = pytest.mark.ros
 
@@ -128,7 +131,7 @@ def test_garbage_and_each_parameter_wrong_in_turn(ros_domain, no_leftover_proces
 
 def test_every_parameter_has_a_value_that_breaks_its_rule():
     """The generator of wrong values covers every parameter, and each value is refused by its own spec."""
-    from dual_space_controller.errors import ConfigError
+    from dual_space_controller.core.errors import ConfigError
 
     for node, (_module, table) in faults.node_tables().items():
         for name, value, rule in faults.wrong_values(table):
@@ -157,12 +160,13 @@ class _Probe:
         self.cmds: list[Float64MultiArray] = []
         self.states: list[JointState] = []
         self.status: list = []
-        self.subs = [n.create_subscription(Float64MultiArray, rc.TOPIC_COMMANDS, self.cmds.append, rc.LOOP_QOS),
-                     n.create_subscription(JointState, rc.TOPIC_CONTROLLER_STATE, self.states.append, rc.LOOP_QOS),
-                     n.create_subscription(DiagnosticArray, rc.TOPIC_CONTROLLER_STATUS, self.status.append,
-                                           rc.STATUS_QOS)]
-        self.pubs = {'joint_states': n.create_publisher(JointState, rc.TOPIC_JOINT_STATES, rc.LOOP_QOS),
-                     'image_points': n.create_publisher(PoseArray, rc.TOPIC_IMAGE_POINTS, rc.LOOP_QOS)}
+        qos = ros_topics.LOOP_QOS
+        self.subs = [n.create_subscription(Float64MultiArray, ros_topics.TOPIC_COMMANDS, self.cmds.append, qos),
+                     n.create_subscription(JointState, ros_topics.TOPIC_CONTROLLER_STATE, self.states.append, qos),
+                     n.create_subscription(DiagnosticArray, ros_topics.TOPIC_CONTROLLER_STATUS, self.status.append,
+                                           ros_topics.STATUS_QOS)]
+        self.pubs = {'joint_states': n.create_publisher(JointState, ros_topics.TOPIC_JOINT_STATES, ros_topics.LOOP_QOS),
+                     'image_points': n.create_publisher(PoseArray, ros_topics.TOPIC_IMAGE_POINTS, ros_topics.LOOP_QOS)}
 
 
 def _field(msg: JointState, name: str) -> float:
@@ -178,10 +182,10 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
     files = scenario_files('line')
     ctx = Context()
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
-    ex = rc.make_executor('events', context=ctx)
+    ex = ros_process.make_executor('events', context=ctx)
     nodes: list[Node] = []
     try:
-        from dual_space_controller.controller_node import ControllerNode
+        from dual_space_controller.ros.controller_node import ControllerNode
 
         ctrl = ControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value='realtime'),
                                                                 Parameter('status_period', value=0.05)])
@@ -196,12 +200,12 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
 
         def good_state(lag: float = 0.0) -> None:
             stamp = time.time_ns() - round(lag * 1e9)
-            probe.pubs['joint_states'].publish(rc.joint_state_msg(stamp, names, q, v, np.zeros(2)))
+            probe.pubs['joint_states'].publish(ros_messages.joint_state_msg(stamp, names, q, v, np.zeros(2)))
 
         good_state()
         _spin_until(ex, lambda: len(probe.cmds) == 1 and len(probe.states) == 1)
         # a valid frame first: a later one stamped before it goes backwards
-        probe.pubs['image_points'].publish(rc.image_points_msg(time.time_ns(), np.array([-0.57, 0.69])))
+        probe.pubs['image_points'].publish(ros_messages.image_points_msg(time.time_ns(), np.array([-0.57, 0.69])))
         _spin_until(ex, lambda: ctrl.images_received == 1)
         sent: dict[str, int] = {}
         for topic, reason, build in faults.rogue_messages(names, 1):
@@ -211,10 +215,10 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
             sent[f'{topic}.{reason}'] = sent.get(f'{topic}.{reason}', 0) + 1
             counts = ctrl.js_rejects if topic == 'joint_states' else ctrl.img_rejects
             _spin_until(ex, lambda counts=counts, reason=reason, k=f'{topic}.{reason}': counts[reason] == sent[k])
-        assert ctrl.js_rejects == {r: sent.get(f'joint_states.{r}', 0) for r in rc.JOINT_STATE_REJECTS}
-        assert ctrl.img_rejects == {r: sent.get(f'image_points.{r}', 0) for r in rc.IMAGE_REJECTS}
-        assert all(ctrl.js_rejects[r] > 0 for r in rc.JOINT_STATE_REJECTS), ctrl.js_rejects
-        assert all(ctrl.img_rejects[r] > 0 for r in rc.IMAGE_REJECTS), ctrl.img_rejects
+        assert ctrl.js_rejects == {r: sent.get(f'joint_states.{r}', 0) for r in ros_messages.JOINT_STATE_REJECTS}
+        assert ctrl.img_rejects == {r: sent.get(f'image_points.{r}', 0) for r in ros_messages.IMAGE_REJECTS}
+        assert all(ctrl.js_rejects[r] > 0 for r in ros_messages.JOINT_STATE_REJECTS), ctrl.js_rejects
+        assert all(ctrl.img_rejects[r] > 0 for r in ros_messages.IMAGE_REJECTS), ctrl.img_rejects
         assert len(probe.cmds) == 1, 'a rejected input produced a command'
 
         # a stale joint state (older than joint_state_timeout, newer than the last): no command, counted
@@ -242,10 +246,10 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
         assert _field(st, 'stale_joint_states') == 1.0 and _field(st, 'withheld_commands') == 2.0
         assert _field(st, 'last_withheld_reason') == 2.0      # step_error
         _spin_until(ex, lambda: bool(probe.status)
-                    and rc.status_fields(probe.status[-1])[2]['commands_withheld'] == '2')
-        levels = [rc.status_fields(m)[0] for m in probe.status]
-        assert rc.LEVEL_ERROR in levels and rc.LEVEL_WARN in levels, levels
-        kv = rc.status_fields(probe.status[-1])[2]
+                    and ros_diagnostics.status_fields(probe.status[-1])[2]['commands_withheld'] == '2')
+        levels = [ros_diagnostics.status_fields(m)[0] for m in probe.status]
+        assert ros_diagnostics.LEVEL_ERROR in levels and ros_diagnostics.LEVEL_WARN in levels, levels
+        kv = ros_diagnostics.status_fields(probe.status[-1])[2]
         assert kv['joint_state.rejected.stamp_future'] == str(sent['joint_states.stamp_future'])
         assert kv['withheld.stale_joint_state'] == '1' and 'step_error' in kv['last_withheld']
     finally:
@@ -306,14 +310,14 @@ def test_plant_rejects_bad_commands_and_its_watchdog_trips_and_recovers(ros_doma
         np.testing.assert_array_equal(plant.plant.applied_effort, [0.0, 0.0])
         assert float(np.abs(plant.plant.v).max()) < 0.05 * v0, 'the brake must slow the arm'
         level, text, values = plant._status()
-        assert level == rc.LEVEL_ERROR and 'watchdog' in text and values['watchdog'] == 'tripped'
+        assert level == ros_diagnostics.LEVEL_ERROR and 'watchdog' in text and values['watchdog'] == 'tripped'
         assert plant.counts['watchdog_trips'] == 1, 'one trip per episode'
         cmd([0.5, 0.25])
         plant._step_realtime()
         assert not plant.tripped and plant.plant is normal
         np.testing.assert_array_equal(plant.plant.applied_effort, [0.5, 0.25])
         level, _text, values = plant._status()
-        assert level == rc.LEVEL_OK and values['watchdog'] == 'ok' and values['commands_rejected'] == 6
+        assert level == ros_diagnostics.LEVEL_OK and values['watchdog'] == 'ok' and values['commands_rejected'] == 6
     finally:
         if plant is not None:
             plant.destroy_node()
@@ -329,7 +333,7 @@ def test_camera_rejects_bad_markers_and_keeps_the_lockstep_pairing(ros_domain, n
     ctx = Context()
     files = scenario_files('line')
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
-    ex = rc.make_executor('events', context=ctx)
+    ex = ros_process.make_executor('events', context=ctx)
     nodes: list[Node] = []
     try:
         cam = CameraNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
@@ -338,14 +342,14 @@ def test_camera_rejects_bad_markers_and_keeps_the_lockstep_pairing(ros_domain, n
         for n in nodes:
             ex.add_node(n)
         images: list[PoseArray] = []
-        probe.create_subscription(PoseArray, rc.TOPIC_IMAGE_POINTS, images.append, rc.LOOP_QOS)
-        pub = probe.create_publisher(PointStamped, rc.TOPIC_MARKER, rc.LOOP_QOS)
+        probe.create_subscription(PoseArray, ros_topics.TOPIC_IMAGE_POINTS, images.append, ros_topics.LOOP_QOS)
+        pub = probe.create_publisher(PointStamped, ros_topics.TOPIC_MARKER, ros_topics.LOOP_QOS)
         _spin_until(ex, lambda: cam.marker_sub is not None and pub.get_subscription_count() >= 1)
         r_in_view = np.array([0.42, 0.18])
         for k, (x, y) in enumerate([(0.42, 0.18), (math.nan, 0.18), (0.42, math.inf), (0.42, 0.18)]):
-            pub.publish(rc.point_msg(k * 1_000_000, np.array([x, y])))
-        pub.publish(rc.point_msg(1_000_000, r_in_view))          # backwards: before stamp 3 ms
-        pub.publish(rc.point_msg(4_000_000, r_in_view))
+            pub.publish(ros_messages.point_msg(k * 1_000_000, np.array([x, y])))
+        pub.publish(ros_messages.point_msg(1_000_000, r_in_view))          # backwards: before stamp 3 ms
+        pub.publish(ros_messages.point_msg(4_000_000, r_in_view))
         _spin_until(ex, lambda: len(images) == 6)
         assert cam.counts['rejected.non_finite'] == 2 and cam.counts['rejected.stamp_backwards'] == 1
         visible = [math.isfinite(m.poses[0].position.x) for m in images]

@@ -7,8 +7,8 @@ from builtin_interfaces.msg import Time
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.markers import BASE_FRAME, IMAGE_FRAME, path_markers, static_markers
+from dual_space_controller.core.config import build_config
+from dual_space_controller.ros.markers import BASE_FRAME, IMAGE_FRAME, path_markers, static_markers
 
 
 def test_static_markers_show_regions_and_paths_in_both_frames():

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.params import read_param_file, resolve_config_path
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.params import read_param_file, resolve_config_path
 from sim_plant.params import PLANT_PARAMS
 from sim_plant.plant import ScaraPlant
 

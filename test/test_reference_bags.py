@@ -17,12 +17,12 @@ from conftest import REPO
 from rosbags.highlevel import AnyReader
 
 from dual_space_controller.bag.reader import BagReader
-from dual_space_controller.bag_tools import bag_to_run, read_run_info
-from dual_space_controller.controller_params import CONTROLLER_PARAMS
-from dual_space_controller.metrics import compute_metrics
-from dual_space_controller.offline import run_offline
-from dual_space_controller.rerun import rerun_bag
-from dual_space_controller.scenario import EXPERIMENT_PARAMS, Scenario
+from dual_space_controller.core.config import CONTROLLER_PARAMS
+from dual_space_controller.tools.bag_tools import bag_to_run, read_run_info
+from dual_space_controller.tools.metrics import compute_metrics
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.rerun import rerun_bag
+from dual_space_controller.tools.scenario import EXPERIMENT_PARAMS, Scenario
 from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS
 
 BAGS = ['line-reference', 'ellipse-reference']

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dual_space_controller.regions import (
+from dual_space_controller.core.regions import (
     cartesian_potential,
     cartesian_region,
     cartesian_region_error,
@@ -20,7 +20,7 @@ from dual_space_controller.regions import (
     region_function,
     u_rate,
 )
-from dual_space_controller.trajectory import EllipseTrajectory
+from dual_space_controller.core.trajectory import EllipseTrajectory
 
 LOWER = np.array([-0.635, 0.625])
 UPPER = np.array([-0.505, 0.755])

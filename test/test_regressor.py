@@ -9,9 +9,9 @@ from conftest import CONFIG
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.kinematics import load_urdf_model
-from dual_space_controller.regressor import Regressor
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.kinematics import load_urdf_model
+from dual_space_controller.core.regressor import Regressor
 
 # Both sides are sums of a few products of O(1) numbers computed in double precision: agreement to 1e-9
 # (the figure) leaves six orders of magnitude above rounding for states of size <= 10.

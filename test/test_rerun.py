@@ -1,7 +1,7 @@
 """``rerun``: the controller core on a recorded bag reproduces the recorded commands; a re-tuned set does not.
 
 Two recordings for the module, made like ``experiment`` makes them (plant, camera, controller processes with
-the scenario's parameter files, a recorder process, :func:`~dual_space_controller.bag_tools.write_run_meta`):
+the scenario's parameter files, a recorder process, :func:`~dual_space_controller.tools.bag_tools.write_run_meta`):
 a 3 s lockstep run of the ellipse scenario (past t_r ~ 2.3 s: all three phases, and the trajectory clock
 starts with x_d_dot != 0) and a 3 s realtime run of the line scenario (the controller takes the latest image
 and skips joint states when it falls behind, so the pairing must come from controller_state).
@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from conftest import REPO, next_domain_id, ros_env
 
-from dual_space_controller import bag_tools, rerun
-from dual_space_controller import ros_common as rc
 from dual_space_controller.bag import BagReader, BagWriter
 from dual_space_controller.bag.qos import load_qos
-from dual_space_controller.experiment import run_experiment
-from dual_space_controller.scenario import Scenario, load_scenario
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools import bag_tools, rerun
+from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.ros
 
@@ -82,7 +82,7 @@ def realtime_bag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bag]:
 def _cli(args: list[str], domain: int) -> subprocess.CompletedProcess[str]:
     env = ros_env(domain)
     env['PYTHONPATH'] = str(REPO)
-    return subprocess.run([sys.executable, '-m', 'dual_space_controller.rerun', *args], env=env,
+    return subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.rerun', *args], env=env,
                           capture_output=True, text=True, timeout=120)
 
 
@@ -92,7 +92,7 @@ def _commands(bag: Path) -> np.ndarray:
 
     with BagReader(bag) as reader:
         return np.array([deserialize_message(m.data, Float64MultiArray).data
-                         for m in reader.messages({rc.TOPIC_COMMANDS})])
+                         for m in reader.messages({ros_topics.TOPIC_COMMANDS})])
 
 
 def _copy_topics(src: Path, dst: Path, topics: set[str], *, custom: bool) -> None:
@@ -140,7 +140,7 @@ def test_rerun_with_retuned_K_v_gives_the_other_controllers_commands(lockstep_ba
     # the difference is -(K_v' - K_v) s with the recorded sliding vector s of every step
     with BagReader(lockstep_bag.path) as reader:
         rec = bag_tools.recording_from_bag(reader, lockstep_bag.scn.controller['joint_names'],
-                                           topics=(rc.TOPIC_CONTROLLER_STATE,))
+                                           topics=(ros_topics.TOPIC_CONTROLLER_STATE,))
     assert rec.state_names is not None
     i = rec.state_names.index('s[0]')
     s = np.array([vec[i:i + 2] for _, vec in rec.states])
@@ -165,8 +165,8 @@ def test_rerun_reproduces_a_realtime_recording_exactly(realtime_bag: Bag, tmp_pa
     print(f"realtime bag: {counts}; re-run: {res['steps']} steps, largest difference {res['max_abs_diff']!r}")
     assert res['mode'] == 'realtime' and res['pairing_exact'], res['notes']
     # one step per controller_state (the node's realtime steps; under load it skips joint states)
-    assert res['steps'] == res['recorded_commands'] == counts[rc.TOPIC_CONTROLLER_STATE] > 100
-    assert res['steps'] <= counts[rc.TOPIC_JOINT_STATES]
+    assert res['steps'] == res['recorded_commands'] == counts[ros_topics.TOPIC_CONTROLLER_STATE] > 100
+    assert res['steps'] <= counts[ros_topics.TOPIC_JOINT_STATES]
     assert res['max_abs_diff'] == EXACT and res['reproduced'], res
     # the pairing matters: the lockstep rule (k-th joint state with k-th image) does not reproduce this run
     assert rerun.main([str(realtime_bag.path), '--mode', 'lockstep', '--out', str(tmp_path / 'as_lockstep')]) == 0
@@ -177,14 +177,15 @@ def test_rerun_reproduces_a_realtime_recording_exactly(realtime_bag: Bag, tmp_pa
 def test_rerun_errors_and_a_bag_without_recorded_parameters(lockstep_bag: Bag, tmp_path: Path, ros_domain: int,
                                                             no_leftover_processes: None) -> None:
     no_images = tmp_path / 'no_images'
-    _copy_topics(lockstep_bag.path, no_images, {rc.TOPIC_JOINT_STATES, rc.TOPIC_COMMANDS}, custom=True)
+    _copy_topics(lockstep_bag.path, no_images, {ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_COMMANDS}, custom=True)
     proc = _cli([str(no_images)], ros_domain)
     assert proc.returncode == 1
     assert 'no messages on /psd_camera/image_points' in proc.stderr and '/joint_states (3002)' in proc.stderr, \
         proc.stderr
     # no custom_data: the parameters must be given ...
     bare = tmp_path / 'bare'
-    _copy_topics(lockstep_bag.path, bare, {rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_COMMANDS},
+    _copy_topics(lockstep_bag.path, bare,
+                 {ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS, ros_topics.TOPIC_COMMANDS},
                  custom=False)
     proc = _cli([str(bare)], ros_domain)
     assert proc.returncode == 1 and '--params-file' in proc.stderr, proc.stderr

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.ros
 NODE_TIMEOUT = 60.0
 
 MODULES = {'scara_plant': 'sim_plant.plant_node', 'psd_camera': 'sim_plant.camera_node',
-           'controller': 'dual_space_controller.controller_node'}
+           'controller': 'dual_space_controller.ros.controller_node'}
 
 # (node, YAML body of its ros__parameters, the parameter the error must name)
 BAD_FILES = [
@@ -63,7 +63,7 @@ def test_bad_parameter_file_makes_each_node_exit_non_zero_naming_the_parameter(r
 
 
 def _experiment(args, env, timeout=240.0):
-    return subprocess.run([sys.executable, '-m', 'dual_space_controller.experiment', *args], cwd=REPO, env=env,
+    return subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.experiment', *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -24,20 +24,19 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller.controller_node import ControllerNode
-from dual_space_controller.experiment import run_experiment
-from dual_space_controller.offline import run_offline
-from dual_space_controller.ros_common import (
+from dual_space_controller.ros.controller_node import ControllerNode
+from dual_space_controller.ros.messages import image_points_msg, joint_state_msg
+from dual_space_controller.ros.process import make_executor
+from dual_space_controller.ros.topics import (
     LOOP_QOS,
     TOPIC_COMMANDS,
     TOPIC_CONTROLLER_STATE,
     TOPIC_IMAGE_POINTS,
     TOPIC_JOINT_STATES,
-    image_points_msg,
-    joint_state_msg,
-    make_executor,
 )
-from dual_space_controller.scenario import load_scenario, scenario_files
+from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario, scenario_files
 
 pytestmark = pytest.mark.ros
 

@@ -60,8 +60,9 @@ def test_colcon_build_installs_a_ros_package_and_its_executables_run(ros_domain,
     run_env = dict(env)
     run_env['PYTHONPATH'] = os.pathsep.join([str(site), *[p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]])
     run_env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(inst), env.get('AMENT_PREFIX_PATH', '')])
-    where = subprocess.run([sys.executable, '-c', 'import sim_plant.plant_node as m, dual_space_controller.params as p;'
-                            'print(m.__file__); print(p.config_dir())'], env=run_env, cwd=tmp_path,
+    where = subprocess.run([sys.executable, '-c', 'import sim_plant.plant_node as m, '
+                            'dual_space_controller.core.params as p; print(m.__file__); print(p.config_dir())'],
+                           env=run_env, cwd=tmp_path,
                            capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
     module_file, config = where.stdout.split()
@@ -79,8 +80,8 @@ def test_colcon_build_installs_a_ros_package_and_its_executables_run(ros_domain,
 
 def test_ros_only_parameter_names_match_the_node_tables():
     """scenario.ROS_ONLY_PARAMS (what the offline loader ignores) equals the nodes' ROS-only parameters."""
-    from dual_space_controller import controller_node
-    from dual_space_controller.scenario import ROS_ONLY_PARAMS
+    from dual_space_controller.ros import controller_node
+    from dual_space_controller.tools.scenario import ROS_ONLY_PARAMS
     from sim_plant import camera_node, plant_node
 
     for node, specs in (('controller', controller_node.CONTROLLER_NODE_PARAMS),

@@ -20,11 +20,11 @@ from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
-from dual_space_controller import ros_common as rc
-from dual_space_controller.experiment import run_experiment
-from dual_space_controller.offline import run_offline
-from dual_space_controller.params import read_param_file
-from dual_space_controller.scenario import load_scenario
+from dual_space_controller.core.params import read_param_file
+from dual_space_controller.ros import process as ros_process
+from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
 
 pytestmark = pytest.mark.ros
 
@@ -114,14 +114,14 @@ def test_sweep_best_parameter_file_is_loaded_by_the_controller_node(ros_domain, 
     # the sweep as its own process (its spawn pool's resource tracker lives as long as its parent)
     args = ['--set', 'gains.k_p=30,50,80', '--set', 'gains.alpha_x=0.1:0.3:3', '--duration', '3', '--out', str(out),
             '--processes', '2']
-    r = subprocess.run([sys.executable, '-c', 'import sys; from dual_space_controller.study import sweep_main; '
+    r = subprocess.run([sys.executable, '-c', 'import sys; from dual_space_controller.tools.study import sweep_main; '
                         f'sys.exit(sweep_main({args!r}))'], cwd=REPO, env=ros_env(ros_domain), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     print(r.stdout.strip().splitlines()[-1])
     best = read_param_file(out / 'best.yaml')['controller']
     assert set(best) == {'gains.k_p', 'gains.alpha_x'}
-    proc = subprocess.Popen([sys.executable, '-m', 'dual_space_controller.controller_node', '--ros-args',
+    proc = subprocess.Popen([sys.executable, '-m', 'dual_space_controller.ros.controller_node', '--ros-args',
                              '--params-file', str(out / 'best.yaml')], cwd=REPO, env=ros_env(ros_domain),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ctx = Context()
@@ -129,7 +129,7 @@ def test_sweep_best_parameter_file_is_loaded_by_the_controller_node(ros_domain, 
     try:
         rclpy.init(args=['test'], context=ctx)
         node = Node('probe', context=ctx)
-        ex = rc.make_executor('single', context=ctx)
+        ex = ros_process.make_executor('single', context=ctx)
         ex.add_node(node)
         client = node.create_client(GetParameters, '/controller/get_parameters')
         assert client.wait_for_service(timeout_sec=60.0), 'the controller node did not come up'

@@ -23,9 +23,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from dual_space_controller import foxglove_layout
-from dual_space_controller import ros_common as rc
-from dual_space_controller.scenario import scenario_files
+from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import process as ros_process
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools import foxglove_layout
+from dual_space_controller.tools.scenario import scenario_files
 
 pytestmark = pytest.mark.ros
 
@@ -47,10 +49,10 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
     files = scenario_files('ellipse')
     ctx = Context()
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
-    ex = rc.make_executor('events', context=ctx)
+    ex = ros_process.make_executor('events', context=ctx)
     nodes: list[Node] = []
     try:
-        from dual_space_controller.controller_node import ControllerNode
+        from dual_space_controller.ros.controller_node import ControllerNode
 
         ctrl = ControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep'),
                                                                 Parameter('markers.period', value=0.05)])
@@ -60,25 +62,25 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
             ex.add_node(n)
         cmds: list[Float64MultiArray] = []
         states: list[JointState] = []
-        probe.create_subscription(Float64MultiArray, rc.TOPIC_COMMANDS, cmds.append, rc.LOOP_QOS)
-        probe.create_subscription(JointState, rc.TOPIC_CONTROLLER_STATE, states.append, rc.LOOP_QOS)
-        js_pub = probe.create_publisher(JointState, rc.TOPIC_JOINT_STATES, rc.LOOP_QOS)
-        img_pub = probe.create_publisher(PoseArray, rc.TOPIC_IMAGE_POINTS, rc.LOOP_QOS)
+        probe.create_subscription(Float64MultiArray, ros_topics.TOPIC_COMMANDS, cmds.append, ros_topics.LOOP_QOS)
+        probe.create_subscription(JointState, ros_topics.TOPIC_CONTROLLER_STATE, states.append, ros_topics.LOOP_QOS)
+        js_pub = probe.create_publisher(JointState, ros_topics.TOPIC_JOINT_STATES, ros_topics.LOOP_QOS)
+        img_pub = probe.create_publisher(PoseArray, ros_topics.TOPIC_IMAGE_POINTS, ros_topics.LOOP_QOS)
         _spin_until(ex, lambda: js_pub.get_subscription_count() >= 1 and img_pub.get_subscription_count() >= 1)
         q = np.array([0.5, 1.7])
         for k in range(STEPS):
             q = q + 0.001 * np.array([0.3, -0.2])
-            js_pub.publish(rc.joint_state_msg(k * 1_000_000, ['joint1', 'joint2'], q, np.array([0.3, -0.2]),
+            js_pub.publish(ros_messages.joint_state_msg(k * 1_000_000, ['joint1', 'joint2'], q, np.array([0.3, -0.2]),
                                               np.zeros(2)))
-            img_pub.publish(rc.image_points_msg(k * 1_000_000, np.array([-0.56 + 1e-4 * k, 0.70])))
+            img_pub.publish(ros_messages.image_points_msg(k * 1_000_000, np.array([-0.56 + 1e-4 * k, 0.70])))
         _spin_until(ex, lambda: len(states) == STEPS)
         ex.spin_once(timeout_sec=0.2)
         assert ctrl.path_markers_published == 0, 'path markers published with nobody subscribed'
 
         static: list[MarkerArray] = []
         paths: list[MarkerArray] = []
-        probe.create_subscription(MarkerArray, rc.TOPIC_MARKERS, static.append, rc.LATCHED_QOS)
-        probe.create_subscription(MarkerArray, rc.TOPIC_PATH_MARKERS, paths.append, rc.VIS_QOS)
+        probe.create_subscription(MarkerArray, ros_topics.TOPIC_MARKERS, static.append, ros_topics.LATCHED_QOS)
+        probe.create_subscription(MarkerArray, ros_topics.TOPIC_PATH_MARKERS, paths.append, ros_topics.VIS_QOS)
         _spin_until(ex, lambda: static and paths)
         ex.spin_once(timeout_sec=0.2)
         assert len(static) == 1, 'the static markers are published once'
@@ -90,8 +92,8 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
         path = {m.ns: m for m in paths[-1].markers}
         assert set(path) == {'ee_path', 'image_path', 'image_point', 'desired_image_point'}
         frames = {m.ns: m.header.frame_id for m in [*static[0].markers, *paths[-1].markers]}
-        assert frames['fov'] == frames['ee_path'] == frames['cartesian_region'] == rc.FRAME_BASE
-        assert frames['image_region'] == frames['image_path'] == frames['image_point'] == rc.FRAME_IMAGE
+        assert frames['fov'] == frames['ee_path'] == frames['cartesian_region'] == ros_topics.FRAME_BASE
+        assert frames['image_region'] == frames['image_path'] == frames['image_point'] == ros_topics.FRAME_IMAGE
         assert all(m.type in (Marker.LINE_STRIP, Marker.SPHERE_LIST) and m.action == Marker.ADD
                    for m in paths[-1].markers)
         # one path point per 10 control steps, at the controller's r of those steps
@@ -112,24 +114,24 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
 
 def test_foxglove_layout_is_the_generated_one():
     """config/foxglove_layout.json equals the layout generated from the node's state vector (regenerate with
-    ``python -m dual_space_controller.foxglove_layout``), and its plot indices name the fields they claim."""
+    ``python -m dual_space_controller.tools.foxglove_layout``), and its plot indices name the fields they claim."""
     committed = foxglove_layout.LAYOUT_FILE.read_text()
-    assert committed == foxglove_layout.layout_text('line'), 'run python -m dual_space_controller.foxglove_layout'
+    assert committed == foxglove_layout.layout_text('line'), 'run python -m dual_space_controller.tools.foxglove_layout'
     doc = json.loads(committed)
     names = foxglove_layout.state_names('line')
-    topics = {rc.TOPIC_CONTROLLER_STATE, rc.TOPIC_JOINT_STATES}
+    topics = {ros_topics.TOPIC_CONTROLLER_STATE, ros_topics.TOPIC_JOINT_STATES}
     plotted = 0
     for pid, cfg in doc['configById'].items():
         for p in cfg.get('paths', []):
             topic, _, rest = p['value'].partition('.')
             assert topic in topics, p
-            if topic == rc.TOPIC_CONTROLLER_STATE:
+            if topic == ros_topics.TOPIC_CONTROLLER_STATE:
                 i = int(rest.removeprefix('position[').removesuffix(']'))
                 assert names[i] == p['label'], (pid, p)
                 plotted += 1
         if pid.startswith('3D!'):
-            assert cfg['followTf'] in (rc.FRAME_BASE, rc.FRAME_IMAGE)
-            assert set(cfg['topics']) == {rc.TOPIC_MARKERS, rc.TOPIC_PATH_MARKERS}
+            assert cfg['followTf'] in (ros_topics.FRAME_BASE, ros_topics.FRAME_IMAGE)
+            assert set(cfg['topics']) == {ros_topics.TOPIC_MARKERS, ros_topics.TOPIC_PATH_MARKERS}
     assert plotted >= 20
     ids = set(doc['configById'])
 

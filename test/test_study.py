@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.offline import run_offline
-from dual_space_controller.params import read_param_file
-from dual_space_controller.scenario import load_scenario
-from dual_space_controller.study import compare_main, inside_start, parse_values, sweep_main, sweep_points
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.params import read_param_file
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
+from dual_space_controller.tools.study import compare_main, inside_start, parse_values, sweep_main, sweep_points
 
 RMS_TARGET = 1e-4   # V, as in test_experiments
 

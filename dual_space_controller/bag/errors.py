@@ -1,8 +1,8 @@
-"""The bag tools' exceptions, under the package's :class:`~dual_space_controller.errors.DscError`."""
+"""The bag tools' exceptions, under the package's :class:`~dual_space_controller.core.errors.DscError`."""
 
 from __future__ import annotations
 
-from dual_space_controller.errors import DscError
+from dual_space_controller.core.errors import DscError
 
 
 class BagError(DscError):

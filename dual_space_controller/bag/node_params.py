@@ -1,12 +1,12 @@
 # mypy: allow-untyped-calls
 # (rclpy in Jazzy leaves Parameter and Node methods unannotated.)
-"""Declaring a :class:`~dual_space_controller.params.ParamTable` on an rclpy node (used by the bag nodes).
+"""Declaring a :class:`~dual_space_controller.core.params.ParamTable` on an rclpy node (used by the bag nodes).
 
 Every parameter gets a ``ParameterDescriptor`` built from its
-:class:`~dual_space_controller.params.ParamSpec`: description with units and rule,
+:class:`~dual_space_controller.core.params.ParamSpec`: description with units and rule,
 ``FloatingPointRange``/``IntegerRange`` when bounded, ``read_only``. Values (defaults, ``--ros-args -p``,
 ``--params-file``, constructor overrides) are then validated by the table, so a bad value raises
-:class:`~dual_space_controller.errors.ConfigError` naming the parameter, its value and the rule.
+:class:`~dual_space_controller.core.errors.ConfigError` naming the parameter, its value and the rule.
 Writable parameters are validated again by an on-set callback.
 
 An array parameter whose default is empty is declared by type (rclpy would infer ``BYTE_ARRAY`` from
@@ -23,8 +23,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.params import ParamSpec, ParamTable
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import ParamSpec, ParamTable
 
 _TYPES = {
     'bool': Parameter.Type.BOOL,

@@ -73,8 +73,8 @@ from dual_space_controller.bag.node_params import declare_table
 from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_request_to_offers
 from dual_space_controller.bag.reader import get_message_class
 from dual_space_controller.bag.writer import BagSummary, BagWriter
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.params import ParamSpec, ParamTable
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import ParamSpec, ParamTable
 
 _UINT32 = 0xFFFFFFFF
 

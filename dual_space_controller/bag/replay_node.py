@@ -55,8 +55,8 @@ from dual_space_controller.bag.errors import BagError, BagFormatError
 from dual_space_controller.bag.node_params import declare_table
 from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_offer_to_recorded, load_qos
 from dual_space_controller.bag.reader import BagReader, get_message_class
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.params import ParamSpec, ParamTable
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import ParamSpec, ParamTable
 
 CLOCK_TOPIC = '/clock'
 DEFAULT_CLOCK_HZ = 40.0  # as ros2 bag play --clock without a value

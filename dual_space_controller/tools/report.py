@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.metrics import feature_count, image_error_norm
+from dual_space_controller.tools.metrics import feature_count, image_error_norm
 
 Array = NDArray[np.float64]
 
@@ -65,7 +65,7 @@ def _true_camera(meta: Mapping[str, Any]) -> Any:
     cam = meta.get('true_camera')
     if not cam:
         return None
-    from dual_space_controller.camera_model import camera_from_params
+    from dual_space_controller.core.camera_model import camera_from_params
     try:
         return camera_from_params(dict(cam), '')
     except Exception:
@@ -336,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ``report SOURCE [--out DIR] [--mode lockstep|realtime] [--csv] [--no-plots]``. SOURCE is a bag (a
     directory with ``metadata.yaml`` and/or ``.mcap`` files, or one ``.mcap`` file: read with
-    :func:`~dual_space_controller.bag_tools.bag_to_run`) or a run directory with ``timeseries.csv`` and
+    :func:`~dual_space_controller.tools.bag_tools.bag_to_run`) or a run directory with ``timeseries.csv`` and
     ``meta.json`` (as ``simulate`` and ``experiment`` write). Writes the plots, ``metrics.json``,
     ``meta.json`` and ``summary.md`` (and, for a bag with ``--csv``, ``timeseries.csv``) into DIR (default:
     :func:`default_out`). Exit status 0, or 1 with the reason on stderr.
@@ -355,9 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     args = ap.parse_args(argv)
     src = Path(args.source)
-    from dual_space_controller.bag_tools import bag_to_run, is_bag
-    from dual_space_controller.errors import DscError
-    from dual_space_controller.metrics import compute_metrics
+    from dual_space_controller.core.errors import DscError
+    from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
+    from dual_space_controller.tools.metrics import compute_metrics
 
     from_bag = not (src.is_dir() and (src / 'timeseries.csv').is_file())
     try:

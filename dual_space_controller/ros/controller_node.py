@@ -1,11 +1,13 @@
 # mypy: allow-untyped-calls
-"""The ``controller`` node: :class:`~dual_space_controller.core.DualSpaceController` on the ROS 2 graph.
+"""The ``controller`` node: the dual-space controller core on the ROS 2 graph.
+
+The core is :class:`~dual_space_controller.core.controller.DualSpaceController`.
 
 A thin adapter (ros2_controllers style): subscription callbacks only store messages; one update step applies
 accepted parameter changes (top of the cycle), reads the inputs, calls the core's ``step`` and writes the
 outputs. The node never imports sim_plant: it knows the arm only through its own parameters.
 
-Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-last 1000, volatile)
+Topics (QoS :data:`dual_space_controller.ros.topics.LOOP_QOS`: reliable, keep-last 1000, volatile)
     subscribes ``/joint_states`` sensor_msgs/JointState: mapped by name to ``joint_names``.
     subscribes ``/psd_camera/image_points`` geometry_msgs/PoseArray: (x_h, x_v) per point in V; a point with
     both coordinates NaN = not visible.
@@ -16,11 +18,11 @@ Topics (QoS :data:`dual_space_controller.ros_common.LOOP_QOS`: reliable, keep-la
     publishes ``/controller/status`` diagnostic_msgs/DiagnosticArray (QoS ``STATUS_QOS``): level, what is
     wrong, and every counter below.
     publishes ``/controller/markers`` visualization_msgs/MarkerArray, once at start-up, transient local: the
-    field of view, the Cartesian region and the desired paths (:func:`~dual_space_controller.markers.
+    field of view, the Cartesian region and the desired paths (:func:`~dual_space_controller.ros.markers.
     static_markers`, frames ``base_link`` and ``psd_image``).
     publishes ``/controller/path_markers`` visualization_msgs/MarkerArray every ``markers.period`` s while
     someone subscribes: the end-effector and image paths (one point per 10 ms of control time, the last
-    ``markers.path_points``), the current x and x_d (:func:`~dual_space_controller.markers.path_markers`).
+    ``markers.path_points``), the current x and x_d (:func:`~dual_space_controller.ros.markers.path_markers`).
 
 Bad input (nothing that arrives on a topic can raise out of a callback)
     A joint state is rejected and counted, by reason, when: it names a joint that is not configured (or
@@ -58,7 +60,7 @@ n_theta dynamic parameters; ``[i]`` = element i of a vector; booleans are 0/1; "
 ==========================  ==========================================================================
 name                        value
 ==========================  ==========================================================================
-phase                       0 reaching, 1 transition, 2 tracking (:class:`~dual_space_controller.core.Phase`)
+phase                       0 reaching, 1 transition, 2 tracking (``core.controller.Phase``)
 in_image_region             feature inside the image region (f_h < 0 for every point)
 in_cartesian_region         Δε_r = 0 (inside the Cartesian region)
 running                     the trajectory clock (22) advances after this step
@@ -88,8 +90,8 @@ theta_hat[0..n_theta-1]     the estimate used in this step (before the update (2
 theta_dot[..]               its rate (25)
 ==========================  ==========================================================================
 
-Parameters: :data:`~dual_space_controller.controller_params.CONTROLLER_PARAMS` plus
-:data:`CONTROLLER_NODE_PARAMS`. Only :data:`~dual_space_controller.controller_params.RUNTIME_TUNABLE` are
+Parameters: :data:`~dual_space_controller.core.config.CONTROLLER_PARAMS` plus
+:data:`CONTROLLER_NODE_PARAMS`. Only :data:`~dual_space_controller.core.config.RUNTIME_TUNABLE` are
 writable; a change is validated with ``ControllerConfig.with_updates`` in the on-set callback (refused with
 the ConfigError text otherwise) and applied with ``set_config`` at the top of the next control cycle.
 
@@ -116,25 +118,44 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
-from dual_space_controller.controller_params import (
+from dual_space_controller.core.config import (
     CONTROLLER_PARAMS,
     RUNTIME_TUNABLE,
     ControllerConfig,
     build_config,
 )
-from dual_space_controller.core import ControllerState, DualSpaceController, StepOutput
-from dual_space_controller.errors import ConfigError, DscError
-from dual_space_controller.markers import path_markers, static_markers
-from dual_space_controller.params import ParamSpec
-from dual_space_controller.ros_common import (
-    DIAGNOSTICS_QOS,
+from dual_space_controller.core.controller import ControllerState, DualSpaceController, StepOutput
+from dual_space_controller.core.errors import ConfigError, DscError
+from dual_space_controller.core.params import ParamSpec
+from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
+from dual_space_controller.ros.markers import path_markers, static_markers
+from dual_space_controller.ros.messages import (
     IMAGE_REJECTS,
     JOINT_STATE_REJECTS,
+    CommandWriter,
+    ImagePointsWriter,
+    JointOrder,
+    NamedVectorWriter,
+    check_image_points,
+    image_values,
+    period_ns,
+    stamp_ns,
+    time_msg,
+)
+from dual_space_controller.ros.params import (
+    combine_tables,
+    declare_params,
+    executor_spec,
+    mode_spec,
+    parameter_updates,
+    priority_spec,
+    status_period_spec,
+)
+from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
+from dual_space_controller.ros.topics import (
+    DIAGNOSTICS_QOS,
     LATCHED_QOS,
     LATEST_QOS,
-    LEVEL_ERROR,
-    LEVEL_OK,
-    LEVEL_WARN,
     LOOP_DEPTH,
     LOOP_QOS,
     TOPIC_COMMANDS,
@@ -146,26 +167,6 @@ from dual_space_controller.ros_common import (
     TOPIC_MARKERS,
     TOPIC_PATH_MARKERS,
     VIS_QOS,
-    CommandWriter,
-    ImagePointsWriter,
-    JointOrder,
-    NamedVectorWriter,
-    StatusReporter,
-    check_image_points,
-    combine_tables,
-    declare_params,
-    executor_spec,
-    image_values,
-    mode_spec,
-    parameter_updates,
-    period_ns,
-    priority_spec,
-    run_node,
-    set_realtime_priority,
-    stamp_ns,
-    status_period_spec,
-    steady_clock,
-    time_msg,
 )
 
 CONTROLLER_NODE_PARAMS = [

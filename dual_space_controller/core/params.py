@@ -3,7 +3,7 @@
 One :class:`ParamSpec` table per node is the single source of truth for a node's parameters: the ROS node
 declares them from it (with descriptors: description, units, range, read-only), and the offline loop, the
 command-line tools and the on-set callback validate values with it. A value that breaks a rule raises
-:class:`~dual_space_controller.errors.ConfigError` naming the parameter, its value and the rule.
+:class:`~dual_space_controller.core.errors.ConfigError` naming the parameter, its value and the rule.
 
 Parameter files use the ROS 2 format read by ``--ros-args --params-file``::
 
@@ -25,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from dual_space_controller.errors import ConfigError
+from dual_space_controller.core.errors import ConfigError
 
 #: Parameter type names, as in rcl_interfaces/ParameterType (without the PARAMETER_ prefix).
 PARAM_TYPES = ('bool', 'integer', 'double', 'string', 'bool_array', 'integer_array', 'double_array',
@@ -255,7 +255,7 @@ def config_dir() -> Path:
             return share
     except Exception:
         pass
-    return Path(__file__).resolve().parent.parent / 'config'
+    return Path(__file__).resolve().parents[2] / 'config'
 
 
 def resolve_config_path(value: str) -> Path:

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dual_space_controller import experiment, simulate
-from dual_space_controller.report import read_timeseries_csv
+from dual_space_controller.tools import experiment, simulate
+from dual_space_controller.tools.report import read_timeseries_csv
 
 
 def max_abs_difference(a: Path, b: Path) -> tuple[float, int]:

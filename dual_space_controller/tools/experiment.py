@@ -4,11 +4,11 @@
     experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
                [--params-file FILE ...] [--out DIR] [--in-process] [--priority N] [--no-plots]
 
-The parameter files are the scenario's (:func:`~dual_space_controller.scenario.scenario_files`), validated
-first with :func:`~dual_space_controller.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
+The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
+first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
 The three nodes then run as separate processes (``python -m sim_plant.plant_node --ros-args --params-file F1
 ... -p mode:=... -p duration:=...``, likewise ``sim_plant.camera_node`` and
-``dual_space_controller.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
+``dual_space_controller.ros.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
 runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--in-process`` runs the three nodes on
 one executor in this process instead. In realtime mode the node processes (and this process while it
 collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal scheduling; refused without the
@@ -20,7 +20,7 @@ camera and the controller are stopped with SIGINT, SIGTERM after 5 s, SIGKILL af
 is 1 if any node failed (non-zero exit, a crash, or no end within the time limit), else 0.
 
 Outputs (as ``simulate``): ``DIR/metrics.json``, ``DIR/timeseries.csv`` (one row per control step, the
-columns of :func:`~dual_space_controller.offline.timeseries_columns`), ``DIR/meta.json``, the plots and
+columns of :func:`~dual_space_controller.tools.offline.timeseries_columns`), ``DIR/meta.json``, the plots and
 ``DIR/summary.md``, computed from the published messages; the true Lyapunov function uses the plant model of
 the scenario's plant parameters and θ_true, as the offline loop does. ``metrics.json`` also has the plant's
 loop statistics (key ``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime).
@@ -52,8 +52,8 @@ from typing import IO, Any
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from dual_space_controller.errors import DscError
-from dual_space_controller.scenario import Scenario, load_scenario
+from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 #: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
 STOP_TIMEOUT = 5.0
@@ -63,7 +63,7 @@ REALTIME_PRIORITY = 20
 
 PLANT_MODULE = 'sim_plant.plant_node'
 CAMERA_MODULE = 'sim_plant.camera_node'
-CONTROLLER_MODULE = 'dual_space_controller.controller_node'
+CONTROLLER_MODULE = 'dual_space_controller.ros.controller_node'
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -114,7 +114,7 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['PYTHONUNBUFFERED'] = '1'
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parents[2])
     paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
     if root not in paths:
         env['PYTHONPATH'] = os.pathsep.join([root, *paths])
@@ -207,34 +207,34 @@ class Recording:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        from dual_space_controller import ros_common as rc
-
-        order = rc.JointOrder(joint_names) if joint_names else None
+        from dual_space_controller.ros import messages as ros_messages
+        from dual_space_controller.ros import topics as ros_topics
+        order = ros_messages.JointOrder(joint_names) if joint_names else None
         raw = self.raw
         self.joint_states = []
-        for b in raw.get(rc.TOPIC_JOINT_STATES, []):
+        for b in raw.get(ros_topics.TOPIC_JOINT_STATES, []):
             msg = deserialize_message(b, JointState)
             n = len(msg.name)
             idx = order.index(msg.name) if order is not None else list(range(n))
             if idx is None:
                 continue
             eff = np.array(msg.effort)[idx] if len(msg.effort) == n else np.full(len(idx), math.nan)
-            self.joint_states.append((rc.stamp_ns(msg.header.stamp), np.array(msg.position)[idx],
+            self.joint_states.append((ros_messages.stamp_ns(msg.header.stamp), np.array(msg.position)[idx],
                                       np.array(msg.velocity)[idx], eff))
         self.markers = {}
-        for b in raw.get(rc.TOPIC_MARKER, []):
+        for b in raw.get(ros_topics.TOPIC_MARKER, []):
             pm = deserialize_message(b, PointStamped)
-            self.markers[rc.stamp_ns(pm.header.stamp)] = rc.point_values(pm)
-        self.images = [(rc.stamp_ns(m.header.stamp), rc.image_values(m)) for m in
-                       (deserialize_message(b, PoseArray) for b in raw.get(rc.TOPIC_IMAGE_POINTS, []))]
+            self.markers[ros_messages.stamp_ns(pm.header.stamp)] = ros_messages.point_values(pm)
+        self.images = [(ros_messages.stamp_ns(m.header.stamp), ros_messages.image_values(m)) for m in
+                       (deserialize_message(b, PoseArray) for b in raw.get(ros_topics.TOPIC_IMAGE_POINTS, []))]
         self.states = []
-        for b in raw.get(rc.TOPIC_CONTROLLER_STATE, []):
+        for b in raw.get(ros_topics.TOPIC_CONTROLLER_STATE, []):
             sm = deserialize_message(b, JointState)
             if self.state_names is None:
                 self.state_names = list(sm.name)
-            self.states.append((rc.stamp_ns(sm.header.stamp), np.array(sm.position)))
+            self.states.append((ros_messages.stamp_ns(sm.header.stamp), np.array(sm.position)))
         self.commands = [np.array(deserialize_message(b, Float64MultiArray).data)
-                         for b in raw.get(rc.TOPIC_COMMANDS, [])]
+                         for b in raw.get(ros_topics.TOPIC_COMMANDS, [])]
 
 
 #: What the collector subscribes to: every loop topic (lockstep), the three the time series needs (realtime:
@@ -255,12 +255,12 @@ def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from dual_space_controller import ros_common as rc
-
-    known = {'joint_states': (JointState, rc.TOPIC_JOINT_STATES), 'marker': (PointStamped, rc.TOPIC_MARKER),
-             'image_points': (PoseArray, rc.TOPIC_IMAGE_POINTS),
-             'controller_state': (JointState, rc.TOPIC_CONTROLLER_STATE),
-             'commands': (Float64MultiArray, rc.TOPIC_COMMANDS)}
+    from dual_space_controller.ros import topics as ros_topics
+    known = {'joint_states': (JointState, ros_topics.TOPIC_JOINT_STATES),
+             'marker': (PointStamped, ros_topics.TOPIC_MARKER),
+             'image_points': (PoseArray, ros_topics.TOPIC_IMAGE_POINTS),
+             'controller_state': (JointState, ros_topics.TOPIC_CONTROLLER_STATE),
+             'commands': (Float64MultiArray, ros_topics.TOPIC_COMMANDS)}
 
     class Collector(Node):
         """Stores the serialized messages the nodes publish (decoded after the run)."""
@@ -292,13 +292,13 @@ def _field_slices(names: Sequence[str]) -> dict[str, slice | int]:
 
 
 def _step_output(f: Mapping[str, slice | int], vec: np.ndarray) -> Any:
-    """A :class:`~dual_space_controller.core.StepOutput` from one controller_state vector (layout ``f``).
+    """A ``StepOutput`` (:mod:`~dual_space_controller.core.controller`) from one controller_state vector (``f``).
 
     Every field of StepOutput that the vector carries is taken from it (booleans from 0/1, the phase from its
     number); a field it does not carry keeps its default, or is empty if it has none (Y_d, which is not
     published).
     """
-    from dual_space_controller.core import Phase, StepOutput
+    from dual_space_controller.core.controller import Phase, StepOutput
 
     kw: dict[str, Any] = {}
     for fld in dataclasses.fields(StepOutput):
@@ -323,15 +323,15 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
 
     Row k: controller_state k (its stamp = joint state k's), joint state k (q, q_dot), marker k (r, and the
     true image point from the scenario's camera), the effort of joint state k + 1 (the torque applied over
-    [t_k, t_k+1)), and V of (28) from the plant model, as :func:`~dual_space_controller.offline.run_offline`.
+    [t_k, t_k+1)), and V of (28) from the plant model, as :func:`~dual_space_controller.tools.offline.run_offline`.
     """
     import pinocchio as pin
 
-    from dual_space_controller.controller_params import build_config
-    from dual_space_controller.core import DualSpaceController, lyapunov
-    from dual_space_controller.metrics import run_meta
-    from dual_space_controller.offline import row_from_step, timeseries_columns
-    from dual_space_controller.ros_common import period_ns
+    from dual_space_controller.core.config import build_config
+    from dual_space_controller.core.controller import DualSpaceController, lyapunov
+    from dual_space_controller.ros.messages import period_ns
+    from dual_space_controller.tools.metrics import run_meta
+    from dual_space_controller.tools.offline import row_from_step, timeseries_columns
     from sim_plant.camera import PsdCamera
     from sim_plant.plant import ScaraPlant
 
@@ -413,7 +413,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     from rclpy.context import Context
     from rclpy.utilities import try_shutdown
 
-    from dual_space_controller.ros_common import ProcessPriority, make_executor
+    from dual_space_controller.ros.process import ProcessPriority, make_executor
 
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -493,7 +493,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     rec.decode(list(scn.controller['joint_names']))
     table = metrics = meta = None
     if not errors:
-        from dual_space_controller.metrics import compute_metrics
+        from dual_space_controller.tools.metrics import compute_metrics
 
         try:
             table, meta = build_table(rec, scn, mode)
@@ -529,7 +529,7 @@ def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, st
     """Controller, camera and plant in this process (plant last: its ``run`` drives the executor)."""
     from rclpy.parameter import Parameter
 
-    from dual_space_controller.controller_node import ControllerNode
+    from dual_space_controller.ros.controller_node import ControllerNode
     from sim_plant.camera_node import CameraNode
     from sim_plant.plant_node import PlantNode
 
@@ -580,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``experiment`` executable."""
     args = build_parser().parse_args(argv)
-    from dual_space_controller.report import write_report
+    from dual_space_controller.tools.report import write_report
 
     try:
         for f in args.params_file:
@@ -601,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
            Path('bags') / f'{scn.name}-{args.mode}-{time.strftime("%Y%m%d-%H%M%S")}').resolve()
     extra: list[ChildSpec] = []
     if record:
-        from dual_space_controller.bag_tools import recorder_spec
+        from dual_space_controller.tools.bag_tools import recorder_spec
 
         if bag.exists() and any(bag.iterdir()):
             print(f'experiment: error: bag directory {bag} exists and is not empty', file=sys.stderr)
@@ -644,8 +644,8 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     The collector's table is kept as a cross-check: ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder
     got every message the collector got) over the columns both have.
     """
-    from dual_space_controller.bag_tools import bag_to_run, write_run_meta
-    from dual_space_controller.metrics import compute_metrics
+    from dual_space_controller.tools.bag_tools import bag_to_run, write_run_meta
+    from dual_space_controller.tools.metrics import compute_metrics
 
     assert res.meta is not None and res.metrics is not None and res.table is not None  # checked by the caller
     write_run_meta(bag, res.meta, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)

@@ -4,14 +4,14 @@
     rerun BAG [--params-file FILE ...] [--mode lockstep|realtime] [--out DIR]
 
 No middleware: the bag's joint states and image points (with their capture stamps) are fed to
-:meth:`~dual_space_controller.core.DualSpaceController.step` one control step at a time, in the recorded
+:meth:`~dual_space_controller.core.controller.DualSpaceController.step` one control step at a time, in the recorded
 order, and each step's torque is compared with the command the controller published for that step on
 ``/effort_controller/commands``. This is an open-loop replay: the re-run controller sees the recorded
 states, not the states its own commands would have produced.
 
 Parameters
     The controller's validated flat parameters recorded in the bag (``metadata.yaml`` custom_data
-    ``dual_space_controller.controller_params``, see :func:`~dual_space_controller.bag_tools.write_run_meta`);
+    ``dual_space_controller.core.config``, see :func:`~dual_space_controller.tools.bag_tools.write_run_meta`);
     each ``--params-file`` (a ROS 2 parameter file; its ``controller`` section strictly, ``/**`` where the
     controller has the parameter) is applied over them, later files winning, and the result is validated
     as at the node's start-up (a bad value: exit 1 naming the parameter). A bag without recorded parameters
@@ -29,8 +29,8 @@ Pairing (which image message went with which joint state)
     (``state_publish_every`` > 1, or not recorded), the pairing is approximate: every joint state, with the
     latest image received before it, and ``pairing_exact`` is false.
     Inputs the node rejects are rejected here by the node's own checks
-    (:meth:`~dual_space_controller.ros_common.JointOrder.check`,
-    :func:`~dual_space_controller.ros_common.check_image_points`, stamps that go backwards), with its
+    (:meth:`~dual_space_controller.ros.messages.JointOrder.check`,
+    :func:`~dual_space_controller.ros.messages.check_image_points`, stamps that go backwards), with its
     ``input_limits.*`` (the node's defaults, or a ``--params-file`` value): a rejected joint state is skipped,
     a rejected image is "not visible" for its lockstep step and ignored in realtime. The realtime checks
     against the system clock (``max_stamp_lead``, ``joint_state_timeout``) cannot be repeated offline; the
@@ -67,9 +67,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller import ros_common as rc
 from dual_space_controller.bag.reader import BagReader
-from dual_space_controller.bag_tools import (
+from dual_space_controller.core.config import CONTROLLER_PARAMS, build_config
+from dual_space_controller.core.controller import DualSpaceController
+from dual_space_controller.core.errors import ConfigError, DscError
+from dual_space_controller.core.params import ROS_BUILTIN_PARAMS, merge_param_files
+from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools.bag_tools import (
     PARAMS_KEY,
     BagRunError,
     bag_name,
@@ -78,15 +83,11 @@ from dual_space_controller.bag_tools import (
     read_run_info,
     recording_from_bag,
 )
-from dual_space_controller.controller_params import CONTROLLER_PARAMS, build_config
-from dual_space_controller.core import DualSpaceController
-from dual_space_controller.errors import ConfigError, DscError
-from dual_space_controller.params import ROS_BUILTIN_PARAMS, merge_param_files
 
 Array = NDArray[np.float64]
 
 #: The topics a re-run needs.
-NEEDED_TOPICS = (rc.TOPIC_JOINT_STATES, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_COMMANDS)
+NEEDED_TOPICS = (ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_IMAGE_POINTS, ros_topics.TOPIC_COMMANDS)
 
 
 @dataclass(frozen=True)
@@ -138,9 +139,9 @@ def effective_parameters(recorded: Mapping[str, Any] | None,
     if recorded is None and not files:
         raise ConfigError(PARAMS_KEY, None, 'is not in the bag: give the controller parameters with '
                           '--params-file (e.g. config/controller.yaml and the scenario file)')
-    from dual_space_controller.controller_node import CONTROLLER_NODE_PARAMS
-    from dual_space_controller.params import ParamTable
-    from dual_space_controller.scenario import ROS_ONLY_PARAMS
+    from dual_space_controller.core.params import ParamTable
+    from dual_space_controller.ros.controller_node import CONTROLLER_NODE_PARAMS
+    from dual_space_controller.tools.scenario import ROS_ONLY_PARAMS
 
     merged = merge_param_files(files)
     node_only = ROS_ONLY_PARAMS['controller']          # mode, executor, ...: the node's, not the core's
@@ -192,18 +193,18 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
     if limits is None:
         limits = effective_parameters(params, ())[2]
     cfg = build_config(params)
-    dt, dt_ns, m2 = cfg.dt, rc.period_ns(cfg.dt), 2 * cfg.m
+    dt, dt_ns, m2 = cfg.dt, ros_messages.period_ns(cfg.dt), 2 * cfg.m
     nan_x = np.full(m2, math.nan)
-    order = rc.JointOrder(params['joint_names'])
+    order = ros_messages.JointOrder(params['joint_names'])
     notes: list[str] = []
     rejected: dict[str, int] = {}
 
     joints: list[tuple[int, int, Array, Array]] = []       # (log time, stamp, q, q_dot), accepted ones
     last_js: int | None = None
-    for msg in reader.messages({rc.TOPIC_JOINT_STATES}):
+    for msg in reader.messages({ros_topics.TOPIC_JOINT_STATES}):
         js = deserialize_message(msg.data, JointState)
         q, v, reason, _ = order.check(js, limits.joint_velocity)
-        stamp = rc.stamp_ns(js.header.stamp)
+        stamp = ros_messages.stamp_ns(js.header.stamp)
         if reason is None and last_js is not None and stamp <= last_js:
             reason = 'stamp_backwards'
         if reason is not None:
@@ -216,12 +217,12 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
                           f'{list(params["joint_names"])}; rejected: {rejected})')
     images: list[tuple[int, Array, int | None, bool]] = []   # (log time, x, capture stamp or None, accepted)
     last_img: int | None = None
-    for msg in reader.messages({rc.TOPIC_IMAGE_POINTS}):
+    for msg in reader.messages({ros_topics.TOPIC_IMAGE_POINTS}):
         pa = deserialize_message(msg.data, PoseArray)
-        x = rc.image_values(pa)
-        reason, _ = rc.check_image_points(x, cfg.m, limits.image)
+        x = ros_messages.image_values(pa)
+        reason, _ = ros_messages.check_image_points(x, cfg.m, limits.image)
         has_frame = bool(pa.header.frame_id)
-        stamp = rc.stamp_ns(pa.header.stamp)
+        stamp = ros_messages.stamp_ns(pa.header.stamp)
         if reason is None and has_frame and last_img is not None and stamp < last_img:
             reason = 'stamp_backwards'
         if reason is not None:
@@ -233,21 +234,22 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
         images.append((msg.log_time_ns, x, stamp if has_frame else None, True))
     cmd_log: list[int] = []
     cmds: list[Array] = []
-    for msg in reader.messages({rc.TOPIC_COMMANDS}):
+    for msg in reader.messages({ros_topics.TOPIC_COMMANDS}):
         cmd_log.append(msg.log_time_ns)
         cmds.append(np.array(deserialize_message(msg.data, Float64MultiArray).data, dtype=np.float64))
     if any(c.shape != (cfg.n,) for c in cmds):
         raise BagRunError(f'{reader.path}: commands must have {cfg.n} efforts (joints {list(params["joint_names"])})')
     commands = np.array(cmds, dtype=np.float64).reshape(len(cmds), cfg.n)
-    rec = recording_from_bag(reader, params['joint_names'], topics=(rc.TOPIC_CONTROLLER_STATE,))
-    crowded = {t: k for t, k in publishers_per_topic(reader, (*NEEDED_TOPICS, rc.TOPIC_CONTROLLER_STATE)).items()
+    rec = recording_from_bag(reader, params['joint_names'], topics=(ros_topics.TOPIC_CONTROLLER_STATE,))
+    crowded = {t: k for t, k in
+               publishers_per_topic(reader, (*NEEDED_TOPICS, ros_topics.TOPIC_CONTROLLER_STATE)).items()
                if k > 1}
     if crowded:
         notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID was '
                      'recorded too; the recording mixes them and cannot be reproduced')
     run_mode = mode or recorded_mode or infer_mode(rec, counts)
-    if run_mode not in rc.MODES:
-        raise ConfigError('mode', run_mode, f'must be one of {", ".join(rc.MODES)}')
+    if run_mode not in ros_topics.MODES:
+        raise ConfigError('mode', run_mode, f'must be one of {", ".join(ros_topics.MODES)}')
     # a controller_state accompanies every command the node published (withheld steps have neither)
     command_stamps = [st for st, _ in rec.states] if rec.states and len(rec.states) == len(cmds) else None
     if command_stamps is None:
@@ -591,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('bag', help='bag directory or .mcap file')
     ap.add_argument('--params-file', action='append', default=[], metavar='FILE',
                     help='ROS 2 parameter file applied over the recorded parameters (repeatable; later wins)')
-    ap.add_argument('--mode', choices=rc.MODES, help='pairing rule (default: recorded, else inferred)')
+    ap.add_argument('--mode', choices=ros_topics.MODES, help='pairing rule (default: recorded, else inferred)')
     ap.add_argument('--out', help='output directory (default: BAG/rerun)')
     return ap
 

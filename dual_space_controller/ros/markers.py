@@ -62,7 +62,7 @@ def static_markers(cfg: Any, stamp: Any, horizon_samples: int = 400) -> Any:
     """The markers that do not change during a run (regions, field of view, desired paths) of point 0."""
     from visualization_msgs.msg import Marker, MarkerArray
 
-    from dual_space_controller.trajectory import sample
+    from dual_space_controller.core.trajectory import sample
 
     cam = cfg.camera.cameras[0]
     lower, upper = cfg.lower[:2].tolist(), cfg.upper[:2].tolist()

@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.camera_model import AffineCamera
-from dual_space_controller.controller_params import ControllerConfig
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.kinematics import (
+from dual_space_controller.core.camera_model import AffineCamera
+from dual_space_controller.core.config import ControllerConfig
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.kinematics import (
     ArmKinematics,
     damped_right_pinv,
     damped_right_pinv_rate,
@@ -44,10 +44,10 @@ from dual_space_controller.kinematics import (
     scale_link_lengths,
     smallest_singular_value,
 )
-from dual_space_controller.params import resolve_config_path
-from dual_space_controller.regions import cartesian_terms, image_terms
-from dual_space_controller.regressor import Regressor
-from dual_space_controller.trajectory import TrajectoryClock
+from dual_space_controller.core.params import resolve_config_path
+from dual_space_controller.core.regions import cartesian_terms, image_terms
+from dual_space_controller.core.regressor import Regressor
+from dual_space_controller.core.trajectory import TrajectoryClock
 
 Array = NDArray[np.float64]
 

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.camera_model import StackedCameras, camera_from_params, camera_param_specs
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.params import ParamSpec, ParamTable
-from dual_space_controller.regions import image_geometry
-from dual_space_controller.trajectory import (
+from dual_space_controller.core.camera_model import StackedCameras, camera_from_params, camera_param_specs
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import ParamSpec, ParamTable
+from dual_space_controller.core.regions import image_geometry
+from dual_space_controller.core.trajectory import (
     ConstantPoint,
     EllipseTrajectory,
     LineTrajectory,

@@ -39,8 +39,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from dual_space_controller.errors import ConfigError, MeasurementError
-from dual_space_controller.params import ParamSpec
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.params import ParamSpec
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

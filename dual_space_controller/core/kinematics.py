@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from dual_space_controller.errors import ConfigError
+from dual_space_controller.core.errors import ConfigError
 
 Array = NDArray[np.float64]
 

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from dual_space_controller.errors import ConfigError, DscError
-from dual_space_controller.params import write_param_file
+from dual_space_controller.core.errors import ConfigError, DscError
+from dual_space_controller.core.params import write_param_file
 
 # ---------------------------------------------------------------------------------------------------------
 # running many variants
@@ -54,8 +54,8 @@ class Job:
 
 def run_job(job: Job) -> dict[str, Any]:
     """Run one job; a ConfigError is an outcome (``error``), not a crash."""
-    from dual_space_controller.offline import run_offline
-    from dual_space_controller.scenario import load_scenario
+    from dual_space_controller.tools.offline import run_offline
+    from dual_space_controller.tools.scenario import load_scenario
 
     row: dict[str, Any] = dict(job.label)
     try:
@@ -160,8 +160,8 @@ def calibration_overrides(kind: str, amount: float, camera: Mapping[str, Any]) -
 
 def inside_start(plant: Mapping[str, Any], target: Sequence[float] = (0.47, 0.21)) -> list[float]:
     """A joint configuration whose marker is at ``target`` (m): in view, outside the Cartesian region."""
-    from dual_space_controller.kinematics import ArmKinematics, load_urdf_model
-    from dual_space_controller.params import resolve_config_path
+    from dual_space_controller.core.kinematics import ArmKinematics, load_urdf_model
+    from dual_space_controller.core.params import resolve_config_path
 
     kin = ArmKinematics(load_urdf_model(resolve_config_path(plant['urdf_file']), plant['joint_names']),
                         plant['end_effector_frame'])
@@ -174,7 +174,7 @@ def inside_start(plant: Mapping[str, Any], target: Sequence[float] = (0.47, 0.21
 
 def comparison_jobs(scenario: str, files: Sequence[str], duration: float | None, grid: str) -> list[Job]:
     """Every (controller, start, error) combination of a grid."""
-    from dual_space_controller.scenario import load_scenario
+    from dual_space_controller.tools.scenario import load_scenario
 
     base = load_scenario(scenario, files)
     starts = {'outside': list(base.plant['initial_position']), 'inside': inside_start(base.plant)}
@@ -345,7 +345,7 @@ def sweep_points(space: Mapping[str, Sequence[Any]], random_n: int | None, seed:
 
 def _as_param_value(name: str, value: Any) -> Any:
     """A swept scalar for an array parameter (e.g. gains.K_v) applies to every element."""
-    from dual_space_controller.controller_params import CONTROLLER_PARAMS
+    from dual_space_controller.core.config import CONTROLLER_PARAMS
 
     spec = CONTROLLER_PARAMS.specs.get(name)
     if spec is None:

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dual_space_controller.controller_params import CONTROLLER_PARAMS
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.params import (
+from dual_space_controller.core.config import CONTROLLER_PARAMS
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.core.params import (
     ParamSpec,
     ParamTable,
     config_dir,

@@ -19,11 +19,11 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from dual_space_controller.controller_params import build_config
-from dual_space_controller.core import DualSpaceController, StepOutput, lyapunov
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.metrics import compute_metrics, run_meta
-from dual_space_controller.scenario import Scenario
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.controller import DualSpaceController, StepOutput, lyapunov
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.tools.metrics import compute_metrics, run_meta
+from dual_space_controller.tools.scenario import Scenario
 
 Array = NDArray[np.float64]
 

@@ -1,7 +1,7 @@
 # mypy: allow-untyped-calls
 """``faults``: the fault-injection suite on the ROS 2 graph, and the table of what the graph survived.
 
-    python -m dual_space_controller.faults --out out/faults [--case NAME ...] [--domain-id N] [--list]
+    python -m dual_space_controller.tools.faults --out out/faults [--case NAME ...] [--domain-id N] [--list]
 
 Every case is a function in :data:`CASES` (the same list ``test/test_faults_ros.py`` runs): it starts the
 graph, injects one fault, and returns a :class:`CaseResult` with its checks (what must hold, each with the
@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from dual_space_controller.params import ParamSpec, ParamTable, write_param_file
-from dual_space_controller.scenario import Scenario, load_scenario
+from dual_space_controller.core.params import ParamSpec, ParamTable, write_param_file
+from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 # ---------------------------------------------------------------------------------------------------------
 # Bounds (what must hold) and their reasons
@@ -221,7 +221,7 @@ def _image_error(table: Mapping[str, np.ndarray]) -> np.ndarray:
 def _lockstep(res: CaseResult, scenario: str, duration: float, run_dir: Path,
               nodes: Mapping[str, Mapping[str, Any]]) -> tuple[Any, Scenario] | None:
     """Run the scenario in lockstep (nodes in this process) with the fault parameters; the common checks."""
-    from dual_space_controller.experiment import run_experiment
+    from dual_space_controller.tools.experiment import run_experiment
 
     scn = load_scenario(scenario, [_fault_file(run_dir, nodes)])
     try:
@@ -259,7 +259,7 @@ def _equal_offline(res: CaseResult, exp: Any, reference: Any) -> None:
 
 def _dropout(run_dir: Path, length: float) -> CaseResult:
     """Camera dropout of ``length`` s at t = 4 s while tracking the ellipse (t_r = 2.31 s), lockstep, 6 s."""
-    from dual_space_controller.offline import run_offline
+    from dual_space_controller.tools.offline import run_offline
 
     res = CaseResult(f'camera_dropout_{length:g}s')
     start, duration = 4.0, 6.0
@@ -317,7 +317,7 @@ def camera_dropout_long(run_dir: Path) -> CaseResult:
 
 
 def _latency(run_dir: Path, compensate: bool) -> CaseResult:
-    from dual_space_controller.offline import run_offline
+    from dual_space_controller.tools.offline import run_offline
 
     res = CaseResult('camera_latency_20ms' + ('_compensated' if compensate else ''))
     duration = 6.0
@@ -377,7 +377,7 @@ def camera_noise(run_dir: Path) -> CaseResult:
     Holds: reaches, sees and tracks; the true image error (RMS, last 2 s) stays below the noise level; no
     command exceeds the limit; equals the offline loop with the same seed exactly.
     """
-    from dual_space_controller.offline import run_offline
+    from dual_space_controller.tools.offline import run_offline
 
     res = CaseResult('camera_noise_1mV')
     duration = 5.0
@@ -428,9 +428,10 @@ class Graph:
         from rclpy.context import Context
         from rclpy.node import Node
 
-        from dual_space_controller import experiment as ex
-        from dual_space_controller import ros_common as rc
-
+        from dual_space_controller.ros import diagnostics as ros_diagnostics
+        from dual_space_controller.ros import process as ros_process
+        from dual_space_controller.ros import topics as ros_topics
+        from dual_space_controller.tools import experiment as ex
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self._rec: Any = None
         self._decoded = {'js': 0, 'mk': 0, 'st': 0}
@@ -442,23 +443,24 @@ class Graph:
         self.ctx = Context()
         rclpy.init(args=['faults'], context=self.ctx)
         try:
-            self.executor = rc.make_executor('events', context=self.ctx)
+            self.executor = ros_process.make_executor('events', context=self.ctx)
             self.collector = ex.make_collector(self.ctx, ex.COLLECT_REALTIME)
             self._rec = self.collector.rec
             self.monitor = Node('fault_monitor', context=self.ctx)
             self._status_subs = []
-            for node, topic in (('scara_plant', rc.TOPIC_PLANT_STATUS), ('psd_camera', rc.TOPIC_CAMERA_STATUS),
-                                ('controller', rc.TOPIC_CONTROLLER_STATUS)):
+            for node, topic in (('scara_plant', ros_topics.TOPIC_PLANT_STATUS),
+                                ('psd_camera', ros_topics.TOPIC_CAMERA_STATUS),
+                                ('controller', ros_topics.TOPIC_CONTROLLER_STATUS)):
                 log = self.status.setdefault(node, [])
 
                 def store(msg: Any, log: list[tuple[float, int, str, dict[str, str]]] = log) -> None:
-                    log.append((time.time(), *rc.status_fields(msg)))
+                    log.append((time.time(), *ros_diagnostics.status_fields(msg)))
 
                 self._status_subs.append(self.monitor.create_subscription(DiagnosticArray, topic, store,
-                                                                          rc.STATUS_QOS))
+                                                                          ros_topics.STATUS_QOS))
             for n in (self.collector, self.monitor):
                 self.executor.add_node(n)
-            self._priority = rc.ProcessPriority(ex.REALTIME_PRIORITY)
+            self._priority = ros_process.ProcessPriority(ex.REALTIME_PRIORITY)
             self.env = ex.child_env()
             stats = self.run_dir / 'plant_stats.json'
             self.specs = {s.name: s for s in ex.node_specs(list(self.scn.files), 'realtime', self.duration,
@@ -531,33 +533,33 @@ class Graph:
         from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState
 
-        from dual_space_controller import ros_common as rc
-
+        from dual_space_controller.ros import messages as ros_messages
+        from dual_space_controller.ros import topics as ros_topics
         raw = self._rec.raw
-        st = raw.get(rc.TOPIC_CONTROLLER_STATE, [])
+        st = raw.get(ros_topics.TOPIC_CONTROLLER_STATE, [])
         for b in st[self._decoded['st']:]:
             s = deserialize_message(b, JointState)
             if not self.state_names:
                 self.state_names = list(s.name)
                 self.field = {n: i for i, n in enumerate(self.state_names)}
-            self.states.append((rc.stamp_ns(s.header.stamp), np.array(s.position)))
+            self.states.append((ros_messages.stamp_ns(s.header.stamp), np.array(s.position)))
         self._decoded['st'] = len(st)
         if states_only:
             return
         names = list(self.scn.plant['joint_names'])
-        js = raw.get(rc.TOPIC_JOINT_STATES, [])
+        js = raw.get(ros_topics.TOPIC_JOINT_STATES, [])
         for b in js[self._decoded['js']:]:
             m = deserialize_message(b, JointState)
             if m.header.frame_id == ROGUE_FRAME or list(m.name) != names:
                 continue
-            self.js.append((rc.stamp_ns(m.header.stamp), np.array(m.position), np.array(m.velocity),
+            self.js.append((ros_messages.stamp_ns(m.header.stamp), np.array(m.position), np.array(m.velocity),
                             np.array(m.effort)))
         self._decoded['js'] = len(js)
-        mk = raw.get(rc.TOPIC_MARKER, [])
+        mk = raw.get(ros_topics.TOPIC_MARKER, [])
         for b in mk[self._decoded['mk']:]:
             p = deserialize_message(b, PointStamped)
             if p.header.frame_id != ROGUE_FRAME:
-                self.markers[rc.stamp_ns(p.header.stamp)] = rc.point_values(p)
+                self.markers[ros_messages.stamp_ns(p.header.stamp)] = ros_messages.point_values(p)
         self._decoded['mk'] = len(mk)
 
     def value(self, name: str, k: int = -1) -> float:
@@ -581,7 +583,7 @@ class Graph:
 
     def restart(self, name: str) -> int:
         """Start a node again with the same arguments (log ``<name>-restart<k>.log``); the system time (ns)."""
-        from dual_space_controller import experiment as ex
+        from dual_space_controller.tools import experiment as ex
 
         k = self._restarts[name] = self._restarts.get(name, 0) + 1
         spec = ex.ChildSpec(f'{name}-restart{k}', self.specs[name].argv)
@@ -864,7 +866,7 @@ def controller_kill_restart(run_dir: Path) -> CaseResult:
     return res
 
 
-# -- the rogue publisher (its own process: ``python -m dual_space_controller.faults rogue``) ----------------
+# -- the rogue publisher (its own process: ``python -m dual_space_controller.tools.faults rogue``) ----------------
 
 def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, Callable[[int], Any]]]:
     """The rogue's cycle: (topic key, the reason the receiver must give, builder(now_ns) -> message).
@@ -876,15 +878,15 @@ def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, C
     from geometry_msgs.msg import PointStamped
     from sensor_msgs.msg import JointState
 
-    from dual_space_controller import ros_common as rc
-
+    from dual_space_controller.ros import messages as ros_messages
+    from dual_space_controller.ros import topics as ros_topics
     n = len(joint_names)
     names = list(joint_names)
 
     def js(nm: Sequence[str], q: Sequence[float], v: Sequence[float], lead: float = 0.0) -> Callable[[int], Any]:
         def build(now: int) -> Any:
             msg = JointState()
-            msg.header.stamp = rc.time_msg(max(0, now + round(lead * 1e9)))
+            msg.header.stamp = ros_messages.time_msg(max(0, now + round(lead * 1e9)))
             msg.header.frame_id = ROGUE_FRAME
             msg.name, msg.position, msg.velocity, msg.effort = list(nm), list(q), list(v), [0.0] * len(nm)
             return msg
@@ -892,18 +894,19 @@ def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, C
 
     def img(values: Sequence[float], lead: float = 0.0, frame: str = ROGUE_FRAME) -> Callable[[int], Any]:
         def build(now: int) -> Any:
-            return rc.image_points_msg(max(0, now + round(lead * 1e9)), np.array(values, dtype=np.float64), frame)
+            return ros_messages.image_points_msg(max(0, now + round(lead * 1e9)), np.array(values, dtype=np.float64),
+                                                 frame)
         return build
 
     def cmd(values: Sequence[float]) -> Callable[[int], Any]:
         def build(now: int) -> Any:
-            return rc.command_msg(np.array(values, dtype=np.float64))
+            return ros_messages.command_msg(np.array(values, dtype=np.float64))
         return build
 
     def marker(x: float, y: float) -> Callable[[int], Any]:
         def build(now: int) -> Any:
             p = PointStamped()
-            p.header.stamp = rc.time_msg(now)
+            p.header.stamp = ros_messages.time_msg(now)
             p.header.frame_id = ROGUE_FRAME
             p.point.x, p.point.y = x, y
             return p
@@ -926,8 +929,8 @@ def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, C
         ('image_points', 'non_finite', img([nan, *x_ok[1:]])),
         ('image_points', 'non_finite', img([inf, *x_ok[1:]])),
         ('image_points', 'out_of_range', img([1e6, *x_ok[1:]])),
-        ('image_points', 'stamp_backwards', img(x_ok, lead=-10.0, frame=rc.FRAME_IMAGE)),
-        ('image_points', 'stamp_future', img(x_ok, lead=10.0, frame=rc.FRAME_IMAGE)),
+        ('image_points', 'stamp_backwards', img(x_ok, lead=-10.0, frame=ros_topics.FRAME_IMAGE)),
+        ('image_points', 'stamp_future', img(x_ok, lead=10.0, frame=ros_topics.FRAME_IMAGE)),
         ('commands', 'wrong_length', cmd([1.0])),
         ('commands', 'wrong_length', cmd([1.0] * (n + 1))),
         ('commands', 'wrong_length', cmd([])),
@@ -955,15 +958,14 @@ def rogue_main(argv: Sequence[str]) -> int:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from dual_space_controller import ros_common as rc
-
+    from dual_space_controller.ros import topics as ros_topics
     rclpy.init(args=['rogue'])
     node = Node('rogue_publisher')
-    qos = rc.LOOP_QOS
-    pubs = {'joint_states': node.create_publisher(JointState, rc.TOPIC_JOINT_STATES, qos),
-            'image_points': node.create_publisher(PoseArray, rc.TOPIC_IMAGE_POINTS, qos),
-            'commands': node.create_publisher(Float64MultiArray, rc.TOPIC_COMMANDS, qos),
-            'marker': node.create_publisher(PointStamped, rc.TOPIC_MARKER, qos)}
+    qos = ros_topics.LOOP_QOS
+    pubs = {'joint_states': node.create_publisher(JointState, ros_topics.TOPIC_JOINT_STATES, qos),
+            'image_points': node.create_publisher(PoseArray, ros_topics.TOPIC_IMAGE_POINTS, qos),
+            'commands': node.create_publisher(Float64MultiArray, ros_topics.TOPIC_COMMANDS, qos),
+            'marker': node.create_publisher(PointStamped, ros_topics.TOPIC_MARKER, qos)}
     need = {'joint_states': 2, 'image_points': 1, 'commands': 1, 'marker': 2}   # (+ the collector's)
     cycle = rogue_messages(args.joints.split(','), args.points)
     sent: dict[str, int] = {}
@@ -1015,7 +1017,7 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     kept-last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque
     within the limit); after the flood the arm tracks again below 1.3 mV.
     """
-    from dual_space_controller import experiment as ex
+    from dual_space_controller.tools import experiment as ex
 
     res = CaseResult('rogue_publisher')
     counts_file = run_dir / 'rogue_counts.json'
@@ -1025,7 +1027,8 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
             g.stop()
             g.common_checks(res)
             return res
-        rogue = ex.start_child(ex.ChildSpec('rogue', [sys.executable, '-m', 'dual_space_controller.faults', 'rogue',
+        rogue = ex.start_child(ex.ChildSpec('rogue', [sys.executable, '-m', 'dual_space_controller.tools.faults',
+                                                     'rogue',
                                                       '--counts', str(counts_file)]), run_dir, g.env)
         try:
             g.spin_until(lambda: rogue.proc.poll() is not None, 60.0)
@@ -1096,12 +1099,12 @@ def _merge(rows: Sequence[tuple[str, int, int]]) -> list[tuple[str, int, int]]:
 #: The nodes: (executable module, parameter table).
 def node_tables() -> dict[str, tuple[str, ParamTable]]:
     """Each node's module and its full parameter table (core + ROS-only)."""
-    from dual_space_controller import controller_node
+    from dual_space_controller.ros import controller_node
     from sim_plant import camera_node, plant_node
 
     return {'scara_plant': ('sim_plant.plant_node', plant_node.NODE_TABLE),
             'psd_camera': ('sim_plant.camera_node', camera_node.NODE_TABLE),
-            'controller': ('dual_space_controller.controller_node', controller_node.NODE_TABLE)}
+            'controller': ('dual_space_controller.ros.controller_node', controller_node.NODE_TABLE)}
 
 
 _NO_RULE_TEXT = {'bool': 3, 'integer': 'seven', 'double': 'not a number', 'string': 12345}
@@ -1230,8 +1233,8 @@ def parameter_files(run_dir: Path) -> CaseResult:
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
-    from dual_space_controller import experiment as ex
-    from dual_space_controller.scenario import scenario_files
+    from dual_space_controller.tools import experiment as ex
+    from dual_space_controller.tools.scenario import scenario_files
 
     res = CaseResult('parameter_files')
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -1279,7 +1282,7 @@ def parameter_files(run_dir: Path) -> CaseResult:
     rclpy.init(args=['faults', '--ros-args', *[a for f in base for a in ('--params-file', str(f))]], context=ctx)
     nodes: dict[str, Any] = {}
     try:
-        from dual_space_controller.controller_node import ControllerNode
+        from dual_space_controller.ros.controller_node import ControllerNode
         from sim_plant.camera_node import CameraNode
         from sim_plant.plant_node import PlantNode
 

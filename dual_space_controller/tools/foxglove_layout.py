@@ -1,12 +1,13 @@
 # mypy: allow-untyped-calls
 """The Foxglove layout of the package's topics, generated from the controller's state vector.
 
-    python -m dual_space_controller.foxglove_layout [--scenario line] [--out config/foxglove_layout.json] [--check]
+    python -m dual_space_controller.tools.foxglove_layout [--scenario line] [--out config/foxglove_layout.json]
+        [--check]
 
 ``/controller/controller_state`` is a named vector (a JointState: ``name[i]`` = field, ``position[i]`` =
-value; see the index table in :mod:`dual_space_controller.controller_node`). Foxglove's plot paths address
+value; see the index table in :mod:`dual_space_controller.ros.controller_node`). Foxglove's plot paths address
 it by index (``/controller/controller_state.position[12]``), so the indices must match the node's layout:
-this module builds the names with the node's own :class:`~dual_space_controller.controller_node.StateVector`
+this module builds the names with the node's own :class:`~dual_space_controller.ros.controller_node.StateVector`
 from one control step of the scenario's controller, and writes the layout from them
 (``test/test_ros_visualization.py`` checks that the committed file equals the generated one, and that the names
 equal those of a running node). The layout is for the scenario's world (default: the SCARA, one feature
@@ -31,20 +32,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dual_space_controller import ros_common as rc
+from dual_space_controller.ros import topics as ros_topics
 
 #: The committed layout.
-LAYOUT_FILE = Path(__file__).resolve().parent.parent / 'config' / 'foxglove_layout.json'
+LAYOUT_FILE = Path(__file__).resolve().parents[2] / 'config' / 'foxglove_layout.json'
 
 
 def state_names(scenario: str = 'line') -> list[str]:
     """The names of ``/controller/controller_state`` for the scenario's controller (the node's own layout)."""
     import numpy as np
 
-    from dual_space_controller.controller_node import StateVector
-    from dual_space_controller.controller_params import build_config
-    from dual_space_controller.core import DualSpaceController
-    from dual_space_controller.scenario import load_scenario
+    from dual_space_controller.core.config import build_config
+    from dual_space_controller.core.controller import DualSpaceController
+    from dual_space_controller.ros.controller_node import StateVector
+    from dual_space_controller.tools.scenario import load_scenario
 
     scn = load_scenario(scenario)
     ctrl = DualSpaceController(build_config(scn.controller))
@@ -60,7 +61,7 @@ def _plot(title: str, names: Sequence[str], fields: Sequence[str],
           extra: Sequence[tuple[str, str]] = ()) -> dict[str, Any]:
     """A Plot panel of controller_state fields (by index) and extra (path, label) series."""
     index = {n: i for i, n in enumerate(names)}
-    paths = [{'value': f'{rc.TOPIC_CONTROLLER_STATE}.position[{index[f]}]', 'label': f, 'enabled': True,
+    paths = [{'value': f'{ros_topics.TOPIC_CONTROLLER_STATE}.position[{index[f]}]', 'label': f, 'enabled': True,
               'timestampMethod': 'headerStamp'} for f in fields]
     paths += [{'value': v, 'label': label, 'enabled': True, 'timestampMethod': 'headerStamp'} for v, label in extra]
     return {'foxglovePanelTitle': title, 'title': title, 'paths': paths, 'showXAxisLabels': True,
@@ -76,7 +77,7 @@ def _scene(title: str, frame: str, target: Sequence[float], distance: float) -> 
                             'targetOrientation': [0.0, 0.0, 0.0, 1.0], 'fovy': 45, 'near': 0.001, 'far': 100},
             'scene': {'transforms': {'showLabel': False}},
             'transforms': {}, 'layers': {},
-            'topics': {rc.TOPIC_MARKERS: {'visible': True}, rc.TOPIC_PATH_MARKERS: {'visible': True}}}
+            'topics': {ros_topics.TOPIC_MARKERS: {'visible': True}, ros_topics.TOPIC_PATH_MARKERS: {'visible': True}}}
 
 
 def _stack(ids: Sequence[str], direction: str) -> Any:
@@ -96,23 +97,25 @@ def layout(names: Sequence[str], *, region_center: Sequence[float] = (0.42, 0.18
 
     n_joints = len(vec('tau'))
     panels: dict[str, dict[str, Any]] = {
-        '3D!base_link': _scene('base_link: field of view, Cartesian region, paths (m)', rc.FRAME_BASE,
+        '3D!base_link': _scene('base_link: field of view, Cartesian region, paths (m)', ros_topics.FRAME_BASE,
                                region_center, 0.6),
-        '3D!psd_image': _scene('psd_image: image region, image paths (V)', rc.FRAME_IMAGE, image_center, 0.25),
+        '3D!psd_image': _scene('psd_image: image region, image paths (V)', ros_topics.FRAME_IMAGE, image_center, 0.25),
         'Plot!image_error': _plot('image error ||x - x_d|| (V)', names, ['image_error']),
         'Plot!image_point': _plot('image point x and x_d (V)', names, [*vec('x')[:2], *vec('x_d')[:2]]),
         'Plot!phase': _plot('phase (0 reaching, 1 transition, 2 tracking) and flags', names,
                             ['phase', 'in_image_region', 'in_cartesian_region', 'visible', 'running']),
         'Plot!torque': _plot('torque: commanded tau and applied effort (N m)', names, vec('tau'),
-                             [(f'{rc.TOPIC_JOINT_STATES}.effort[{j}]', f'effort[{j}]') for j in range(n_joints)]),
+                             [(f'{ros_topics.TOPIC_JOINT_STATES}.effort[{j}]', f'effort[{j}]')
+                              for j in range(n_joints)]),
         'Plot!theta_hat': _plot('theta_hat (adaptation)', names, vec('theta_hat')),
         'Plot!lyapunov': _plot('V_hat, P_c, P_r', names, ['V_hat', 'P_c', 'P_r']),
         'Plot!faults': _plot('faults: rejected inputs, stale states, withheld commands', names,
                              ['rejected_joint_states', 'rejected_images', 'stale_joint_states', 'withheld_commands',
                               'last_withheld_reason', 'input_age']),
     }
-    status = {'RawMessages!plant_status': rc.TOPIC_PLANT_STATUS, 'RawMessages!camera_status': rc.TOPIC_CAMERA_STATUS,
-              'RawMessages!controller_status': rc.TOPIC_CONTROLLER_STATUS}
+    status = {'RawMessages!plant_status': ros_topics.TOPIC_PLANT_STATUS,
+              'RawMessages!camera_status': ros_topics.TOPIC_CAMERA_STATUS,
+              'RawMessages!controller_status': ros_topics.TOPIC_CONTROLLER_STATUS}
     for pid, topic in status.items():
         panels[pid] = {'foxglovePanelTitle': topic, 'topicPath': topic, 'diffEnabled': False, 'diffMethod': 'custom',
                        'diffTopicPath': '', 'showFullMessageForDiff': False}
@@ -128,7 +131,7 @@ def layout(names: Sequence[str], *, region_center: Sequence[float] = (0.42, 0.18
 
 def layout_text(scenario: str = 'line') -> str:
     """The layout file's text for a scenario (sorted keys: the file is reproducible)."""
-    from dual_space_controller.scenario import load_scenario
+    from dual_space_controller.tools.scenario import load_scenario
 
     scn = load_scenario(scenario)
     c = scn.controller

@@ -3,30 +3,31 @@
 
 :func:`bag_to_run` reads any rosbag2 MCAP bag with the package's topics (a bag directory or one ``.mcap``
 file) -- one recorded from an ``experiment``, or on a real robot -- into the columns of
-:func:`~dual_space_controller.offline.timeseries_columns` plus a ``meta`` mapping, so that
-:func:`~dual_space_controller.metrics.compute_metrics` and :func:`~dual_space_controller.report.write_report`
+:func:`~dual_space_controller.tools.offline.timeseries_columns` plus a ``meta`` mapping, so that
+:func:`~dual_space_controller.tools.metrics.compute_metrics` and
+:func:`~dual_space_controller.tools.report.write_report`
 serve it as they serve the offline loop.
 
-What a bag carries (topics of :mod:`~dual_space_controller.ros_common`)
+What a bag carries (topics of :mod:`~dual_space_controller.ros`)
     ``/controller/controller_state`` (required: x_d, phase, s, τ, θ_hat, V_hat, ... of every step; see the
-    index table of :mod:`~dual_space_controller.controller_node`) and ``/joint_states`` (required: q, q_dot,
+    index table of :mod:`~dual_space_controller.ros.controller_node`) and ``/joint_states`` (required: q, q_dot,
     and the applied effort); ``/scara_plant/marker_position`` (the simulator's ground truth, optional).
     Row k of the table is controller_state k with the joint state of the same stamp, and the effort of the
     next joint state (the torque applied over [t_k, t_k+1)), exactly as
-    :func:`~dual_space_controller.experiment.build_table` does for the experiment's collector.
+    :func:`~dual_space_controller.tools.experiment.build_table` does for the experiment's collector.
 
 What the bag's ``metadata.yaml`` ``custom_data`` adds (written by :func:`write_run_meta`)
-    ``dual_space_controller.meta``: a JSON object, :func:`~dual_space_controller.metrics.run_meta` of the run
+    ``dual_space_controller.meta``: a JSON object, :func:`~dual_space_controller.tools.metrics.run_meta` of the run
     (regions, field of view, true camera, θ_true, ...) plus, when the run was simulated, ``mode``,
     ``plant_params`` and ``camera_params`` (the simulator's validated flat parameters);
-    ``dual_space_controller.controller_params``: a JSON object, the controller's validated flat parameters
-    (:data:`~dual_space_controller.controller_params.CONTROLLER_PARAMS`). Both are compact one-line JSON
+    ``dual_space_controller.core.config``: a JSON object, the controller's validated flat parameters
+    (:data:`~dual_space_controller.core.config.CONTROLLER_PARAMS`). Both are compact one-line JSON
     strings; NaN in the meta is written as null (strict JSON), the parameters are finite after validation.
 
 Which columns a bag yields
     * everything (bit-identical to the experiment's own table): controller parameters, plant and camera
-      parameters, and the marker topic. Then the table *is* :func:`~dual_space_controller.experiment.build_table`
-      of a :class:`~dual_space_controller.experiment.Recording` filled from the bag (one code path).
+      parameters, and the marker topic. Then the table *is* :func:`~dual_space_controller.tools.experiment.build_table`
+      of a :class:`~dual_space_controller.tools.experiment.Recording` filled from the bag (one code path).
     * otherwise (a real robot, or a bag without ``custom_data``) :func:`table_from_recording`, build_table
       generalised (the same rows when nothing is missing; tested), with what can be derived: ``r_x``, ``r_y`` are the
       marker if it was recorded, else NaN; ``x_h``, ``x_v`` (the "true" image point) are the projection of
@@ -58,28 +59,31 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from dual_space_controller import ros_common as rc
 from dual_space_controller.bag.errors import BagError, BagFormatError
 from dual_space_controller.bag.reader import BagReader
 from dual_space_controller.bag.writer import dump_metadata
-from dual_space_controller.controller_params import CONTROLLER_PARAMS
-from dual_space_controller.errors import ConfigError
-from dual_space_controller.experiment import ChildSpec, Recording, _field_slices, _step_output, build_table
+from dual_space_controller.core.config import CONTROLLER_PARAMS
+from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools.experiment import ChildSpec, Recording, _field_slices, _step_output, build_table
 
 Array = NDArray[np.float64]
 
 #: custom_data key of the run's meta (JSON object).
 META_KEY = 'dual_space_controller.meta'
 #: custom_data key of the controller's validated flat parameters (JSON object).
-PARAMS_KEY = 'dual_space_controller.controller_params'
+PARAMS_KEY = 'dual_space_controller.core.config'
 
 #: Every topic of the package's graph (what a run's bag should hold).
-PACKAGE_TOPICS = (rc.TOPIC_JOINT_STATES, rc.TOPIC_MARKER, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_COMMANDS,
-                  rc.TOPIC_CONTROLLER_STATE, rc.TOPIC_DESIRED_POINTS, rc.TOPIC_CLOCK)
+PACKAGE_TOPICS = (ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_MARKER, ros_topics.TOPIC_IMAGE_POINTS,
+                  ros_topics.TOPIC_COMMANDS,
+                  ros_topics.TOPIC_CONTROLLER_STATE, ros_topics.TOPIC_DESIRED_POINTS, ros_topics.TOPIC_CLOCK)
 
-#: The topics :func:`bag_to_run` reads into a :class:`~dual_space_controller.experiment.Recording`.
-RECORDING_TOPICS = (rc.TOPIC_JOINT_STATES, rc.TOPIC_MARKER, rc.TOPIC_IMAGE_POINTS, rc.TOPIC_CONTROLLER_STATE,
-                    rc.TOPIC_COMMANDS)
+#: The topics :func:`bag_to_run` reads into a :class:`~dual_space_controller.tools.experiment.Recording`.
+RECORDING_TOPICS = (ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_MARKER, ros_topics.TOPIC_IMAGE_POINTS,
+                    ros_topics.TOPIC_CONTROLLER_STATE,
+                    ros_topics.TOPIC_COMMANDS)
 
 
 class BagRunError(BagError, ValueError):
@@ -93,7 +97,7 @@ class BagRunError(BagError, ValueError):
 def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PACKAGE_TOPICS,
                   discovery_period: float = 0.05, max_chunk_duration: float = 0.5,
                   name: str = 'recorder') -> ChildSpec:
-    """The ``recorder`` process of a run, for :func:`~dual_space_controller.experiment.run_experiment`'s ``extra``.
+    """The ``recorder`` process of a run: a child for ``run_experiment(extra=...)``.
 
     ``subscribes=True``: the nodes count it in ``wait_for_subscribers``, so it receives the first messages.
     ``discovery_period`` (s) is short so the recorder subscribes to every topic as soon as it has a publisher.
@@ -130,10 +134,10 @@ def write_run_meta(bag_dir: str | os.PathLike[str], meta: Mapping[str, Any], con
                    camera_params: Mapping[str, Any] | None = None) -> dict[str, str]:
     """Add the run's meta and the controller's parameters to a closed bag's ``metadata.yaml`` ``custom_data``.
 
-    ``meta``: :func:`~dual_space_controller.metrics.run_meta` of the run (any JSON-able mapping; NaN is
+    ``meta``: :func:`~dual_space_controller.tools.metrics.run_meta` of the run (any JSON-able mapping; NaN is
     written as null). ``controller_params``: the controller's flat parameters; validated with
-    :data:`~dual_space_controller.controller_params.CONTROLLER_PARAMS` (missing names get their defaults,
-    a bad value raises :class:`~dual_space_controller.errors.ConfigError` naming it) and stored complete.
+    :data:`~dual_space_controller.core.config.CONTROLLER_PARAMS` (missing names get their defaults,
+    a bad value raises :class:`~dual_space_controller.core.errors.ConfigError` naming it) and stored complete.
     ``mode`` ('lockstep' | 'realtime'), ``plant_params`` and ``camera_params`` (the simulator's validated
     flat parameters) are added to the meta when given: with them, :func:`bag_to_run` rebuilds the true V
     and the true image point exactly as the experiment does.
@@ -154,8 +158,8 @@ def write_run_meta(bag_dir: str | os.PathLike[str], meta: Mapping[str, Any], con
     params = CONTROLLER_PARAMS.validate(dict(controller_params))
     doc_meta = dict(meta)
     if mode is not None:
-        if mode not in rc.MODES:
-            raise ConfigError('mode', mode, f'must be one of {", ".join(rc.MODES)}')
+        if mode not in ros_topics.MODES:
+            raise ConfigError('mode', mode, f'must be one of {", ".join(ros_topics.MODES)}')
         doc_meta['mode'] = mode
     if plant_params is not None:
         doc_meta['plant_params'] = dict(plant_params)
@@ -235,7 +239,7 @@ def read_run_info(reader: BagReader) -> RunInfo:
 
 def recording_from_bag(reader: BagReader, joint_names: Sequence[str] = (),
                        topics: Iterable[str] = RECORDING_TOPICS) -> Recording:
-    """A :class:`~dual_space_controller.experiment.Recording` of the bag's messages, decoded.
+    """A :class:`~dual_space_controller.tools.experiment.Recording` of the bag's messages, decoded.
 
     Messages are taken per topic in log-time order (the order the recorder received them, which for each
     topic is the order it was published: the loop topics are reliable and ordered). Joint states are
@@ -278,7 +282,7 @@ def _first_joint_names(reader: BagReader) -> list[str]:
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
-    for m in reader.messages({rc.TOPIC_JOINT_STATES}):
+    for m in reader.messages({ros_topics.TOPIC_JOINT_STATES}):
         return list(deserialize_message(m.data, JointState).name)
     return []
 
@@ -293,7 +297,7 @@ def infer_mode(rec: Recording, topics: Mapping[str, Any]) -> str:
     if 'input_age' in names and rec.states:
         i = names.index('input_age')
         return 'lockstep' if all(vec[i] == 0.0 for _, vec in rec.states) else 'realtime'
-    return 'lockstep' if topics.get(rc.TOPIC_CLOCK) else 'realtime'
+    return 'lockstep' if topics.get(ros_topics.TOPIC_CLOCK) else 'realtime'
 
 
 def _dt_from_stamps(stamps: Sequence[int]) -> float:
@@ -312,14 +316,14 @@ def table_from_recording(rec: Recording, mode: str, *, controller_params: Mappin
                          true_camera: Mapping[str, Any] | None = None) -> tuple[dict[str, Array], Array]:
     """The time series of a recording with whatever truth is known; returns (table, θ_true).
 
-    :func:`~dual_space_controller.experiment.build_table` generalised to a recording without the
+    :func:`~dual_space_controller.tools.experiment.build_table` generalised to a recording without the
     simulator's truth (see the module docstring for what each missing piece does). With the controller
     and plant parameters, the true camera and the markers it yields the same rows as ``build_table``
     (tested); sizes come from the controller_state layout (n from ``tau[..]``, m from ``x[..]``, n_theta
     from ``theta_hat[..]``), so no controller is needed to read a bag.
     """
-    from dual_space_controller.core import lyapunov
-    from dual_space_controller.offline import row_from_step, timeseries_columns
+    from dual_space_controller.core.controller import lyapunov
+    from dual_space_controller.tools.offline import row_from_step, timeseries_columns
 
     state_names = rec.state_names
     if state_names is None or not rec.states:
@@ -341,14 +345,14 @@ def table_from_recording(rec: Recording, mode: str, *, controller_params: Mappin
     next_stamp = dict(itertools.pairwise(js_stamps))
     t0 = js_stamps[0]
     dt = float(controller_params['control_period']) if controller_params else _dt_from_stamps(js_stamps)
-    dt_ns = rc.period_ns(dt)
+    dt_ns = ros_messages.period_ns(dt)
 
     model = data = None
     theta_true = np.full(n_theta, math.nan)
     L_d = np.full(n_theta, math.nan)
     if controller_params is not None and plant_params is not None:
-        from dual_space_controller.controller_params import build_config
-        from dual_space_controller.core import DualSpaceController
+        from dual_space_controller.core.config import build_config
+        from dual_space_controller.core.controller import DualSpaceController
         from sim_plant.plant import ScaraPlant
 
         plant = ScaraPlant.from_params(plant_params)
@@ -361,7 +365,7 @@ def table_from_recording(rec: Recording, mode: str, *, controller_params: Mappin
         model, data = plant.model, plant.model.createData()
     cams = None
     if true_camera:
-        from dual_space_controller.camera_model import camera_from_params
+        from dual_space_controller.core.camera_model import camera_from_params
 
         cams = camera_from_params(dict(true_camera), '')
     have_markers = bool(rec.markers)
@@ -399,7 +403,7 @@ def table_from_recording(rec: Recording, mode: str, *, controller_params: Mappin
 
 
 def _controller_meta(params: Mapping[str, Any]) -> dict[str, Any]:
-    """The controller's part of :func:`~dual_space_controller.metrics.run_meta` (no world, no files)."""
+    """The controller's part of :func:`~dual_space_controller.tools.metrics.run_meta` (no world, no files)."""
     c = params
     return {
         'controller_type': c['controller_type'],
@@ -432,7 +436,7 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
     with BagReader(path) as reader:
         topics = reader.topics()
         counts = {t: i.message_count for t, i in topics.items()}
-        missing = [t for t in (rc.TOPIC_JOINT_STATES, rc.TOPIC_CONTROLLER_STATE) if not counts.get(t)]
+        missing = [t for t in (ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_CONTROLLER_STATE) if not counts.get(t)]
         if missing:
             raise BagRunError(f'{path}: no messages on {", ".join(missing)} (needed for a report; the bag has '
                               + (', '.join(f'{t} ({c})' for t, c in counts.items()) or 'no topics') + ')')
@@ -448,11 +452,11 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
                          'was recorded too; the table mixes them')
     stored = dict(info.meta or {})
     run_mode = mode or stored.get('mode') or infer_mode(rec, counts)
-    if run_mode not in rc.MODES:
-        raise ConfigError('mode', run_mode, f'must be one of {", ".join(rc.MODES)}')
+    if run_mode not in ros_topics.MODES:
+        raise ConfigError('mode', run_mode, f'must be one of {", ".join(ros_topics.MODES)}')
     plant_params, camera_params = stored.get('plant_params'), stored.get('camera_params')
     if params is not None and plant_params and camera_params and rec.markers:
-        from dual_space_controller.scenario import EXPERIMENT_PARAMS, Scenario
+        from dual_space_controller.tools.scenario import EXPERIMENT_PARAMS, Scenario
         from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS
 
         scn = Scenario(name=str(stored.get('scenario') or bag_name(path)),

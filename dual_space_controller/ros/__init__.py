@@ -1,0 +1,1 @@
+"""rclpy adapters: topics and QoS, the parameter bridge, messages, diagnostics, processes, the controller node."""

@@ -1,0 +1,210 @@
+# mypy: allow-untyped-calls
+"""Processes: executors, the spin loop, SCHED_FIFO priority, and ``main()`` of every node executable.
+
+:func:`make_executor` makes ``rclpy.experimental.EventsExecutor`` (default) or a SingleThreadedExecutor.
+Nodes are spun with a ``spin_once(timeout)`` loop: the EventsExecutor's own ``spin()`` keeps a core busy while
+idle. :func:`run_node` is the ros2/examples pattern (init, construct, spin inside ``try``, destroy, shutdown).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import rclpy
+import rclpy.logging
+from numpy.typing import NDArray
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import try_shutdown
+
+from dual_space_controller.core.errors import DscError
+
+Array = NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Scheduling
+
+EXECUTORS = ('events', 'single')
+
+
+def set_realtime_priority(priority: int, logger: Any) -> bool:
+    """Put every thread of this process (executor and middleware threads) under SCHED_FIFO ``priority``.
+
+    Also sets the timer slack of the calling thread to 1 ns (sleeps end closer to their deadline). Returns
+    False (after a warning) when the system refuses. Linux only.
+    """
+    if priority <= 0:
+        return False
+    try:
+        tids = [int(t) for t in os.listdir('/proc/self/task')]
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        logger.warning(f'realtime.priority = {priority}: SCHED_FIFO refused ({e}); normal scheduling')
+        return False
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)   # PR_SET_TIMERSLACK, 1 ns
+    except (OSError, AttributeError):
+        pass
+    logger.info(f'SCHED_FIFO priority {priority} on {len(tids)} threads')
+    return True
+
+
+class ProcessPriority:
+    """Context manager: SCHED_FIFO ``priority`` on every thread of this process, normal scheduling after.
+
+    For a process that only collects (the experiment runner during a realtime run), so that its middleware
+    threads are not starved by the node processes running under SCHED_FIFO. ``priority`` 0: no change.
+    """
+
+    def __init__(self, priority: int) -> None:
+        self.priority = priority
+        self._tids: list[int] = []
+
+    def __enter__(self) -> ProcessPriority:
+        if self.priority > 0:
+            try:
+                for t in os.listdir('/proc/self/task'):
+                    os.sched_setscheduler(int(t), os.SCHED_FIFO, os.sched_param(self.priority))
+                    self._tids.append(int(t))
+            except (OSError, AttributeError):
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for tid in [int(t) for t in os.listdir('/proc/self/task')] if self._tids else []:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Executors and main()
+
+
+def steady_clock() -> Clock:
+    """A steady clock for timers that must run whatever the node's time source (start-up gates)."""
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def make_executor(kind: str = 'events', context: Any = None) -> Executor:
+    """``'events'``: rclpy.experimental.EventsExecutor; ``'single'``: SingleThreadedExecutor."""
+    if kind == 'events':
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
+
+
+class RunnableNode(Protocol):
+    """A node with its own main loop (``run``), e.g. the plant; others are spun until shutdown."""
+
+    def run(self, executor: Executor) -> int:
+        """Spin ``executor`` until done; return the exit status."""
+        ...
+
+
+#: Executor errors survived by :func:`spin_once_guarded` in this process (see there).
+SPIN_ERRORS = {'count': 0}
+
+
+def spin_once_guarded(executor: Executor, timeout_sec: float) -> bool:
+    """``executor.spin_once(timeout)``, surviving an error raised inside the executor itself.
+
+    rclpy's experimental EventsExecutor can raise ``RuntimeError: Unable to convert call argument ...``
+    from its C++ dispatch when a peer process dies mid-message (seen when the controller was SIGKILLed while
+    the plant ran at 1 kHz). A node must not crash on what arrives from the middleware: the error is counted
+    in :data:`SPIN_ERRORS`, logged to stderr (first few only), and the loop goes on. Returns False then.
+    """
+    try:
+        executor.spin_once(timeout_sec=timeout_sec)
+    except RuntimeError as e:
+        SPIN_ERRORS['count'] += 1
+        if SPIN_ERRORS['count'] <= 5:
+            print(f'executor error survived ({SPIN_ERRORS["count"]}): {e}', file=sys.stderr, flush=True)
+        return False
+    return True
+
+
+def spin_until_shutdown(executor: Executor, *, timeout_sec: float = 0.1,
+                        until: Callable[[], bool] | None = None) -> None:
+    """``spin_once(timeout)`` until the context shuts down (or ``until()`` is true)."""
+    ctx = executor.context
+    while ctx.ok() and (until is None or not until()):
+        spin_once_guarded(executor, timeout_sec)
+
+
+def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec: float,
+                 poll_sec: float = 0.02) -> bool:
+    """Spin until ``conditions()`` is true; False on timeout or shutdown."""
+    deadline = time.monotonic() + timeout_sec
+    while executor.context.ok():
+        if conditions():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        spin_once_guarded(executor, poll_sec)
+    return False
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
+             executor_kind: str = 'events') -> int:
+    """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
+
+    ``factory()`` builds the node after ``rclpy.init(args)``; its ``executor`` parameter, if it has one,
+    chooses the executor (else ``executor_kind``). A node with a ``run(executor)`` method drives
+    its own loop and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A
+    ConfigError (or another DscError) from the constructor: error log naming the parameter, the same text
+    on stderr, status 1.
+    """
+    try:
+        rclpy.init(args=list(args) if args is not None else None)
+    except Exception as e:   # rcl refuses the arguments (e.g. a parameter file it cannot parse)
+        print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
+        return 1
+    node: Node | None = None
+    executor: Executor | None = None
+    status = 0
+    try:
+        try:
+            node = factory()
+        except DscError as e:
+            rclpy.logging.get_logger(prog or 'dual_space_controller').error(str(e))
+            print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
+            return 1
+        if node.has_parameter('executor'):
+            executor_kind = str(node.get_parameter('executor').value)
+        executor = make_executor(executor_kind)
+        executor.add_node(node)
+        runner = getattr(node, 'run', None)
+        try:
+            if callable(runner):
+                status = int(runner(executor))
+            else:
+                spin_until_shutdown(executor)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except DscError as e:
+            node.get_logger().error(str(e))
+            print(f'{prog or node.get_name()}: error: {e}', file=sys.stderr, flush=True)
+            status = 1
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    return status
