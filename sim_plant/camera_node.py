@@ -53,37 +53,18 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from dual_space_controller.core.errors import MeasurementError
-from dual_space_controller.core.params import ParamSpec
 from dual_space_controller.ros.diagnostics import LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.messages import ImagePointsWriter, stamp_ns
 from dual_space_controller.ros.params import (
-    combine_tables,
     declare_params,
-    executor_spec,
-    mode_spec,
     parameter_updates,
-    priority_spec,
-    status_period_spec,
 )
 from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
 from dual_space_controller.ros.topics import LOOP_QOS, TOPIC_CAMERA_STATUS, TOPIC_IMAGE_POINTS, TOPIC_MARKER
 from sim_plant.camera import Frame, PsdCamera
-from sim_plant.params import CAMERA_PARAMS
+from sim_plant.params import CAMERA_NODE_TABLE, CAMERA_PARAMS
 
-CAMERA_NODE_PARAMS = [
-    mode_spec(),
-    executor_spec(),
-    priority_spec(),
-    ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
-              'before the camera takes marker messages', min=0, read_only=True),
-    ParamSpec('fault.dropout_start', 'double', 0.0, 'fault injection: start of a camera dropout (camera time)',
-              's', min=0.0),
-    ParamSpec('fault.dropout_duration', 'double', 0.0, 'fault injection: length of the dropout (lockstep: '
-              'frames published as not visible; realtime: no frames); 0: none', 's', min=0.0),
-    status_period_spec(),
-]
-
-NODE_TABLE = combine_tables('psd_camera', CAMERA_PARAMS, CAMERA_NODE_PARAMS)
+NODE_TABLE = CAMERA_NODE_TABLE   #: every parameter of the node (plain data, see there)
 
 
 class CameraNode(Node):

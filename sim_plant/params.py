@@ -1,4 +1,4 @@
-"""Parameter tables of the simulated world's nodes: ``scara_plant`` and ``psd_camera``.
+"""Parameter tables of the simulated world's nodes: ``scara_plant`` and ``psd_camera`` (plain data, no rclpy).
 
 One :class:`~dual_space_controller.core.params.ParamTable` per node is the single definition of its parameters
 (name, type, default, units, range, read-only); the ROS nodes declare them from here, the offline loop
@@ -12,11 +12,21 @@ Defaults are the world of DESIGN.md section 3.
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 from dual_space_controller.core.camera_model import camera_param_specs
 from dual_space_controller.core.params import ParamSpec, ParamTable
+from dual_space_controller.ros.tables import (
+    combine_tables,
+    executor_spec,
+    mode_spec,
+    priority_spec,
+    status_period_spec,
+)
 
-__all__ = ['CAMERA_PARAMS', 'PLANT_PARAMS']
+__all__ = ['CAMERA_NODE_PARAMS', 'CAMERA_NODE_TABLE', 'CAMERA_PARAMS', 'PLANT_NODE_PARAMS', 'PLANT_NODE_TABLE',
+           'PLANT_PARAMS']
 
 PLANT_PARAMS = ParamTable('scara_plant', [
     ParamSpec('urdf_file', 'string', 'scara.urdf',
@@ -56,3 +66,65 @@ CAMERA_PARAMS = ParamTable('psd_camera', [
     ParamSpec('latency', 'double', 0.0, 'delay from capture to availability of a frame', units='s',
               min=0.0),
 ])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The nodes' own (ROS-only) parameters: plain data, declared by sim_plant.plant_node / camera_node
+
+def _stats_file_rule(value: Any) -> str | None:
+    """``stats_file``: '' or a path in an existing directory (checked at start-up, not when writing)."""
+    if value and not Path(value).expanduser().resolve().parent.is_dir():
+        return f'the directory {str(Path(value).expanduser().resolve().parent)!r} does not exist'
+    return None
+
+
+#: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
+PLANT_NODE_PARAMS = [
+    mode_spec(),
+    executor_spec(),
+    priority_spec(),
+    ParamSpec('duration', 'double', 0.0, 'simulated (lockstep) or wall-clock (realtime) time to run, then '
+              'exit 0; 0: run until stopped', 's', min=0.0, read_only=True),
+    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions /joint_states and the marker topic '
+              'must each have before the first step', min=0, read_only=True),
+    ParamSpec('wait_timeout', 'double', 60.0, 'longest wait for those subscriptions, then exit 1', 's',
+              min=0.0, min_exclusive=True, read_only=True),
+    ParamSpec('step_timeout', 'double', 10.0, 'lockstep: longest wait for the command of one step, then '
+              'exit 1; 0: wait forever', 's', min=0.0, read_only=True),
+    ParamSpec('stats_file', 'string', '', 'write the loop statistics as JSON here at the end; '
+              "'': do not write", read_only=True, check=_stats_file_rule),
+    ParamSpec('watchdog.timeout', 'double', 0.1, 'realtime: no valid command for longer than this after a '
+              'published state -> zero torque and the brake, reported on the status topic; 0: no watchdog', 's',
+              min=0.0, max=60.0,
+              read_only=True),
+    ParamSpec('watchdog.brake_damping', 'double', 1.0, 'viscous brake on every joint while the watchdog is '
+              'tripped (tau_b = -b v, integrated with the dynamics); 0: torque off only', 'N m s/rad', min=0.0,
+              read_only=True),
+    status_period_spec(),
+    ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
+              'this after its deadline counts as missed', 's', min=0.0, read_only=True),
+    ParamSpec('realtime.measure_latency', 'bool', False, 'realtime: measure the state-to-command latency from '
+              "the controller's controller_state echo (one more subscription)", read_only=True),
+    ParamSpec('realtime.spin_window', 'double', 0.0002, 'realtime, own process: wait for commands until this long '
+              'before a deadline, then spin the executor without blocking', 's', min=0.0, read_only=True),
+]
+
+#: Every parameter of the plant node.
+PLANT_NODE_TABLE = combine_tables('scara_plant', PLANT_PARAMS, PLANT_NODE_PARAMS)
+
+
+CAMERA_NODE_PARAMS = [
+    mode_spec(),
+    executor_spec(),
+    priority_spec(),
+    ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
+              'before the camera takes marker messages', min=0, read_only=True),
+    ParamSpec('fault.dropout_start', 'double', 0.0, 'fault injection: start of a camera dropout (camera time)',
+              's', min=0.0),
+    ParamSpec('fault.dropout_duration', 'double', 0.0, 'fault injection: length of the dropout (lockstep: '
+              'frames published as not visible; realtime: no frames); 0: none', 's', min=0.0),
+    status_period_spec(),
+]
+
+#: Every parameter of the camera node.
+CAMERA_NODE_TABLE = combine_tables('psd_camera', CAMERA_PARAMS, CAMERA_NODE_PARAMS)

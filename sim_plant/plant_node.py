@@ -83,17 +83,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.core.errors import ConfigError, MeasurementError
-from dual_space_controller.core.params import ParamSpec
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.messages import JointStateWriter, PointWriter, command_values, period_ns, time_msg
 from dual_space_controller.ros.params import (
-    combine_tables,
     declare_params,
-    executor_spec,
-    mode_spec,
     parameter_updates,
-    priority_spec,
-    status_period_spec,
 )
 from dual_space_controller.ros.process import run_node, set_realtime_priority, spin_once_guarded
 from dual_space_controller.ros.topics import (
@@ -107,49 +101,10 @@ from dual_space_controller.ros.topics import (
     TOPIC_MARKER,
     TOPIC_PLANT_STATUS,
 )
-from sim_plant.params import PLANT_PARAMS
+from sim_plant.params import PLANT_NODE_TABLE, PLANT_PARAMS
 from sim_plant.plant import ScaraPlant
 
-
-def _stats_file_rule(value: Any) -> str | None:
-    """``stats_file``: '' or a path in an existing directory (checked at start-up, not when writing)."""
-    if value and not Path(value).expanduser().resolve().parent.is_dir():
-        return f'the directory {str(Path(value).expanduser().resolve().parent)!r} does not exist'
-    return None
-
-
-#: ROS-only parameters of the plant node (the core's own are PLANT_PARAMS).
-PLANT_NODE_PARAMS = [
-    mode_spec(),
-    executor_spec(),
-    priority_spec(),
-    ParamSpec('duration', 'double', 0.0, 'simulated (lockstep) or wall-clock (realtime) time to run, then '
-              'exit 0; 0: run until stopped', 's', min=0.0, read_only=True),
-    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions /joint_states and the marker topic '
-              'must each have before the first step', min=0, read_only=True),
-    ParamSpec('wait_timeout', 'double', 60.0, 'longest wait for those subscriptions, then exit 1', 's',
-              min=0.0, min_exclusive=True, read_only=True),
-    ParamSpec('step_timeout', 'double', 10.0, 'lockstep: longest wait for the command of one step, then '
-              'exit 1; 0: wait forever', 's', min=0.0, read_only=True),
-    ParamSpec('stats_file', 'string', '', 'write the loop statistics as JSON here at the end; '
-              "'': do not write", read_only=True, check=_stats_file_rule),
-    ParamSpec('watchdog.timeout', 'double', 0.1, 'realtime: no valid command for longer than this after a '
-              'published state -> zero torque and the brake, reported on the status topic; 0: no watchdog', 's',
-              min=0.0, max=60.0,
-              read_only=True),
-    ParamSpec('watchdog.brake_damping', 'double', 1.0, 'viscous brake on every joint while the watchdog is '
-              'tripped (tau_b = -b v, integrated with the dynamics); 0: torque off only', 'N m s/rad', min=0.0,
-              read_only=True),
-    status_period_spec(),
-    ParamSpec('realtime.late_threshold', 'double', 0.0005, 'realtime: a period whose step starts later than '
-              'this after its deadline counts as missed', 's', min=0.0, read_only=True),
-    ParamSpec('realtime.measure_latency', 'bool', False, 'realtime: measure the state-to-command latency from '
-              "the controller's controller_state echo (one more subscription)", read_only=True),
-    ParamSpec('realtime.spin_window', 'double', 0.0002, 'realtime, own process: wait for commands until this long '
-              'before a deadline, then spin the executor without blocking', 's', min=0.0, read_only=True),
-]
-
-NODE_TABLE = combine_tables('scara_plant', PLANT_PARAMS, PLANT_NODE_PARAMS)
+NODE_TABLE = PLANT_NODE_TABLE   #: every parameter of the node (plain data, see there)
 
 #: How late ``spin_once(timeout)`` returns when nothing arrives (measured on this machine: 0.1-0.2 ms).
 _SPIN_OVERSHOOT_NS = 250_000

@@ -3,12 +3,13 @@
 Set before anything imports rclpy: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (DDS stays on loopback),
 ``ROS_LOG_DIR`` in a temporary directory, ``AMENT_PREFIX_PATH`` with this interpreter's prefix (so
 ``ament_index_python`` finds the message packages). Each test that uses the ``ros_domain`` fixture gets a
-``ROS_DOMAIN_ID`` of its own, derived from a per-run random base, so concurrent runs and consecutive tests do
-not cross-talk.
+``ROS_DOMAIN_ID`` of its own, derived from a per-run random base and locked against every other process on the
+machine (a lock file per domain), so concurrent runs and consecutive tests do not cross-talk.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import random
 import signal
@@ -32,17 +33,46 @@ if _prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / 'config'
 
-# Domain IDs: a random base per run (per pytest process), then one more per test. Fast DDS with default
-# ports supports 0..232; stay within 1..230.
+# Domain IDs: a random base per run (per pytest process), then the next free one per test. Fast DDS with default
+# ports supports 0..232; stay within 1..230. A domain is "free" when no other process holds its lock file
+# (fcntl.flock on /tmp/dsc-ros-domains/<id>.lock, released by the kernel when the holder exits, even after
+# SIGKILL), so concurrent suites on one machine never share a domain.
 _DOMAIN_BASE = int(os.environ.get('DSC_TEST_DOMAIN_BASE', random.Random().randrange(1, 200)))
 _domain_counter = 0
+_LOCK_DIR = Path(tempfile.gettempdir()) / 'dsc-ros-domains'
+_held: dict[int, int] = {}     # domain -> fd of its lock file (held by this process)
+
+
+def _try_lock(domain: int) -> bool:
+    _LOCK_DIR.mkdir(exist_ok=True)
+    fd = os.open(_LOCK_DIR / f'{domain}.lock', os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    os.ftruncate(fd, 0)
+    os.write(fd, f'{os.getpid()}\n'.encode())
+    _held[domain] = fd
+    return True
+
+
+def release_domain(domain: int) -> None:
+    """Give a domain taken by :func:`next_domain_id` back (its lock file is unlocked)."""
+    fd = _held.pop(domain, None)
+    if fd is not None:
+        os.close(fd)
 
 
 def next_domain_id() -> int:
-    """A ROS_DOMAIN_ID that no other test of this run has used."""
+    """A ROS_DOMAIN_ID that no other test of this run, and no other process on this machine, is using."""
     global _domain_counter
-    _domain_counter += 1
-    return 1 + (_DOMAIN_BASE + _domain_counter) % 230
+    for _ in range(230):
+        _domain_counter += 1
+        d = 1 + (_DOMAIN_BASE + _domain_counter) % 230
+        if d not in _held and _try_lock(d):
+            return d
+    raise RuntimeError('no free ROS_DOMAIN_ID in 1..230 on this machine')
 
 
 os.environ['ROS_DOMAIN_ID'] = str(next_domain_id())
@@ -55,6 +85,7 @@ def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
     monkeypatch.setenv('ROS_DOMAIN_ID', str(d))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     yield d
+    release_domain(d)
 
 
 def ros_env(domain_id: int | None = None) -> dict[str, str]:

@@ -78,13 +78,35 @@ def test_colcon_build_installs_a_ros_package_and_its_executables_run(ros_domain,
     assert d['mode'] == 'realtime' and d['periods'] + d['skipped_periods'] >= 150, d
 
 
-def test_ros_only_parameter_names_match_the_node_tables():
-    """scenario.ROS_ONLY_PARAMS (what the offline loader ignores) equals the nodes' ROS-only parameters."""
+def test_parameter_files_may_carry_every_ros_only_parameter(tmp_path):
+    """The offline loader accepts every ROS-only parameter of every node table (plain data, ros/tables.py and
+    sim_plant/params.py) and ignores it; a name in no table is refused; each node declares its core's table plus
+    exactly those ROS-only names."""
+    import yaml
+
+    from dual_space_controller.core.errors import ConfigError
     from dual_space_controller.ros import controller_node
-    from dual_space_controller.tools.scenario import ROS_ONLY_PARAMS
+    from dual_space_controller.tools.scenario import ROS_ONLY_PARAMS, load_scenario
     from sim_plant import camera_node, plant_node
 
-    for node, specs in (('controller', controller_node.CONTROLLER_NODE_PARAMS),
-                        ('scara_plant', plant_node.PLANT_NODE_PARAMS),
-                        ('psd_camera', camera_node.CAMERA_NODE_PARAMS)):
-        assert ROS_ONLY_PARAMS[node] == {s.name for s in specs}, node
+    doc = {}
+    for node, table in (('controller', controller_node.NODE_TABLE), ('scara_plant', plant_node.NODE_TABLE),
+                        ('psd_camera', camera_node.NODE_TABLE)):
+        assert ROS_ONLY_PARAMS[node] <= set(table.specs), node
+        doc[node] = {'ros__parameters': {}}
+        for spec in table:
+            if spec.name in ROS_ONLY_PARAMS[node]:
+                node_doc = doc[node]['ros__parameters']
+                *path, leaf = spec.name.split('.')
+                for part in path:
+                    node_doc = node_doc.setdefault(part, {})
+                node_doc[leaf] = spec.default
+    f = tmp_path / 'ros_only.yaml'
+    f.write_text(yaml.safe_dump(doc))
+    plain = load_scenario('line')
+    loaded = load_scenario('line', [str(f)])
+    assert loaded.controller == plain.controller and loaded.plant == plain.plant and loaded.camera == plain.camera
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('controller:\n  ros__parameters:\n    no_such_parameter: 1\n')
+    with pytest.raises(ConfigError, match='no_such_parameter'):
+        load_scenario('line', [str(bad)])

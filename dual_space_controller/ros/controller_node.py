@@ -91,7 +91,8 @@ theta_dot[..]               its rate (25)
 ==========================  ==========================================================================
 
 Parameters: :data:`~dual_space_controller.core.config.CONTROLLER_PARAMS` plus
-:data:`CONTROLLER_NODE_PARAMS`. Only :data:`~dual_space_controller.core.config.RUNTIME_TUNABLE` are
+:data:`~dual_space_controller.ros.tables.CONTROLLER_NODE_PARAMS`.
+Only :data:`~dual_space_controller.core.config.RUNTIME_TUNABLE` are
 writable; a change is validated with ``ControllerConfig.with_updates`` in the on-set callback (refused with
 the ConfigError text otherwise) and applied with ``set_config`` at the top of the next control cycle.
 
@@ -126,7 +127,6 @@ from dual_space_controller.core.config import (
 )
 from dual_space_controller.core.controller import ControllerState, DualSpaceController, StepOutput
 from dual_space_controller.core.errors import ConfigError, DscError
-from dual_space_controller.core.params import ParamSpec
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.markers import path_markers, static_markers
 from dual_space_controller.ros.messages import (
@@ -143,15 +143,11 @@ from dual_space_controller.ros.messages import (
     time_msg,
 )
 from dual_space_controller.ros.params import (
-    combine_tables,
     declare_params,
-    executor_spec,
-    mode_spec,
     parameter_updates,
-    priority_spec,
-    status_period_spec,
 )
 from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
+from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
 from dual_space_controller.ros.topics import (
     DIAGNOSTICS_QOS,
     LATCHED_QOS,
@@ -169,33 +165,7 @@ from dual_space_controller.ros.topics import (
     VIS_QOS,
 )
 
-CONTROLLER_NODE_PARAMS = [
-    mode_spec(),
-    executor_spec(),
-    priority_spec(),
-    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the command topic must have before '
-              'the controller takes joint states', min=0, read_only=True),
-    ParamSpec('wait_for_state_subscribers', 'integer', 0, 'matched subscriptions the controller_state topic '
-              'must have before the controller takes joint states', min=0, read_only=True),
-    ParamSpec('state_publish_every', 'integer', 1, 'realtime: publish controller_state and the desired image '
-              'points every N-th control step (lockstep: every step)', min=1, read_only=True),
-    ParamSpec('joint_state_timeout', 'double', 0.05, 'realtime: a joint state older than this (system clock '
-              'minus its stamp) when its step runs gets no torque command; 0: no check', 's', min=0.0, max=10.0,
-              read_only=True),
-    ParamSpec('max_stamp_lead', 'double', 0.01, 'realtime: an input stamped more than this ahead of the system '
-              'clock is rejected; 0: no check', 's', min=0.0, max=10.0, read_only=True),
-    ParamSpec('input_limits.joint_velocity', 'double', 50.0, 'a joint state with |velocity| above this is '
-              'rejected as out of range; 0: no bound', 'rad/s', min=0.0, read_only=True),
-    ParamSpec('input_limits.image', 'double', 10.0, 'an image point with a coordinate beyond +-this is rejected '
-              'as out of range (a PSD gives a few V); 0: no bound', 'V', min=0.0, read_only=True),
-    ParamSpec('markers.period', 'double', 0.1, 'period of the path markers (published only while subscribed); '
-              '0: no markers at all', 's', min=0.0, max=60.0, read_only=True),
-    ParamSpec('markers.path_points', 'integer', 1000, 'points kept per path marker (one per 10 ms of control time)',
-              min=2, max=100_000, read_only=True),
-    status_period_spec(),
-]
-
-NODE_TABLE = combine_tables('controller', CONTROLLER_PARAMS, CONTROLLER_NODE_PARAMS)
+NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data, see there)
 
 #: Lockstep: a queue this long means the other input stopped; the node logs an error (once).
 QUEUE_ALARM = 10 * LOOP_DEPTH

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from array import array
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -27,8 +27,6 @@ from rclpy.parameter import Parameter
 
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.core.params import ROS_BUILTIN_PARAMS, ParamSpec, ParamTable
-from dual_space_controller.ros.process import EXECUTORS
-from dual_space_controller.ros.topics import MODES
 
 Array = NDArray[np.float64]
 
@@ -49,44 +47,6 @@ _ROS_TYPES = {
 }
 _INT64_MIN = -(1 << 63)
 _INT64_MAX = (1 << 63) - 1
-
-
-def mode_spec() -> ParamSpec:
-    """The ``mode`` parameter every node of the graph has."""
-    return ParamSpec('mode', 'string', 'realtime',
-                     'lockstep: sim time, the plant advances when the controller answered (deterministic, '
-                     'equals the offline loop); realtime: wall clock, the plant steps at 1/control_period',
-                     choices=MODES, read_only=True)
-
-
-def executor_spec() -> ParamSpec:
-    """The ``executor`` parameter of the node executables (which rclpy executor spins the process)."""
-    return ParamSpec('executor', 'string', 'events',
-                     'executor of the process: events (rclpy.experimental.EventsExecutor, measured 2-3x faster for '
-                     'the lockstep loop) or single (SingleThreadedExecutor); ignored when nodes share an executor',
-                     choices=EXECUTORS, read_only=True)
-
-
-def priority_spec() -> ParamSpec:
-    """The ``realtime.priority`` parameter of the nodes of the control loop."""
-    return ParamSpec('realtime.priority', 'integer', 0, 'realtime: SCHED_FIFO priority of every thread of the '
-                     'process (needs CAP_SYS_NICE; refused: a warning, normal scheduling); 0: normal scheduling',
-                     min=0, max=99, read_only=True)
-
-
-def status_period_spec() -> ParamSpec:
-    """The ``status_period`` parameter of every node (its status topic, see :class:`StatusReporter`)."""
-    return ParamSpec('status_period', 'double', 1.0, 'period of the status topic (diagnostic_msgs/DiagnosticArray); '
-                     'it is also published at once when the level or the message changes', 's', min=0.0,
-                     min_exclusive=True, max=3600.0, read_only=True)
-
-
-def combine_tables(node_name: str, *tables: ParamTable | Iterable[ParamSpec]) -> ParamTable:
-    """One table for declaration: a core's table plus a node's ROS-only specs (names must not clash)."""
-    specs: list[ParamSpec] = []
-    for t in tables:
-        specs.extend(t)
-    return ParamTable(node_name, specs)
 
 
 def descriptor_for(spec: ParamSpec, *, read_only: bool | None = None) -> ParameterDescriptor:

@@ -25,6 +25,7 @@ from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.ros.tables import EXECUTORS
 
 Array = NDArray[np.float64]
 
@@ -32,7 +33,6 @@ Array = NDArray[np.float64]
 # ---------------------------------------------------------------------------------------------------------
 # Scheduling
 
-EXECUTORS = ('events', 'single')
 
 
 def set_realtime_priority(priority: int, logger: Any) -> bool:

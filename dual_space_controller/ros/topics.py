@@ -32,7 +32,6 @@ TOPIC_PATH_MARKERS = '/controller/path_markers'       #: visualization_msgs/Mark
 FRAME_BASE = 'base_link'
 FRAME_IMAGE = 'psd_image'
 
-MODES = ('lockstep', 'realtime')
 
 # ---------------------------------------------------------------------------------------------------------
 # QoS

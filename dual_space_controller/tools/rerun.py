@@ -140,7 +140,7 @@ def effective_parameters(recorded: Mapping[str, Any] | None,
         raise ConfigError(PARAMS_KEY, None, 'is not in the bag: give the controller parameters with '
                           '--params-file (e.g. config/controller.yaml and the scenario file)')
     from dual_space_controller.core.params import ParamTable
-    from dual_space_controller.ros.controller_node import CONTROLLER_NODE_PARAMS
+    from dual_space_controller.ros.tables import CONTROLLER_NODE_PARAMS
     from dual_space_controller.tools.scenario import ROS_ONLY_PARAMS
 
     merged = merge_param_files(files)

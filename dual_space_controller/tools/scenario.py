@@ -23,6 +23,8 @@ from dual_space_controller.core.params import (
     merge_param_files,
     node_overrides,
 )
+from dual_space_controller.ros.tables import CONTROLLER_NODE_PARAMS
+from sim_plant.params import CAMERA_NODE_PARAMS, CAMERA_PARAMS, PLANT_NODE_PARAMS, PLANT_PARAMS
 
 EXPERIMENT_PARAMS = ParamTable('experiment', [
     ParamSpec('duration', 'double', 20.0, 'simulated time of the run', 's', min=0.0, min_exclusive=True),
@@ -30,19 +32,12 @@ EXPERIMENT_PARAMS = ParamTable('experiment', [
 
 NODE_FILES = ('scara_plant.yaml', 'psd_camera.yaml', 'controller.yaml')
 
-#: Parameters that only the ROS nodes have (declared in their ``*_NODE_PARAMS``): accepted in parameter files
-#: and ignored by the offline tools. test_ros_package.py checks these sets against the node tables.
+#: Parameters that only the ROS nodes have (their node tables, plain data): accepted in parameter files and
+#: ignored by the offline tools.
 ROS_ONLY_PARAMS: dict[str, frozenset[str]] = {
-    'scara_plant': frozenset({'mode', 'executor', 'realtime.priority', 'duration', 'wait_for_subscribers',
-                              'wait_timeout', 'step_timeout', 'stats_file', 'realtime.late_threshold',
-                              'realtime.measure_latency', 'realtime.spin_window', 'watchdog.timeout',
-                              'watchdog.brake_damping', 'status_period'}),
-    'psd_camera': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers',
-                             'fault.dropout_start', 'fault.dropout_duration', 'status_period'}),
-    'controller': frozenset({'mode', 'executor', 'realtime.priority', 'wait_for_subscribers',
-                             'wait_for_state_subscribers', 'state_publish_every', 'joint_state_timeout',
-                             'max_stamp_lead', 'input_limits.joint_velocity', 'input_limits.image',
-                             'markers.period', 'markers.path_points', 'status_period'}),
+    'scara_plant': frozenset(s.name for s in PLANT_NODE_PARAMS),
+    'psd_camera': frozenset(s.name for s in CAMERA_NODE_PARAMS),
+    'controller': frozenset(s.name for s in CONTROLLER_NODE_PARAMS),
 }
 SCENARIOS = ('line', 'ellipse')   #: the paper's two experiments (config/scenarios has more)
 
@@ -82,8 +77,6 @@ def scenario_files(scenario: str | None, extra: Sequence[str | Path] = ()) -> li
 def load_scenario(scenario: str | None, extra: Sequence[str | Path] = (),
                   overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Scenario:
     """Read and validate every node's parameters of a scenario; ``overrides`` = {node: {param: value}} last."""
-    from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS  # the world's tables (experiment tools only)
-
     files = scenario_files(scenario, extra)
     merged = merge_param_files(files)
     for node, params in (overrides or {}).items():
