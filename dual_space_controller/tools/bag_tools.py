@@ -66,6 +66,7 @@ from dual_space_controller.core.config import CONTROLLER_PARAMS
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros import messages as ros_messages
 from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.ros.tables import MODES
 from dual_space_controller.tools.experiment import ChildSpec, Recording, _field_slices, _step_output, build_table
 
 Array = NDArray[np.float64]
@@ -158,8 +159,8 @@ def write_run_meta(bag_dir: str | os.PathLike[str], meta: Mapping[str, Any], con
     params = CONTROLLER_PARAMS.validate(dict(controller_params))
     doc_meta = dict(meta)
     if mode is not None:
-        if mode not in ros_topics.MODES:
-            raise ConfigError('mode', mode, f'must be one of {", ".join(ros_topics.MODES)}')
+        if mode not in MODES:
+            raise ConfigError('mode', mode, f'must be one of {", ".join(MODES)}')
         doc_meta['mode'] = mode
     if plant_params is not None:
         doc_meta['plant_params'] = dict(plant_params)
@@ -452,8 +453,8 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
                          'was recorded too; the table mixes them')
     stored = dict(info.meta or {})
     run_mode = mode or stored.get('mode') or infer_mode(rec, counts)
-    if run_mode not in ros_topics.MODES:
-        raise ConfigError('mode', run_mode, f'must be one of {", ".join(ros_topics.MODES)}')
+    if run_mode not in MODES:
+        raise ConfigError('mode', run_mode, f'must be one of {", ".join(MODES)}')
     plant_params, camera_params = stored.get('plant_params'), stored.get('camera_params')
     if params is not None and plant_params and camera_params and rec.markers:
         from dual_space_controller.tools.scenario import EXPERIMENT_PARAMS, Scenario

@@ -74,6 +74,7 @@ from dual_space_controller.core.errors import ConfigError, DscError
 from dual_space_controller.core.params import ROS_BUILTIN_PARAMS, merge_param_files
 from dual_space_controller.ros import messages as ros_messages
 from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.ros.tables import MODES
 from dual_space_controller.tools.bag_tools import (
     PARAMS_KEY,
     BagRunError,
@@ -248,8 +249,8 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
         notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID was '
                      'recorded too; the recording mixes them and cannot be reproduced')
     run_mode = mode or recorded_mode or infer_mode(rec, counts)
-    if run_mode not in ros_topics.MODES:
-        raise ConfigError('mode', run_mode, f'must be one of {", ".join(ros_topics.MODES)}')
+    if run_mode not in MODES:
+        raise ConfigError('mode', run_mode, f'must be one of {", ".join(MODES)}')
     # a controller_state accompanies every command the node published (withheld steps have neither)
     command_stamps = [st for st, _ in rec.states] if rec.states and len(rec.states) == len(cmds) else None
     if command_stamps is None:
@@ -593,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('bag', help='bag directory or .mcap file')
     ap.add_argument('--params-file', action='append', default=[], metavar='FILE',
                     help='ROS 2 parameter file applied over the recorded parameters (repeatable; later wins)')
-    ap.add_argument('--mode', choices=ros_topics.MODES, help='pairing rule (default: recorded, else inferred)')
+    ap.add_argument('--mode', choices=MODES, help='pairing rule (default: recorded, else inferred)')
     ap.add_argument('--out', help='output directory (default: BAG/rerun)')
     return ap
 
