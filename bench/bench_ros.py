@@ -41,7 +41,8 @@ os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='bench-ros-log-'))
 if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
     os.environ['AMENT_PREFIX_PATH'] = ':'.join(p for p in (sys.prefix, os.environ.get('AMENT_PREFIX_PATH')) if p)
 
-from dual_space_controller.tools.experiment import child_env, node_specs, start_child  # noqa: E402
+from dual_space_controller.tools.graph import node_specs  # noqa: E402
+from dual_space_controller.tools.harness import child_env, start_child  # noqa: E402
 from dual_space_controller.tools.scenario import scenario_files  # noqa: E402
 
 TARGET_LOCKSTEP_MULTI = 2.0    # x real time
@@ -127,7 +128,7 @@ def run_in_process(duration: float, run_dir: Path, executor: str = 'events') -> 
 
     from dual_space_controller.ros.controller_node import ControllerNode
     from dual_space_controller.ros.process import make_executor
-    from dual_space_controller.tools.experiment import node_params, ros_args
+    from dual_space_controller.tools.graph import node_params, ros_args
     from sim_plant.camera_node import CameraNode
     from sim_plant.plant_node import PlantNode
 

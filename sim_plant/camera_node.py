@@ -40,10 +40,13 @@ Run: ``psd_camera --ros-args --params-file config/psd_camera.yaml -p mode:=realt
 
 from __future__ import annotations
 
+import json
 import math
 import sys
+import time
 from collections import deque
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,15 +55,25 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from dual_space_controller.core.errors import MeasurementError
-from dual_space_controller.ros.diagnostics import LEVEL_OK, LEVEL_WARN, StatusReporter
-from dual_space_controller.ros.messages import ImagePointsWriter, stamp_ns
+from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.ros import cdr
+from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.params import (
     declare_params,
     parameter_updates,
 )
-from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
-from dual_space_controller.ros.topics import LOOP_QOS, TOPIC_CAMERA_STATUS, TOPIC_IMAGE_POINTS, TOPIC_MARKER
+from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.process import run_node, steady_clock
+from dual_space_controller.ros.realtime import RealtimeSetup, enter_realtime
+from dual_space_controller.ros.topics import (
+    FRAME_IMAGE,
+    INPUT_QOS,
+    LOOP_QOS,
+    TOPIC_CAMERA_STATUS,
+    TOPIC_IMAGE_POINTS,
+    TOPIC_MARKER,
+)
 from sim_plant.camera import Frame, PsdCamera
 from sim_plant.params import CAMERA_NODE_TABLE, CAMERA_PARAMS
 
@@ -79,13 +92,22 @@ class CameraNode(Node):
         if self.lockstep:
             self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self._nan = np.full(2 * self.camera.m, math.nan)
-        self._writer = ImagePointsWriter(self.camera.m)
+        self._writer = cdr.ImagePointsWriter(self.camera.m, FRAME_IMAGE)
         self.image_pub = self.create_publisher(PoseArray, TOPIC_IMAGE_POINTS, LOOP_QOS)
         self.marker_sub: Any = None
         self._pending_updates: dict[str, Any] = {}
         self.frames_published = 0
         self.counts = {'markers_received': 0, 'rejected.non_finite': 0, 'rejected.stamp_backwards': 0,
-                       'rejected.error': 0, 'frames_dropped': 0}
+                       'rejected.error': 0, 'rejected.malformed': 0, 'rejected.foreign_publisher': 0,
+                       'frames_dropped': 0}
+        self.marker_lock = PublisherLock(self, TOPIC_MARKER, str(self.values['peers.plant']))
+        self.inputs: list[Input] = []
+        self._over = False
+        self._alone_checks = 0
+        self._next_alone = 0.0
+        self.failure: str | None = None
+        self.rt = RealtimeSetup()
+        self._t_start = time.monotonic()
         self._last_marker_ns = -1            # lockstep: stamp of the last marker accepted
         self._rejected_at_status = 0
         self._dropout = (float(self.values['fault.dropout_start']), float(self.values['fault.dropout_duration']))
@@ -98,13 +120,93 @@ class CameraNode(Node):
             self._check_ready()
         else:
             self._r: np.ndarray | None = None        # latest marker position (m)
-            self._t0_ns = self.get_clock().now().nanoseconds
+            self._t0_ns = time.time_ns()             # camera time 0 (system clock: the frames' stamps)
+            self._t0_mono = time.monotonic_ns()      # the same instant on the loop's clock
+            self._ticks = 0                          # frame ticks handled (captures at t = k / frame_rate)
             self._queue: deque[Frame] = deque()      # captured, waiting for capture_time + latency
-            self.marker_sub = self.create_subscription(PointStamped, TOPIC_MARKER, self._on_marker_rt, LOOP_QOS)
-            self._capture_timer = self.create_timer(1.0 / self.camera.frame_rate, self._capture)
-            self._publish_timer: Any = None
-            self._offset_timer: Any = None
-            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
+            self.marker_sub = PolledSubscription(self, PointStamped, TOPIC_MARKER, INPUT_QOS)
+            self.inputs = [Input(self.marker_sub, self._on_marker_rt, wakes=False)]
+            self._enter_realtime()
+
+    # -- process --------------------------------------------------------------------------------------------
+    def _enter_realtime(self) -> None:
+        v = self.values
+        try:
+            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
+                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
+                                     lambda text: self.get_logger().error(text))
+        except ValueError as e:
+            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
+        if self.rt.refused:
+            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
+                                      f'({self.rt.refused}); normal scheduling')
+
+    def destroy_node(self) -> None:
+        """Release the polled subscriptions, then the node."""
+        destroy_inputs(self.inputs)
+        super().destroy_node()
+
+    # -- the loop (ros/polling.run_loop): lockstep driven by the markers, realtime by the frame times ---------
+    def next_deadline(self) -> int | None:
+        """Realtime: the next frame tick or the next frame due for publication (monotonic ns)."""
+        if self.lockstep:
+            return None
+        due = self._t0_mono + round(self._ticks * 1e9 / self.camera.frame_rate)
+        if self._queue:
+            due = min(due, self._t0_mono + round((self._queue[0].capture_time + self.camera.latency) * 1e9))
+        return due
+
+    def on_deadline(self, now: int) -> None:
+        """Realtime: capture at a frame tick (the latest marker), publish the frames whose latency is over."""
+        t = (now - self._t0_mono) * 1e-9
+        tick = self._t0_mono + round(self._ticks * 1e9 / self.camera.frame_rate)
+        if now >= tick:
+            self._capture(t)
+            self._ticks = int(t * self.camera.frame_rate) + 1    # a late loop skips the ticks it missed
+        self._publish_due(t)
+
+    def finished(self) -> bool:
+        """A start-up failure, or ``max_wall_time`` reached."""
+        limit = float(self.values['max_wall_time'])
+        if limit > 0 and not self._over and time.monotonic() - self._t_start > limit:
+            self._over = True
+            self.get_logger().info(f'max_wall_time = {limit:g} s reached: stopping')
+        if not self.lockstep and self._alone_checks < 30 and time.monotonic() > self._next_alone:
+            self._alone_checks += 1            # realtime: look for another run during the first 3 s
+            self._next_alone = time.monotonic() + 0.1
+            self._check_alone()
+        return self.failure is not None or self._over
+
+    def _check_alone(self) -> bool:
+        """Start-up: whether another node has this node's name (another run on the domain); sets the failure."""
+        if duplicate_nodes(self):
+            self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
+                            '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+            return True
+        return False
+
+    def run(self, executor: Any) -> int:
+        """Run the loop until shutdown, a start-up failure or ``max_wall_time``; the exit status."""
+        try:
+            run_loop(executor, [self])
+        finally:
+            self.rt.stop()
+        if self.failure is not None:
+            self.get_logger().error(self.failure)
+            print(f'psd_camera: error: {self.failure}', file=sys.stderr, flush=True)
+            return 1
+        return 0
+
+    def close(self) -> None:
+        """End of the process: the statistics file (published counts, faults)."""
+        path = self.values['stats_file']
+        if path:
+            d = {'mode': self.mode, 'published': {TOPIC_IMAGE_POINTS: self.frames_published}, 'faults': self.counts,
+                 'realtime': self.rt.as_dict()}
+            try:
+                Path(path).write_text(json.dumps(d, indent=1))
+            except OSError as e:
+                self.get_logger().error(f'stats_file = {path!r}: cannot write: {e}')
 
     # -- parameters -----------------------------------------------------------------------------------------
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -143,14 +245,23 @@ class CameraNode(Node):
             self.counts['frames_dropped'] += 1
         return inside
 
-    def _marker(self, msg: PointStamped) -> np.ndarray | None:
-        """The marker position (m) of a message, or None (rejected and counted) if a coordinate is not finite."""
-        p = msg.point
-        r = np.array([p.x, p.y], dtype=np.float64)
-        if not (math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(p.z)):
-            self._reject('rejected.non_finite', f'non-finite marker position ({p.x}, {p.y}, {p.z})')
+    def _marker(self, raw: bytes, info: dict[str, Any]) -> tuple[int, np.ndarray | None] | None:
+        """(stamp ns, marker position (m) or None when rejected) of a message; None when not our plant's."""
+        if not self.marker_lock.accept(info.get('publication_sequence_number')):
+            self.counts['rejected.foreign_publisher'] += 1
+            self.get_logger().warning(f'marker message from another publisher than {self.marker_lock.peer} '
+                                      'refused', throttle_duration_sec=1.0)
+            self.status.event(LEVEL_WARN)
             return None
-        return r
+        try:
+            stamp, _, p = cdr.read_point(raw)
+        except cdr.CdrError as e:
+            self._reject('rejected.malformed', str(e))
+            return 0, None
+        if not np.isfinite(p).all():
+            self._reject('rejected.non_finite', f'non-finite marker position {tuple(p.tolist())}')
+            return stamp, None
+        return stamp, p[:2].copy()
 
     def _reject(self, reason: str, text: str) -> None:
         self.counts[reason] += 1
@@ -159,14 +270,18 @@ class CameraNode(Node):
         self.status.event(LEVEL_WARN)
 
     def _rejected(self) -> int:
-        c = self.counts
-        return c['rejected.non_finite'] + c['rejected.stamp_backwards'] + c['rejected.error']
+        return sum(n for k, n in self.counts.items() if k.startswith('rejected.'))
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         rejected = self._rejected()
         values = {'mode': self.mode, 'frames_published': self.frames_published, 'markers_rejected': rejected,
                   **self.counts}
-        if self._in_dropout:
+        values |= self.marker_lock.describe()
+        values |= {f'realtime.{k}': v for k, v in self.rt.as_dict().items()}
+        guard = self.rt.guard.tripped if self.rt.guard is not None else None
+        if guard:
+            level, text = LEVEL_ERROR, guard
+        elif self._in_dropout:
             level, text = LEVEL_WARN, (f'fault injection: camera dropout from t = {self._dropout[0]:g} s for '
                                        f'{self._dropout[1]:g} s')
         elif rejected > self._rejected_at_status:
@@ -178,23 +293,28 @@ class CameraNode(Node):
 
     # -- lockstep -------------------------------------------------------------------------------------------
     def _check_ready(self) -> None:
-        if self.marker_sub is not None:
+        if self.marker_sub is not None or self._check_alone():
             return
-        if self.image_pub.get_subscription_count() >= int(self.values['wait_for_subscribers']):
-            self.marker_sub = self.create_subscription(PointStamped, TOPIC_MARKER, self._on_marker_lockstep,
-                                                       LOOP_QOS)
+        v = self.values
+        if (self.image_pub.get_subscription_count() >= int(v['wait_for_subscribers'])
+                and not missing_subscribers(self, TOPIC_IMAGE_POINTS,
+                                            [str(v['peers.controller']), *(str(x) for x in v['wait_for_nodes'])])):
+            self.marker_sub = PolledSubscription(self, PointStamped, TOPIC_MARKER, LOOP_QOS)
+            self.inputs = [Input(self.marker_sub, self._on_marker_lockstep, wakes=True)]
             self._gate.cancel()
             self.get_logger().info('lockstep: image topic matched, taking marker messages')
 
-    def _on_marker_lockstep(self, msg: PointStamped) -> None:
+    def _on_marker_lockstep(self, raw: bytes, info: dict[str, Any]) -> None:
         """One frame per marker message (the update step is this short chain: it only calls the core).
 
         A rejected marker still gets its message ("no frame", NaN), so the controller's pairing of the k-th
         joint state with the k-th image message holds.
         """
         self._apply_pending_parameters()
-        stamp = stamp_ns(msg.header.stamp)
-        r = self._marker(msg)
+        got = self._marker(raw, info)
+        if got is None:      # another publisher's: not a step of this run
+            return
+        stamp, r = got
         frame = None
         if r is not None and stamp < self._last_marker_ns:
             self._reject('rejected.stamp_backwards', f'stamp {stamp} ns before the previous {self._last_marker_ns} ns')
@@ -220,22 +340,19 @@ class CameraNode(Node):
         self.frames_published += 1
 
     # -- realtime -------------------------------------------------------------------------------------------
-    def _on_marker_rt(self, msg: PointStamped) -> None:
-        r = self._marker(msg)
+    def _on_marker_rt(self, raw: bytes, info: dict[str, Any]) -> None:
+        got = self._marker(raw, info)
+        r = None if got is None else got[1]
         if r is not None:
             self.counts['markers_received'] += 1
             self._r = r
 
-    def _now(self) -> float:
-        """Camera time (s since the node started)."""
-        return (self.get_clock().now().nanoseconds - self._t0_ns) * 1e-9
-
-    def _capture(self) -> None:
+    def _capture(self, t: float) -> None:
+        """Realtime: a frame at camera time ``t`` (s) from the latest marker position."""
         self._apply_pending_parameters()
         if self._r is None:
             return
         cam = self.camera
-        t = self._now()
         n0 = cam.frames_captured
         try:
             cam.update(t, self._r)
@@ -249,24 +366,10 @@ class CameraNode(Node):
         if frame is None or self._dropped(t):
             return
         self._queue.append(frame)
-        if cam.latency <= 0.0:
-            self._publish_due()
-        elif self._publish_timer is None and self._offset_timer is None:
-            # publish ticks at capture + latency, one per frame period from then on
-            self._offset_timer = self.create_timer(cam.latency, self._start_publish_timer)
 
-    def _start_publish_timer(self) -> None:
-        if self._offset_timer is not None:
-            self._offset_timer.cancel()
-            self.destroy_timer(self._offset_timer)
-            self._offset_timer = None
-        self._publish_timer = self.create_timer(1.0 / self.camera.frame_rate, self._publish_due)
-        self._publish_due()
-
-    def _publish_due(self) -> None:
-        t = self._now()
-        slack = 0.5 / self.camera.frame_rate   # ticks are on the frames' due times: half a period of jitter
-        while self._queue and self._queue[0].capture_time + self.camera.latency <= t + slack:
+    def _publish_due(self, t: float) -> None:
+        """Publish every queued frame whose capture time + latency has come (camera time ``t``, s)."""
+        while self._queue and self._queue[0].capture_time + self.camera.latency <= t + 1e-6:
             f = self._queue.popleft()
             self.image_pub.publish(self._writer.fill(self._t0_ns + round(f.capture_time * 1e9), f.values))
             self.frames_published += 1

@@ -1,35 +1,31 @@
 # mypy: allow-untyped-calls
 """The ``scara_plant`` node: the simulated SCARA (:class:`sim_plant.plant.ScaraPlant`) on the ROS 2 graph.
 
-Topics
+Topics (messages are read and written as serialized CDR with :mod:`dual_space_controller.ros.cdr`; the types
+are the standard ones)
     subscribes ``/effort_controller/commands`` std_msgs/Float64MultiArray: one effort per joint (N m), in
-    ``joint_names`` order (ros2_control JointGroupEffortController convention); a command of the wrong
-    length or with a non-finite value is rejected and counted (the previous command stays).
+    ``joint_names`` order (ros2_control JointGroupEffortController convention). Accepted only from the publisher
+    of ``peers.controller`` (:class:`~dual_space_controller.ros.peers.PublisherLock`); a command of another
+    publisher, of the wrong length, with a non-finite value or that does not decode is rejected and counted (the
+    previous command stays).
     publishes ``/joint_states`` sensor_msgs/JointState: header.stamp = plant time t_k, ``name``,
-    ``position`` (rad), ``velocity`` (rad/s), ``effort`` = the saturated torque applied over the period that
-    ended at t_k (N m; always filled).
+    ``position`` (rad), ``velocity`` (rad/s), ``effort`` = the torque applied over the period that ended at t_k
+    (N m; 0 while braking).
     publishes ``/scara_plant/marker_position`` geometry_msgs/PointStamped: ground-truth marker position
     (frame ``base_link``, m), same stamp as the joint state.
     publishes ``/clock`` rosgraph_msgs/Clock in lockstep mode: t_k = k * control_period as integer ns.
-    publishes ``/scara_plant/status`` diagnostic_msgs/DiagnosticArray (:class:`~dual_space_controller.ros.
-    StatusReporter`): level OK / ERROR (watchdog tripped) / WARN (commands rejected in the last period), the
-    watchdog state, and the counters ``commands_received``, ``commands_rejected`` (total),
-    ``rejected.non_finite``, ``rejected.wrong_length``, ``commands_saturated`` (accepted, clipped to
-    ``torque_limit``), ``watchdog_trips``.
-    QoS: :data:`dual_space_controller.ros.topics.LOOP_QOS` (clock: ``CLOCK_QOS``, status: ``STATUS_QOS``).
+    publishes ``/scara_plant/status`` diagnostic_msgs/DiagnosticArray: level OK / WARN (commands rejected in the
+    last period) / ERROR (the supervisor brakes, or the CPU guard dropped SCHED_FIFO), the supervisor's state, the
+    counters ``commands_received``, ``rejected.*``, ``commands_saturated`` (accepted, clipped to ``torque_limit``),
+    ``trips.<rule>``, and the published counts.
 
-Faults
-    Torque saturation: every command is clipped to +-``torque_limit`` (the joint state's ``effort`` is the
-    clipped value); a command with a NaN or inf, or with a length other than the number of joints, is
-    rejected and counted (the previous command stays, and a rejected command does not feed the watchdog).
-    Command watchdog (realtime): when no valid command arrived for longer than ``watchdog.timeout`` after
-    the first state published since the last command (a plant that was late itself, and published nothing
-    the controller could answer, does not trip it), the motor torque is set to zero (safe torque off: the
-    held command is dropped, ``effort`` reads 0) and ``watchdog.brake_damping`` acts on every joint as a
-    viscous brake (dynamic braking; integrated with the dynamics, not a command), so a moving arm stops. The
-    trip is logged once per episode and reported on the status topic at once (level ERROR); the next valid
-    command ends the episode (logged with its length, level back to OK). In lockstep the plant never advances
-    without a command (``step_timeout`` ends such a run), so the watchdog does not apply there.
+Safety (:mod:`sim_plant.supervisor`, ROS-free)
+    Every command is clipped to +-``torque_limit``, which may not exceed the URDF's effort limits. The supervisor
+    brakes (zero motor torque and ``watchdog.brake_damping`` as a viscous brake, integrated with the dynamics) on
+    a command watchdog (realtime), a joint speed above the URDF velocity limit, commands saturated for longer
+    than ``supervisor.saturation_time`` (realtime), or a non-finite integrated state (the last finite position is
+    restored with zero velocity: the process never dies of it). Each trip and its end are logged once and
+    reported on the status topic at once. The plant's physics and safety parameters are read-only.
 
 Modes (parameter ``mode``)
     ``lockstep``: publish /clock, the joint state and the marker of step k, wait for the command, apply it
@@ -38,26 +34,26 @@ Modes (parameter ``mode``)
     With ``duration`` T > 0 the plant answers steps k = 0..K, K = round(T / dt) (the offline loop's
     steps), publishes the state K + 1 (whose ``effort`` is the last applied torque) and exits 0. A step that
     gets no command within ``step_timeout`` ends the node with status 1.
-    ``realtime``: step on the wall clock every control_period: at each deadline the latest command is applied
-    over the period that just ended (ZOH), then the new state is published, stamped with the deadline's
-    system time. A deadline reached more than one period late integrates the skipped periods with the held
-    command (the world does not wait) and publishes the latest state only. Loop statistics are logged at the
-    end and written to ``stats_file`` as JSON if set: late and skipped periods; commands missing at a
-    deadline (the previous state had no answer yet, so the hold kept an older torque); with
-    ``realtime.measure_latency``, the state-to-command latency from publishing state k to receiving the answer
-    to k at the plant. Commands carry no stamp (the ros2_control convention), so the answer is recognized by
-    the ``/controller/controller_state`` message the controller publishes right after each command, whose
-    stamp is that of the state answered: the latency is taken at the last command arrival before that echo.
+    ``realtime``: a deadline loop on the monotonic clock: at each deadline the latest command is applied over
+    the period that just ended (ZOH), then the new state is published, stamped with the deadline's system time.
+    Between deadlines the loop **blocks**: in the executor (a command wakes it) until ``realtime.wake_margin``
+    before the deadline, then in a sleep to the deadline; it never polls. A deadline reached more than one period
+    late integrates the skipped periods with the held command (the world does not wait) and publishes the latest
+    state only. Loop statistics (constant memory, :class:`~dual_space_controller.ros.realtime.Histogram`) are
+    logged at the end and written to ``stats_file``: late and skipped periods; commands missing at a deadline
+    (the previous state had no answer yet); with ``realtime.measure_latency``, the state-to-command latency from
+    publishing state k to receiving the answer to k. Commands carry no stamp (the ros2_control convention), so
+    the answer is recognized by the ``/controller/controller_state`` message the controller publishes right after
+    each command, whose stamp is that of the state answered.
 
 Start-up
-    The plant starts stepping only when ``/joint_states`` and the marker topic each have at least
-    ``wait_for_subscribers`` matched subscriptions (and the command topic a publisher), so the first state
-    is not lost; after ``wait_timeout`` s without them it exits with status 1.
+    The plant starts stepping only when ``/joint_states`` has a subscription of ``peers.controller``, the marker
+    topic one of ``peers.camera``, every node of ``wait_for_nodes`` has subscribed to both, each has at least
+    ``wait_for_subscribers`` subscriptions, and the command topic has a publisher of ``peers.controller``; a
+    tool that merely listens (``ros2 topic echo``) does not start the loop. After ``wait_timeout`` s without
+    them, or when another node named ``/scara_plant`` is on the domain (another run), it exits with status 1.
 
-Parameters: :data:`sim_plant.params.PLANT_PARAMS` (with descriptors) plus :data:`PLANT_NODE_PARAMS`.
-``integrator_substeps``, ``torque_limit``, ``viscous_friction``, ``initial_position`` and
-``initial_velocity`` may change at run time: a change is validated by building the new plant in the on-set
-callback (rejected with the reason otherwise) and takes effect at the top of the next step.
+Parameters: :data:`sim_plant.params.PLANT_NODE_TABLE` (plain data, with descriptors); all read-only.
 
 Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=lockstep -p duration:=3.0``
 """
@@ -65,7 +61,6 @@ Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=loc
 from __future__ import annotations
 
 import json
-import struct
 import sys
 import time
 from collections.abc import Sequence
@@ -74,7 +69,6 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import Executor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -83,16 +77,18 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
-from dual_space_controller.ros.messages import JointStateWriter, PointWriter, command_values, period_ns, time_msg
-from dual_space_controller.ros.params import (
-    declare_params,
-    parameter_updates,
-)
-from dual_space_controller.ros.process import run_node, set_realtime_priority, spin_once_guarded
+from dual_space_controller.ros.messages import period_ns
+from dual_space_controller.ros.params import declare_params
+from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.process import run_node, spin_once_guarded
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_realtime
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
-    LATEST_QOS,
+    FRAME_BASE,
+    INPUT_QOS,
     LOOP_QOS,
     TOPIC_CLOCK,
     TOPIC_COMMANDS,
@@ -103,15 +99,16 @@ from dual_space_controller.ros.topics import (
 )
 from sim_plant.params import PLANT_NODE_TABLE, PLANT_PARAMS
 from sim_plant.plant import ScaraPlant
+from sim_plant.supervisor import RULES, Supervisor, SupervisorConfig
 
 NODE_TABLE = PLANT_NODE_TABLE   #: every parameter of the node (plain data, see there)
 
-#: How late ``spin_once(timeout)`` returns when nothing arrives (measured on this machine: 0.1-0.2 ms).
-_SPIN_OVERSHOOT_NS = 250_000
+#: Reasons a command is rejected, counted as ``rejected.<reason>``.
+COMMAND_REJECTS = ('wrong_length', 'non_finite', 'malformed', 'foreign_publisher')
 
 
 class LoopStats:
-    """Real-time loop statistics: lateness per period, skipped periods, state-to-command latency (ns)."""
+    """Real-time loop statistics in constant memory: lateness, skipped periods, latency (ns histograms)."""
 
     def __init__(self, late_threshold_ns: int) -> None:
         self.late_threshold_ns = late_threshold_ns
@@ -119,28 +116,30 @@ class LoopStats:
         self.skipped = 0             #: periods integrated without publishing (loop more than a period late)
         self.late = 0                #: periods whose step started later than the threshold
         self.missing_commands = 0    #: deadlines at which the previous state had no command yet
-        self.lateness_ns: list[int] = []
-        self.latency_ns: list[int] = []
+        self.late_answers = 0        #: answers (latency probe) that arrived after the next deadline
+        self.lateness = Histogram()
+        self.latency = Histogram()
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (times in ms)."""
-        lat = np.array(self.latency_ns, dtype=np.float64) * 1e-6
-        late = np.array(self.lateness_ns, dtype=np.float64) * 1e-6
         scheduled = self.periods + self.skipped
         missed = self.late + self.skipped
-
-        def pct(a: np.ndarray, q: float) -> float | None:
-            return float(np.percentile(a, q)) if a.size else None
-
+        lat, late = self.latency, self.lateness
         return {
             'periods': self.periods, 'skipped_periods': self.skipped, 'late_periods': self.late,
             'late_threshold_ms': self.late_threshold_ns * 1e-6,
             'missed_share': missed / scheduled if scheduled else None,
             'missing_commands': self.missing_commands,
             'missing_command_share': self.missing_commands / self.periods if self.periods else None,
-            'latency_samples': int(lat.size),
-            'latency_median_ms': pct(lat, 50), 'latency_p99_ms': pct(lat, 99), 'latency_max_ms': pct(lat, 100),
-            'lateness_median_ms': pct(late, 50), 'lateness_p99_ms': pct(late, 99),
+            'late_answers': self.late_answers,
+            'late_answer_share': self.late_answers / lat.count if lat.count else None,
+            'latency_samples': lat.count,
+            'latency_median_ms': lat.percentile(50), 'latency_p99_ms': lat.percentile(99),
+            'latency_p999_ms': lat.percentile(99.9),
+            'latency_max_ms': lat.max_ns * 1e-6 if lat.count else None,
+            'latency_over_period_share': lat.share_above(1_000_000),
+            'lateness_median_ms': late.percentile(50), 'lateness_p99_ms': late.percentile(99),
+            'lateness_max_ms': late.max_ns * 1e-6 if late.count else None,
         }
 
 
@@ -149,64 +148,85 @@ class PlantNode(Node):
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__('scara_plant', **node_kwargs)
-        self.values = declare_params(self, NODE_TABLE)
-        self.plant = ScaraPlant.from_params(self._plant_values(self.values))
-        v = self.values
+        self.values = v = declare_params(self, NODE_TABLE)
+        plant_values = self._plant_values(v)
+        self.plant = ScaraPlant.from_params(plant_values)
+        self._check_limits(self.plant)
         self.mode: str = v['mode']
         self.lockstep = self.mode == 'lockstep'
+        if self.lockstep:
+            self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self.dt = float(v['control_period'])
         self.dt_ns = period_ns(self.dt)
         self.duration = float(v['duration'])
         #: lockstep: index of the last step the plant answers (round(T / dt), as the offline loop); -1: no end
         self.last_k = round(self.duration / self.dt) if self.duration > 0 else -1
         self.names = list(self.plant.joint_names)
+        self.n = self.plant.n
         self.stats = LoopStats(round(v['realtime.late_threshold'] * 1e9))
 
         self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
         self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
         self.clock_pub = self.create_publisher(Clock, TOPIC_CLOCK, CLOCK_QOS) if self.lockstep else None
-        self._writers = (JointStateWriter(self.names), PointWriter())
-        self.cmd_sub = self.create_subscription(Float64MultiArray, TOPIC_COMMANDS, self._on_command,
-                                                LOOP_QOS if self.lockstep else LATEST_QOS)
+        self._js_writer = cdr.JointStateWriter(self.names)
+        self._marker_writer = cdr.PointWriter(FRAME_BASE)
+        self.published = {TOPIC_JOINT_STATES: 0, TOPIC_MARKER: 0, TOPIC_CLOCK: 0}
+        self.cmd_lock = PublisherLock(self, TOPIC_COMMANDS, str(v['peers.controller']))
+        # the loop's inputs are polled by the node's own loop (ros/polling.py), not served by the executor
+        self.cmd_sub = PolledSubscription(self, Float64MultiArray, TOPIC_COMMANDS,
+                                          LOOP_QOS if self.lockstep else INPUT_QOS)
+        self.inputs = [Input(self.cmd_sub, self._on_command, wakes=self.lockstep)]
 
         # inputs stored by the callback, consumed by the update step
-        self._command = np.zeros(self.plant.n)   # N m, the held command (ZOH)
+        self._command = np.zeros(self.n)        # N m, the held command (ZOH)
         self._new_command: np.ndarray | None = None
-        self.rejected_commands = 0
-        self.counts = {'commands_received': 0, 'rejected.non_finite': 0, 'rejected.wrong_length': 0,
-                       'commands_saturated': 0, 'watchdog_trips': 0}
-        self._pending_plant: tuple[ScaraPlant, ScaraPlant | None] | None = None
-        # watchdog (realtime): the plant with the brake, swapped in while tripped (built once, here)
-        self._watchdog_ns = round(float(v['watchdog.timeout']) * 1e9)
+        self.counts = {'commands_received': 0, 'commands_saturated': 0,
+                       **{f'rejected.{r}': 0 for r in COMMAND_REJECTS}}
+        self._rejected_at_status = 0
+        # safety: the supervisor and the braked plant (built once, here)
         self._normal = self.plant
-        self._braked = self._braked_plant(self._plant_values(v))
-        self.tripped = False
-        self._trip_mono = 0              # monotonic ns of the trip
-        self._last_cmd_mono = 0          # monotonic ns of the last valid command
-        self._waiting_since = 0          # monotonic ns of the first state published after it (0: none yet)
-        self._rejected_at_status = 0     # commands rejected when the status was last published
-        self._zero = np.zeros(self.plant.n)
+        self._braked = self._braked_plant(plant_values)
+        self.supervisor = Supervisor(SupervisorConfig(
+            watchdog_ns=round(float(v['watchdog.timeout']) * 1e9),
+            velocity_limit=tuple(float(x) for x in self.plant.model.velocityLimit),
+            saturation_ns=round(float(v['supervisor.saturation_time']) * 1e9),
+            hold_ns=round(float(v['supervisor.hold_time']) * 1e9),
+            resume_fraction=float(v['supervisor.resume_fraction']),
+            realtime=not self.lockstep))
+        self._zero = np.zeros(self.n)
         self.k = 0                       # index of the state last published
         self.started = False
         self.done = False
         self.failure: str | None = None
-        # realtime: perf_counter_ns of each published state k, until the controller's echo of k arrives
+        # realtime: system time (ns) each state k was published, until the controller's echo of k arrives
         self._pub_times: dict[int, int] = {}
-        self._last_cmd_ns = 0            # perf_counter_ns of the last command arrival
+        self._cmds: list[tuple[int, int]] = []   # (controller's publish time, arrival time) of recent commands
         self._cmd_since_pub = False      # a command arrived since the last publication
         self._stamp0 = 0
-        self.echo_sub: Any = None
+        self._t0 = 0
+        self._rt_k = 0                   # realtime: index of the next deadline
+        self.echo_sub: PolledSubscription | None = None
         if not self.lockstep and v['realtime.measure_latency']:
-            self.echo_sub = self.create_subscription(JointState, TOPIC_CONTROLLER_STATE, self._on_echo, LOOP_QOS,
-                                                     raw=True)
+            self.echo_sub = PolledSubscription(self, JointState, TOPIC_CONTROLLER_STATE, INPUT_QOS)
+            self.inputs.append(Input(self.echo_sub, self._on_echo, wakes=False))
         self._last_cmd_time = 0.0
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.status = StatusReporter(self, TOPIC_PLANT_STATUS, 'scara_plant: commands and watchdog', 'sim_plant',
+        self.rt = RealtimeSetup()
+        self._t_start = time.monotonic()
+        self.status = StatusReporter(self, TOPIC_PLANT_STATUS, 'scara_plant: commands and safety', 'sim_plant',
                                      self._status, float(v['status_period']))
 
     @staticmethod
     def _plant_values(values: dict[str, Any]) -> dict[str, Any]:
         return {k: values[k] for k in PLANT_PARAMS.specs}
+
+    @staticmethod
+    def _check_limits(plant: ScaraPlant) -> None:
+        """The torque limit may not exceed the URDF's effort limits (the drive's rating)."""
+        urdf = np.asarray(plant.model.effortLimit, dtype=np.float64)
+        lim = np.asarray(plant.torque_limit, dtype=np.float64)
+        if urdf.shape == lim.shape and (urdf > 0).all() and (lim > urdf).any():
+            raise ConfigError('torque_limit', lim.tolist(), f'must not exceed the URDF effort limits {urdf.tolist()} '
+                              'N m')
 
     def _braked_plant(self, plant_values: dict[str, Any]) -> ScaraPlant | None:
         """The same plant with ``watchdog.brake_damping`` added to its viscous friction (None: no brake)."""
@@ -216,92 +236,99 @@ class PlantNode(Node):
         friction = [f + b for f in plant_values['viscous_friction']]
         return ScaraPlant.from_params(plant_values | {'viscous_friction': friction})
 
+    def destroy_node(self) -> None:
+        """Release the polled subscriptions, then the node."""
+        destroy_inputs(self.inputs)
+        super().destroy_node()
+
     # -- status ---------------------------------------------------------------------------------------------
+    def _rejected(self) -> int:
+        return sum(self.counts[f'rejected.{r}'] for r in COMMAND_REJECTS)
+
     def _status(self) -> tuple[int, str, dict[str, Any]]:
-        """Health for the status topic: the watchdog first, then rejected commands since the last status."""
-        c = self.counts
-        rejected = c['rejected.non_finite'] + c['rejected.wrong_length']
-        values: dict[str, Any] = {'mode': self.mode, 'steps': self.k, 'commands_received': c['commands_received'],
-                                  'commands_rejected': rejected, **c}
-        values['watchdog'] = ('inactive (lockstep)' if self.lockstep or self._watchdog_ns == 0
-                              else 'tripped' if self.tripped else 'ok')
-        values['watchdog.timeout'] = self._watchdog_ns * 1e-9
-        if self.tripped:
-            level, text = LEVEL_ERROR, (f'watchdog: no valid command for more than {self._watchdog_ns * 1e-9:g} s: '
-                                        'zero torque, brake on')
+        """Health for the status topic: braking first, then the CPU guard, then rejected commands."""
+        rejected = self._rejected()
+        sup = self.supervisor
+        values: dict[str, Any] = {'mode': self.mode, 'steps': self.k, 'commands_rejected': rejected, **self.counts}
+        values |= {f'trips.{r}': n for r, n in sup.trips.items()}
+        values['supervisor'] = sup.active or 'ok'
+        values['watchdog.timeout'] = sup.cfg.watchdog_ns * 1e-9
+        values |= {f'published.{t}': n for t, n in self.published.items()}
+        values |= self.cmd_lock.describe()
+        values |= {f'realtime.{k}': v for k, v in self.rt.as_dict().items()}
+        if sup.active is not None:
+            level, text = LEVEL_ERROR, f'{sup.active}: zero torque, brake on'
+        elif self.rt.guard is not None and self.rt.guard.tripped:
+            level, text = LEVEL_ERROR, self.rt.guard.tripped
         elif rejected > self._rejected_at_status:
-            level, text = LEVEL_WARN, f'{rejected} commands rejected (NaN, inf or wrong length)'
+            level, text = LEVEL_WARN, f'{rejected - self._rejected_at_status} commands rejected'
         else:
             level, text = LEVEL_OK, 'ok'
         self._rejected_at_status = rejected
         return level, text, values
 
+    def _reject(self, reason: str, text: str) -> None:
+        self.counts[f'rejected.{reason}'] += 1
+        self.get_logger().warning(f'command rejected ({self._rejected()} so far): {reason}: {text}',
+                                  throttle_duration_sec=1.0)
+        self.status.event(LEVEL_WARN)
+
     # -- callbacks: store, then let the update step run ----------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
-        tau = command_values(msg)
-        n = self.plant.n
-        if tau.shape != (n,) or not np.isfinite(tau).all():
-            reason = 'rejected.wrong_length' if tau.shape != (n,) else 'rejected.non_finite'
-            self.counts[reason] += 1
-            self.rejected_commands += 1
-            self.get_logger().warning(f'command rejected ({self.rejected_commands} so far): need {n} finite '
-                                      f'efforts (N m), got {tau.tolist()[:8]}', throttle_duration_sec=1.0)
-            self.status.event(LEVEL_WARN)
+    def _on_command(self, raw: bytes, info: dict[str, Any]) -> None:
+        try:
+            tau = cdr.read_command(raw)
+        except cdr.CdrError as e:
+            self._reject('malformed', str(e))
+            return
+        if tau.shape != (self.n,):
+            self._reject('wrong_length', f'need {self.n} efforts (N m), got {tau.shape[0]}')
+            return
+        if not np.isfinite(tau).all():
+            self._reject('non_finite', f'efforts {tau.tolist()}')
+            return
+        if not self.cmd_lock.accept(info.get('publication_sequence_number')):
+            self._reject('foreign_publisher', f'a command from another publisher than {self.cmd_lock.peer} '
+                         f'(publishers: {", ".join(self.cmd_lock.foreign) or "not yet known"})')
             return
         self.counts['commands_received'] += 1
-        if np.any(np.abs(tau) > self.plant.torque_limit):
+        saturated = bool(np.any(np.abs(tau) > self.plant.torque_limit))
+        if saturated:
             self.counts['commands_saturated'] += 1
-        self._new_command = tau
+        self._new_command = tau.copy()
         if self.lockstep:
             self._lockstep_update()
         else:
             self._cmd_since_pub = True
-            self._last_cmd_ns = time.perf_counter_ns()
-            self._last_cmd_mono = time.monotonic_ns()
-            self._waiting_since = 0
+            self.supervisor.command(time.monotonic_ns(), saturated)
+            if self.echo_sub is not None:
+                self._cmds.append((int(info.get('source_timestamp') or 0), int(info.get('received_timestamp') or 0)))
+                del self._cmds[:-64]
 
-    def _on_echo(self, raw: bytes) -> None:
+    def _on_echo(self, raw: bytes, info: dict[str, Any]) -> None:
         """Realtime latency probe: the controller_state the controller publishes right after each command.
 
-        Commands carry no stamp (ros2_control convention); controller_state's header carries the stamp of the
-        joint state answered. Only its stamp is read from the CDR bytes (after the 4-byte encapsulation).
+        Commands carry no stamp (ros2_control's convention); the controller_state published right after each
+        command carries the stamp of the state answered. Its command is the last one the controller published
+        before it (by the publishers' source timestamps); the latency is that command's arrival in this node's
+        subscription (rmw's received_timestamp, so it does not depend on when this loop takes it) minus the
+        system time the state was published.
         """
-        t_recv = time.perf_counter_ns()
-        sec, nsec = struct.unpack_from('<iI', raw, 4)
-        k = (sec * 1_000_000_000 + nsec - self._stamp0) // self.dt_ns
-        t_pub = self._pub_times.pop(k, None)
-        if t_pub is not None:
-            # the command was published just before its echo: its arrival is the last command arrival
-            t_cmd = self._last_cmd_ns if self._last_cmd_ns > t_pub else t_recv
-            self.stats.latency_ns.append(t_cmd - t_pub)
-
-    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        updates, error = parameter_updates(NODE_TABLE, params)
-        if error is not None:
-            return SetParametersResult(successful=False, reason=error)
-        plant_updates = {k: v for k, v in updates.items() if k in PLANT_PARAMS}
-        if not plant_updates:
-            return SetParametersResult(successful=True)
         try:
-            values = PLANT_PARAMS.validate(self._plant_values(self.values) | plant_updates)
-            candidate = (ScaraPlant.from_params(values), self._braked_plant(values))
-        except ConfigError as e:
-            return SetParametersResult(successful=False, reason=str(e))
-        self.values = self.values | plant_updates
-        self._pending_plant = candidate
-        return SetParametersResult(successful=True)
+            stamp = cdr.read_stamp(raw)
+        except cdr.CdrError:
+            return
+        k = (stamp - self._stamp0) // self.dt_ns
+        t_pub = self._pub_times.pop(k, None)
+        if t_pub is None:
+            return
+        sent = int(info.get('source_timestamp') or 0)
+        arrival = max((rcv for src, rcv in self._cmds if src <= sent), default=0, key=lambda r: r)
+        if arrival and arrival >= t_pub:
+            self.stats.latency.add(arrival - t_pub)
+            if arrival > self._stamp0 + (k + 1) * self.dt_ns:
+                self.stats.late_answers += 1
 
     # -- the update step ------------------------------------------------------------------------------------
-    def _apply_pending_parameters(self) -> None:
-        """Top of a step: swap in a plant built from changed parameters, keeping the state."""
-        pending = self._pending_plant
-        if pending is None:
-            return
-        self._pending_plant = None
-        self._normal, self._braked = pending
-        self._swap(self._braked if self.tripped and self._braked is not None else self._normal)
-        self.get_logger().info('plant parameters changed')
-
     def _swap(self, new: ScaraPlant) -> None:
         """Make ``new`` the active plant, with the state of the current one."""
         old = self.plant
@@ -312,57 +339,106 @@ class PlantNode(Node):
         self.plant = new
 
     def _advance(self, tau: np.ndarray) -> None:
-        """Apply ``tau`` over one period (ZOH) and move to the next step."""
-        self._apply_pending_parameters()
+        """Apply ``tau`` over one period (ZOH); a non-finite result restores the last finite state."""
+        p = self.plant
+        q0, t0 = p.q, p.t          # step() replaces the arrays, it does not write into them
         try:
-            self.plant.step(tau)
-        except MeasurementError as e:   # not reachable with the checks in _on_command; kept as a guard
-            self.rejected_commands += 1
-            self.get_logger().error(f'step {self.k}: {e}')
-            self.plant.step(self._command)
-        else:
-            self._command = tau
+            p.step(tau)
+            finite = bool(np.isfinite(p.q).all() and np.isfinite(p.v).all())
+        except (MeasurementError, ArithmeticError, ValueError):
+            finite = False
+        if not finite:
+            p.reset(q0, np.zeros(self.n), t0 + self.dt)
+            p.applied_effort = np.zeros(self.n)
+            self.supervisor.report_non_finite()
         self.k += 1
+
+    def _supervise(self, now: int) -> bool:
+        """Ask the supervisor (see sim_plant.supervisor); swap the braked plant in or out; True: brake."""
+        brake, event = self.supervisor.decide(now, self.plant.v)
+        if event is not None:
+            if event.cleared:
+                self._swap(self._normal)
+                self.get_logger().info(event.text)
+                self.status.publish()
+            else:
+                self._command = self._zero
+                if self._braked is not None:
+                    self._swap(self._braked)
+                self.get_logger().error(f'{event.text} (t = {self.plant.t:.3f} s)')
+                self.status.event(LEVEL_ERROR)
+        return brake
 
     def _publish_state(self, stamp: int) -> None:
         p = self.plant
-        js, mk = self._writers
         # the marker first: it starts the longest chain (camera -> image -> controller); /clock last (only
         # logs and timers of the sim-time nodes use it, not the computation)
-        self.marker_pub.publish(mk.fill(stamp, p.marker_position_3d()))
-        self.js_pub.publish(js.fill(stamp, p.q, p.v, p.applied_effort))
+        self.marker_pub.publish(self._marker_writer.fill(stamp, p.marker_position_3d()))
+        self.js_pub.publish(self._js_writer.fill(stamp, p.q, p.v, p.applied_effort))
+        self.published[TOPIC_MARKER] += 1
+        self.published[TOPIC_JOINT_STATES] += 1
         if self.clock_pub is not None:
-            self.clock_pub.publish(Clock(clock=time_msg(stamp)))
+            self.clock_pub.publish(cdr.clock_message(stamp))
+            self.published[TOPIC_CLOCK] += 1
 
     def _lockstep_update(self) -> None:
         if not self.started or self.done or self._new_command is None:
             return
         tau, self._new_command = self._new_command, None
-        self._advance(tau)
+        brake = self._supervise(self.k * self.dt_ns)   # lockstep: the supervisor's clock is sim time
+        self._command = self._zero if brake else tau
+        self._advance(self._command)
         self._last_cmd_time = time.monotonic()
         self._publish_state(self.k * self.dt_ns)
         if self.last_k >= 0 and self.k > self.last_k:
             self.done = True
 
-    # -- main loop ------------------------------------------------------------------------------------------
-    def ready(self) -> bool:
-        """Every consumer of the first state is matched (see the module docstring)."""
-        n = int(self.values['wait_for_subscribers'])
-        return (self.js_pub.get_subscription_count() >= n and self.marker_pub.get_subscription_count() >= n
-                and (n == 0 or self.cmd_sub.get_publisher_count() >= 1))
+    # -- start-up ------------------------------------------------------------------------------------------
+    def _missing(self) -> list[str]:
+        """What the graph still lacks before the first step (empty: ready); see the module docstring."""
+        v = self.values
+        n = int(v['wait_for_subscribers'])
+        ctrl, cam = str(v['peers.controller']), str(v['peers.camera'])
+        extra = [str(x) for x in v['wait_for_nodes']]
+        out = [f'{name} on {topic}' for topic, names in ((TOPIC_JOINT_STATES, [ctrl, *extra]),
+                                                         (TOPIC_MARKER, [cam, *extra]))
+               for name in missing_subscribers(self, topic, names)]
+        if self.js_pub.get_subscription_count() < n or self.marker_pub.get_subscription_count() < n:
+            out.append(f'{n} subscriptions on {TOPIC_JOINT_STATES} and {TOPIC_MARKER} (have '
+                       f'{self.js_pub.get_subscription_count()} and {self.marker_pub.get_subscription_count()})')
+        if ctrl:
+            self.cmd_lock.look(force=True)
+            if not self.cmd_lock.peer_publishers:
+                out.append(f'a publisher of {ctrl} on {TOPIC_COMMANDS}')
+        elif n and self.cmd_sub.get_publisher_count() < 1:
+            out.append(f'a publisher on {TOPIC_COMMANDS}')
+        return out
 
     def _wait_ready(self, executor: Executor) -> bool:
         deadline = time.monotonic() + float(self.values['wait_timeout'])
-        while executor.context.ok() and not self.ready():
-            if time.monotonic() > deadline:
-                self.failure = (f"no complete graph after wait_timeout = {self.values['wait_timeout']} s: "
-                                f'{TOPIC_JOINT_STATES} has {self.js_pub.get_subscription_count()} and '
-                                f'{TOPIC_MARKER} {self.marker_pub.get_subscription_count()} matched '
-                                f"subscriptions (need {self.values['wait_for_subscribers']}), "
-                                f'{TOPIC_COMMANDS} {self.cmd_sub.get_publisher_count()} publishers')
-                return False
+        next_check = 0.0
+        while executor.context.ok():
+            now = time.monotonic()
+            if now >= next_check:
+                next_check = now + 0.05
+                dup = duplicate_nodes(self)
+                if dup:
+                    self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
+                                    '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+                    return False
+                missing = self._missing()
+                if not missing:
+                    return True
+                if now > deadline:
+                    self.failure = (f"no complete graph after wait_timeout = {self.values['wait_timeout']} s: "
+                                    f"waiting for {'; '.join(missing)}")
+                    return False
             spin_once_guarded(executor, 0.02)
-        return executor.context.ok()
+        return False
+
+    def _over_time(self) -> bool:
+        limit = float(self.values['max_wall_time'])
+        return limit > 0 and time.monotonic() - self._t_start > limit
 
     def run(self, executor: Executor) -> int:
         """Wait for the graph, then step until ``duration`` (or shutdown); the exit status."""
@@ -375,32 +451,76 @@ class PlantNode(Node):
         self.get_logger().info(f'{self.mode}: stepping at dt = {self.dt} s'
                                + (f' for {self.duration} s' if self.duration > 0 else ''))
         if not self.lockstep:
-            set_realtime_priority(int(self.values['realtime.priority']), self.get_logger())
-        status = self._run_lockstep(executor) if self.lockstep else self._run_realtime(executor)
+            self._enter_realtime()
+        try:
+            status = self._run_lockstep(executor) if self.lockstep else self._run_realtime(executor)
+        finally:
+            self.rt.stop()
         c = self.counts
-        if self.rejected_commands or c['watchdog_trips']:
-            self.get_logger().warning(f"{self.rejected_commands} commands rejected ({c['rejected.non_finite']} "
-                                      f"non-finite, {c['rejected.wrong_length']} of the wrong length), "
-                                      f"{c['watchdog_trips']} watchdog trips")
+        trips = sum(self.supervisor.trips.values())
+        if self._rejected() or trips:
+            by_reason = ', '.join(f'{r}: {c["rejected." + r]}' for r in COMMAND_REJECTS)
+            self.get_logger().warning(f'{self._rejected()} commands rejected ({by_reason}), '
+                                      f'{trips} supervisor trips ({self.supervisor.trips})')
         if executor.context.ok():
             self.status.publish()
         return status
+
+    def _enter_realtime(self) -> None:
+        v = self.values
+        try:
+            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
+                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
+                                     lambda text: self.get_logger().error(text))
+        except ValueError as e:
+            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
+        if self.rt.refused:
+            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
+                                      f'({self.rt.refused}); normal scheduling')
+        elif self.rt.priority:
+            self.get_logger().info(f'SCHED_FIFO priority {self.rt.priority} on CPUs {self.rt.cpus}, CPU budget '
+                                   f"{100 * float(v['realtime.cpu_budget']):.0f} %")
+
+    # -- the loop (driven by ros/polling.run_loop, with the other loop nodes of this process) ------------------
+    def next_deadline(self) -> int | None:
+        """Realtime: the next period's deadline (monotonic ns); lockstep: None (driven by the commands)."""
+        if self.lockstep or self.done or not self.started:
+            return None
+        return self._t0 + self._rt_k * self.dt_ns
+
+    def finished(self) -> bool:
+        """The run is over (duration reached, or a failure)."""
+        return self.done or self.failure is not None
+
+    def _loop_nodes(self, executor: Executor) -> list[Any]:
+        """This node first, then the other loop nodes of the executor (in-process: they share the loop)."""
+        others = [n for n in executor.get_nodes() if n is not self and hasattr(n, 'inputs')]
+        return [self, *others]
+
+    def _idle(self) -> bool:
+        """Checked once a loop pass: lockstep step timeout and the wall-clock limit."""
+        if self.lockstep:
+            timeout = float(self.values['step_timeout'])
+            if timeout > 0 and time.monotonic() - self._last_cmd_time > timeout and not self.done:
+                self.failure = f'no command for step {self.k} (t = {self.k * self.dt:.6f} s) within ' \
+                               f'step_timeout = {timeout} s'
+                return True
+        if self._over_time():
+            self.get_logger().error(f"max_wall_time = {self.values['max_wall_time']} s reached at step {self.k}")
+            self.done = True
+            return True
+        return False
 
     def _run_lockstep(self, executor: Executor) -> int:
         self.started = True
         self._last_cmd_time = t0 = time.monotonic()
         self._publish_state(0)
-        timeout = float(self.values['step_timeout'])
-        ctx = executor.context
-        while ctx.ok() and not self.done:
-            spin_once_guarded(executor, 0.1)
-            if timeout > 0 and time.monotonic() - self._last_cmd_time > timeout and not self.done:
-                self.failure = f'no command for step {self.k} (t = {self.k * self.dt:.6f} s) within ' \
-                               f'step_timeout = {timeout} s'
-                self.get_logger().error(self.failure)
-                print(f'scara_plant: error: {self.failure}', file=sys.stderr, flush=True)
-                return 1
-        if self.done:
+        run_loop(executor, self._loop_nodes(executor), idle=self._idle)
+        if self.failure is not None:
+            self.get_logger().error(self.failure)
+            print(f'scara_plant: error: {self.failure}', file=sys.stderr, flush=True)
+            return 1
+        if self.done and self.last_k >= 0 and self.k > self.last_k:
             wall = time.monotonic() - t0
             d = {'steps': self.k, 'wall_s': wall, 'steps_per_second': self.k / wall if wall > 0 else None}
             self.get_logger().info(f'lockstep run finished: {self.k} steps to t = {self.k * self.dt:.6f} s in '
@@ -409,101 +529,53 @@ class PlantNode(Node):
         return 0
 
     def _run_realtime(self, executor: Executor) -> int:
-        """Deadline loop on the monotonic clock; see the module docstring."""
-        shared = len(executor.get_nodes()) > 1   # in-process: never sleep, the other nodes need the executor
-        window_ns = round(float(self.values['realtime.spin_window']) * 1e9)
-        dt_ns = self.dt_ns
-        stats = self.stats
-        ctx = executor.context
-        clock = self.get_clock()
-        end_k = round(self.duration / self.dt) if self.duration > 0 else -1
-        t0 = time.monotonic_ns()
-        stamp0 = self._stamp0 = clock.now().nanoseconds
-        k = 0
+        """Deadline loop on the monotonic clock (see the module docstring): blocks between deadlines."""
+        self._end_k = round(self.duration / self.dt) if self.duration > 0 else -1
+        self._t0 = time.monotonic_ns()
+        self._stamp0 = time.time_ns()
+        self._rt_k = 0
         self.started = True
-        self._last_cmd_mono = t0            # the watchdog is armed from the first state published
-        while ctx.ok():
-            deadline = t0 + k * dt_ns
-            while True:   # wait for the deadline, serving callbacks
-                remaining = deadline - time.monotonic_ns()
-                if remaining <= 0:
-                    break
-                if shared or remaining <= window_ns:
-                    spin_once_guarded(executor, 0.0)
-                elif remaining > window_ns + _SPIN_OVERSHOOT_NS:
-                    # block in the executor (a command wakes it at once); its timeout overshoots by ~0.2 ms
-                    spin_once_guarded(executor, (remaining - window_ns - _SPIN_OVERSHOOT_NS) * 1e-9)
-                else:
-                    time.sleep((remaining - window_ns) * 1e-9)
-                if not ctx.ok():
-                    return 0
-            now = time.monotonic_ns()
-            if k > 0:
-                if not self._cmd_since_pub:
-                    stats.missing_commands += 1
-                behind = (now - deadline) // dt_ns     # whole periods the loop is late: integrate them silently
-                self._step_realtime()
-                for _ in range(int(behind)):
-                    self._step_realtime()
-                stats.skipped += int(behind)
-                k += int(behind)
-                deadline = t0 + k * dt_ns
-                late = now - deadline
-                stats.lateness_ns.append(late)
-                if late > stats.late_threshold_ns:
-                    stats.late += 1
-            stats.periods += 1
-            self._cmd_since_pub = False
-            if self.echo_sub is not None:
-                self._pub_times[k] = time.perf_counter_ns()
-                self._pub_times.pop(k - 200, None)    # never answered: forget it
-            self._publish_state(stamp0 + k * dt_ns)
-            if not self._waiting_since:
-                self._waiting_since = time.monotonic_ns()
-            if end_k >= 0 and k >= end_k:
-                break
-            k += 1
-        self.k = k
+        self.supervisor.start(self._t0)
+        run_loop(executor, self._loop_nodes(executor), idle=self._idle,
+                 margin_ns=round(float(self.values['realtime.wake_margin']) * 1e9))
         self._report_stats()
         return 0
 
-    def _step_realtime(self) -> None:
-        """One period at a deadline: the newest valid command, or the held one, or zero after the watchdog."""
-        now = time.monotonic_ns()
+    def on_deadline(self, now: int) -> None:
+        """Realtime, at the deadline of period k: integrate the period(s) that ended, publish state k."""
+        stats, dt_ns = self.stats, self.dt_ns
+        k = self._rt_k
+        deadline = self._t0 + k * dt_ns
+        if k > 0:
+            if not self._cmd_since_pub:
+                stats.missing_commands += 1
+            behind = int((now - deadline) // dt_ns)   # whole periods the loop is late: integrate them silently
+            for _ in range(behind + 1):
+                self._step_realtime(now)
+            stats.skipped += behind
+            k += behind
+            late = now - (self._t0 + k * dt_ns)
+            stats.lateness.add(late)
+            if late > stats.late_threshold_ns:
+                stats.late += 1
+        stats.periods += 1
+        self._cmd_since_pub = False
+        if self.echo_sub is not None:
+            self._pub_times[k] = time.time_ns()
+            self._pub_times.pop(k - 200, None)    # never answered: forget it
+        self._publish_state(self._stamp0 + k * dt_ns)
+        self.supervisor.published(time.monotonic_ns())
+        self.k = k
+        if self._end_k >= 0 and k >= self._end_k:
+            self.done = True
+        self._rt_k = k + 1
+
+    def _step_realtime(self, now: int) -> None:
+        """One period at a deadline: the newest valid command, or the held one, or zero while braking."""
         if self._new_command is not None:
-            tau, self._new_command = self._new_command, None
-            if self.tripped:
-                self._end_trip(now)
-        else:
-            tau = self._command
-            waiting = self._waiting_since
-            if self._watchdog_ns and not self.tripped and waiting and now - waiting > self._watchdog_ns:
-                self._trip(now)
-            if self.tripped:
-                tau = self._zero
-        self._advance(tau)
-
-    def _trip(self, now: int) -> None:
-        """Watchdog: zero torque (the held command is dropped), the brake on; reported once per episode."""
-        self.tripped = True
-        self._trip_mono = now
-        self.counts['watchdog_trips'] += 1
-        self._command = self._zero
-        if self._braked is not None:
-            self._swap(self._braked)
-        age = (now - self._waiting_since) * 1e-9
-        text = (f'watchdog: no valid command for {age:.3f} s after a published state (> watchdog.timeout = '
-                f'{self._watchdog_ns * 1e-9:g} s; last command {(now - self._last_cmd_mono) * 1e-9:.3f} s ago) '
-                f"at t = {self.plant.t:.3f} s: zero torque, brake {self.values['watchdog.brake_damping']:g} N m s/rad")
-        self.get_logger().error(text)
-        self.status.event(LEVEL_ERROR)
-
-    def _end_trip(self, now: int) -> None:
-        self.tripped = False
-        self._swap(self._normal)
-        text = f'watchdog: commands resumed after {(now - self._trip_mono) * 1e-9:.3f} s without torque'
-        self.get_logger().info(text)
-        self.status.publish()
+            self._command, self._new_command = self._new_command, None
+        brake = self._supervise(now)
+        self._advance(self._zero if brake else self._command)
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
@@ -513,8 +585,10 @@ class PlantNode(Node):
     def _write_stats(self, d: dict[str, Any]) -> None:
         path = self.values['stats_file']
         if path:
+            out = {'mode': self.mode} | d | {'faults': self.counts, 'trips': self.supervisor.trips,
+                                             'published': self.published, 'realtime': self.rt.as_dict()}
             try:
-                Path(path).write_text(json.dumps({'mode': self.mode} | d | {'faults': self.counts}, indent=1))
+                Path(path).write_text(json.dumps(out, indent=1))
             except OSError as e:
                 self.get_logger().error(f'stats_file = {path!r}: cannot write: {e}')
 
@@ -526,3 +600,6 @@ def main(args: Sequence[str] | None = None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
+
+
+__all__ = ['COMMAND_REJECTS', 'RULES', 'LoopStats', 'PlantNode', 'main']

@@ -121,3 +121,16 @@ def no_leftover_processes() -> Iterator[None]:
         except ProcessLookupError:
             pass
     assert not left, f'test left child processes behind: {sorted(left)}'
+
+
+#: The peers each node trusts by default (ros/tables.py, sim_plant/params.py); a test that feeds a node from a
+#: probe node clears them, so the node accepts the probe's messages and does not wait for the real peers.
+_PEERS = {'controller': ('peers.plant', 'peers.camera'), 'scara_plant': ('peers.controller', 'peers.camera'),
+          'psd_camera': ('peers.plant', 'peers.controller')}
+
+
+def no_peers(node: str) -> list:
+    """Parameter overrides that make ``node`` accept inputs from any publisher and wait for no named peer."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter(name, value='') for name in _PEERS[node]]

@@ -20,6 +20,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from conftest import no_peers
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.context import Context
@@ -31,6 +32,7 @@ from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.ros import diagnostics as ros_diagnostics
 from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import polling
 from dual_space_controller.ros import process as ros_process
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import faults
@@ -148,7 +150,7 @@ def _spin_until(ex, cond, timeout: float = 10.0) -> None:
     end = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < end, 'timed out'
-        ex.spin_once(timeout_sec=0.01)
+        polling.spin_once(ex, 0.01)
 
 
 class _Probe:
@@ -187,7 +189,8 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
     try:
         from dual_space_controller.ros.controller_node import ControllerNode
 
-        ctrl = ControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value='realtime'),
+        ctrl = ControllerNode(context=ctx, parameter_overrides=[
+            *no_peers('controller'), Parameter('mode', value='realtime'),
                                                                 Parameter('status_period', value=0.05)])
         probe = _Probe(ctx)
         nodes = [ctrl, probe.node]
@@ -274,7 +277,8 @@ def test_plant_rejects_bad_commands_and_its_watchdog_trips_and_recovers(ros_doma
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
     plant = None
     try:
-        plant = PlantNode(context=ctx, parameter_overrides=[Parameter('mode', value='realtime'),
+        plant = PlantNode(context=ctx, parameter_overrides=[
+            *no_peers('scara_plant'), Parameter('mode', value='realtime'),
                                                             Parameter('watchdog.timeout', value=0.05),
                                                             Parameter('watchdog.brake_damping', value=2.0)])
         normal = plant.plant
@@ -336,7 +340,8 @@ def test_camera_rejects_bad_markers_and_keeps_the_lockstep_pairing(ros_domain, n
     ex = ros_process.make_executor('events', context=ctx)
     nodes: list[Node] = []
     try:
-        cam = CameraNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
+        cam = CameraNode(context=ctx, parameter_overrides=[
+            *no_peers('psd_camera'), Parameter('mode', value='lockstep')])
         probe = Node('probe', context=ctx)
         nodes = [cam, probe]
         for n in nodes:

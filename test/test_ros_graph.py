@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from conftest import no_peers
 from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
@@ -24,6 +25,7 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from dual_space_controller.ros import polling
 from dual_space_controller.ros.controller_node import ControllerNode
 from dual_space_controller.ros.messages import image_points_msg, joint_state_msg
 from dual_space_controller.ros.process import make_executor
@@ -154,7 +156,7 @@ def _spin_until(ex, cond, timeout: float = 10.0) -> None:
     end = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < end, 'timed out'
-        ex.spin_once(timeout_sec=0.02)
+        polling.spin_once(ex, 0.02)
 
 
 def _call(ex, client, request):
@@ -176,7 +178,8 @@ def test_runtime_gain_change_takes_effect_and_invalid_ones_are_refused(ros_domai
     ex = make_executor('events', context=ctx)
     nodes: list[Node] = []
     try:
-        ctrl = ControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
+        ctrl = ControllerNode(context=ctx, parameter_overrides=[
+            *no_peers('controller'), Parameter('mode', value='lockstep')])
         probe = _Probe(ctx)
         nodes = [ctrl, probe.node]
         for n in nodes:
@@ -253,8 +256,11 @@ def test_runtime_gain_change_takes_effect_and_invalid_ones_are_refused(ros_domai
 
 
 def test_plant_and_camera_parameters_are_validated_at_run_time(ros_domain, no_leftover_processes):
-    """The world's nodes: a change is checked against the core's rules; accepted ones apply at the next step."""
+    """The world's nodes: the plant's physics and safety limits are not run-time knobs (read-only, and the torque
+    limit never above the URDF's effort limits); the camera's noise and latency are, checked by the core's rules."""
+    from dual_space_controller.core.errors import ConfigError
     from sim_plant.camera_node import CameraNode
+    from sim_plant.params import PLANT_NODE_TABLE
     from sim_plant.plant_node import PlantNode
 
     files = scenario_files('line')
@@ -262,21 +268,19 @@ def test_plant_and_camera_parameters_are_validated_at_run_time(ros_domain, no_le
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
     nodes: list[Node] = []
     try:
-        plant = PlantNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
-        camera = CameraNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep')])
+        with pytest.raises(ConfigError, match="'torque_limit'.*URDF effort limits"):
+            PlantNode(context=ctx, parameter_overrides=[Parameter('torque_limit', value=[1e9, 1e9])])
+        plant = PlantNode(context=ctx, parameter_overrides=[
+            *no_peers('scara_plant'), Parameter('mode', value='lockstep')])
+        camera = CameraNode(context=ctx, parameter_overrides=[
+            *no_peers('psd_camera'), Parameter('mode', value='lockstep')])
         nodes = [plant, camera]
-        r = plant.set_parameters([Parameter('torque_limit', value=[5.0])])[0]
-        assert not r.successful and "parameter 'torque_limit'" in r.reason and '2 elements' in r.reason, r.reason
-        r = plant.set_parameters([Parameter('control_period', value=0.002)])[0]
-        assert not r.successful and 'read-only' in r.reason, r.reason
-        r = plant.set_parameters([Parameter('torque_limit', value=[5.0, 2.0])])[0]
-        assert r.successful, r.reason
-        assert plant.plant.torque_limit.tolist() == [20.0, 10.0], 'applied only at the top of the next step'
-        plant.started = True
-        plant._new_command = np.array([100.0, -100.0])
-        plant._lockstep_update()                       # one step: the new plant, the saturated torque
-        assert plant.plant.torque_limit.tolist() == [5.0, 2.0]
-        assert plant.plant.applied_effort.tolist() == [5.0, -2.0]
+        assert all(spec.read_only for spec in PLANT_NODE_TABLE), 'every plant parameter is read-only'
+        for name, value in (('torque_limit', [1e9, 1e9]), ('viscous_friction', [0.0, 0.0]),
+                            ('integrator_substeps', 4), ('control_period', 0.002), ('watchdog.timeout', 0.0)):
+            r = plant.set_parameters([Parameter(name, value=value)])[0]
+            assert not r.successful and 'read-only' in r.reason, (name, r.reason)
+        assert plant.plant.torque_limit.tolist() == [20.0, 10.0]
         r = camera.set_parameters([Parameter('noise_std', value=-1.0)])[0]
         assert not r.successful and 'noise_std' in r.reason, r.reason
         r = camera.set_parameters([Parameter('latency', value=0.002)])[0]

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from conftest import no_peers
 from geometry_msgs.msg import PoseArray
 from rclpy.context import Context
 from rclpy.node import Node
@@ -24,6 +25,7 @@ from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dual_space_controller.ros import messages as ros_messages
+from dual_space_controller.ros import polling
 from dual_space_controller.ros import process as ros_process
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import foxglove_layout
@@ -39,7 +41,7 @@ def _spin_until(ex, cond, timeout: float = 10.0) -> None:
     end = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < end, 'timed out'
-        ex.spin_once(timeout_sec=0.01)
+        polling.spin_once(ex, 0.01)
 
 
 def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
@@ -54,7 +56,8 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
     try:
         from dual_space_controller.ros.controller_node import ControllerNode
 
-        ctrl = ControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value='lockstep'),
+        ctrl = ControllerNode(context=ctx, parameter_overrides=[
+            *no_peers('controller'), Parameter('mode', value='lockstep'),
                                                                 Parameter('markers.period', value=0.05)])
         probe = Node('probe', context=ctx)
         nodes = [ctrl, probe]
@@ -74,7 +77,7 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
                                               np.zeros(2)))
             img_pub.publish(ros_messages.image_points_msg(k * 1_000_000, np.array([-0.56 + 1e-4 * k, 0.70])))
         _spin_until(ex, lambda: len(states) == STEPS)
-        ex.spin_once(timeout_sec=0.2)
+        polling.spin_once(ex, 0.2)
         assert ctrl.path_markers_published == 0, 'path markers published with nobody subscribed'
 
         static: list[MarkerArray] = []
@@ -82,7 +85,7 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
         probe.create_subscription(MarkerArray, ros_topics.TOPIC_MARKERS, static.append, ros_topics.LATCHED_QOS)
         probe.create_subscription(MarkerArray, ros_topics.TOPIC_PATH_MARKERS, paths.append, ros_topics.VIS_QOS)
         _spin_until(ex, lambda: static and paths)
-        ex.spin_once(timeout_sec=0.2)
+        polling.spin_once(ex, 0.2)
         assert len(static) == 1, 'the static markers are published once'
         for arr in (static[0], paths[-1]):
             back = deserialize_message(serialize_message(arr), MarkerArray)

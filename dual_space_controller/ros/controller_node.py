@@ -127,31 +127,31 @@ from dual_space_controller.core.config import (
 )
 from dual_space_controller.core.controller import ControllerState, DualSpaceController, StepOutput
 from dual_space_controller.core.errors import ConfigError, DscError
+from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.markers import path_markers, static_markers
 from dual_space_controller.ros.messages import (
     IMAGE_REJECTS,
     JOINT_STATE_REJECTS,
-    CommandWriter,
-    ImagePointsWriter,
     JointOrder,
-    NamedVectorWriter,
     check_image_points,
-    image_values,
     period_ns,
-    stamp_ns,
     time_msg,
 )
 from dual_space_controller.ros.params import (
     declare_params,
     parameter_updates,
 )
-from dual_space_controller.ros.process import run_node, set_realtime_priority, steady_clock
+from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.process import run_node, steady_clock
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_realtime
 from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
 from dual_space_controller.ros.topics import (
     DIAGNOSTICS_QOS,
+    FRAME_IMAGE,
+    INPUT_QOS,
     LATCHED_QOS,
-    LATEST_QOS,
     LOOP_DEPTH,
     LOOP_QOS,
     TOPIC_COMMANDS,
@@ -260,22 +260,32 @@ class ControllerNode(Node):
         self._js_timeout_ns = 0 if self.lockstep else round(float(v['joint_state_timeout']) * 1e9)
         self._lead_ns = 0 if self.lockstep else round(float(v['max_stamp_lead']) * 1e9)
 
-        self._cmd_writer = CommandWriter(cfg.n)
-        self._state_writer: NamedVectorWriter | None = None
-        self._desired_writer = ImagePointsWriter(cfg.m)
+        # outputs: serialized with ros/cdr.py (the types are the standard ones)
+        self._cmd_writer = cdr.CommandWriter(cfg.n)
+        self._state_writer: cdr.NamedVectorWriter | None = None
+        self._desired_writer = cdr.ImagePointsWriter(cfg.m, FRAME_IMAGE)
         self.cmd_pub = self.create_publisher(Float64MultiArray, TOPIC_COMMANDS, LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, TOPIC_CONTROLLER_STATE, DIAGNOSTICS_QOS)
         self.desired_pub = self.create_publisher(PoseArray, TOPIC_DESIRED_POINTS, DIAGNOSTICS_QOS)
-        self.image_sub = self.create_subscription(PoseArray, TOPIC_IMAGE_POINTS, self._on_image, LOOP_QOS)
-        self.js_sub: Any = None
+        self.published = {TOPIC_COMMANDS: 0, TOPIC_CONTROLLER_STATE: 0, TOPIC_DESIRED_POINTS: 0}
+        # inputs: only from the configured peers' publishers (ros/peers.py)
+        self.js_lock = PublisherLock(self, TOPIC_JOINT_STATES, str(v['peers.plant']))
+        self.img_lock = PublisherLock(self, TOPIC_IMAGE_POINTS, str(v['peers.camera']))
+        # the loop's inputs are polled by the node's own loop (ros/polling.py): realtime wakes on joint states only
+        # and takes the images waiting then; lockstep wakes on both
+        self.image_sub = PolledSubscription(self, PoseArray, TOPIC_IMAGE_POINTS,
+                                            LOOP_QOS if self.lockstep else INPUT_QOS)
+        self.js_sub: PolledSubscription | None = None
+        self.inputs = [Input(self.image_sub, self._on_image, wakes=self.lockstep)]
 
         # inputs stored by the callbacks
-        self._js_queue: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self._js_queue: deque[tuple[int, np.ndarray, np.ndarray, int]] = deque()   # stamp, q, v, arrival (ns)
         self._img_queue: deque[tuple[np.ndarray, int | None]] = deque()   # x (V), capture stamp (ns) or None
         self._latest_img: tuple[np.ndarray, int | None] = (self._nan_x, None)
         self._last_js_ns: int | None = None             # stamp of the last accepted joint state
         self._last_img_ns: int | None = None            # capture stamp of the last accepted frame
         self._t0_ns: int | None = None
+        self._arrival = 0                               # monotonic ns when the joint state of the step arrived
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
         # counters (status topic; totals also in controller_state)
@@ -289,25 +299,111 @@ class ControllerNode(Node):
         self._faults_at_status = (0, 0)                 # (rejected, withheld) when the status was last published
         self.steps = 0
         self.last_output: StepOutput | None = None
+        # overruns (realtime): periods without a joint state, inputs older than a period, slow steps
+        self.overruns = {'skipped_periods': 0, 'late_inputs': 0}
+        self.step_time = Histogram(10_000_000)          # ns from the joint state's arrival to the command's publish
+        self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
+        self._overruns_at_status = 0
+        self.failure: str | None = None
+        self._over = False
+        self._t_start = time.monotonic()
+        self.rt = RealtimeSetup()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.status = StatusReporter(self, TOPIC_CONTROLLER_STATUS, 'controller: inputs and commands',
                                      'dual_space_controller', self._status, float(v['status_period']))
         self._setup_markers()
         if not self.lockstep:
-            set_realtime_priority(int(v['realtime.priority']), self.get_logger())
+            self._enter_realtime()
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
         self._check_ready()
 
+    def destroy_node(self) -> None:
+        """Release the polled subscriptions, then the node."""
+        destroy_inputs(self.inputs)
+        super().destroy_node()
+
     # -- start-up -------------------------------------------------------------------------------------------
+    def _enter_realtime(self) -> None:
+        v = self.values
+        try:
+            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
+                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
+                                     lambda text: self.get_logger().error(text))
+        except ValueError as e:
+            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
+        if self.rt.refused:
+            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
+                                      f'({self.rt.refused}); normal scheduling')
+        elif self.rt.priority:
+            self.get_logger().info(f'SCHED_FIFO priority {self.rt.priority} on CPUs {self.rt.cpus}, CPU budget '
+                                   f"{100 * float(v['realtime.cpu_budget']):.0f} %")
+
     def _check_ready(self) -> None:
+        """Start-up gate: take joint states once the named peers (and ``wait_for_nodes``) have subscribed."""
         if self.js_sub is not None:
             return
-        if (self.cmd_pub.get_subscription_count() >= int(self.values['wait_for_subscribers'])
-                and self.state_pub.get_subscription_count() >= int(self.values['wait_for_state_subscribers'])):
-            self.js_sub = self.create_subscription(JointState, TOPIC_JOINT_STATES, self._on_joint_state,
-                                                   LOOP_QOS if self.lockstep else LATEST_QOS)
+        if duplicate_nodes(self):
+            self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
+                            '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+            self._gate.cancel()
+            return
+        v = self.values
+        extra = [str(x) for x in v['wait_for_nodes']]
+        if (self.cmd_pub.get_subscription_count() >= int(v['wait_for_subscribers'])
+                and self.state_pub.get_subscription_count() >= int(v['wait_for_state_subscribers'])
+                and not missing_subscribers(self, TOPIC_COMMANDS, [str(v['peers.plant']), *extra])
+                and not missing_subscribers(self, TOPIC_CONTROLLER_STATE, extra)):
+            self.js_sub = PolledSubscription(self, JointState, TOPIC_JOINT_STATES,
+                                             LOOP_QOS if self.lockstep else INPUT_QOS)
+            self.inputs = [*self.inputs, Input(self.js_sub, self._on_joint_state, wakes=True)]
             self._gate.cancel()
             self.get_logger().info(f'{self.mode}: command topic matched, taking joint states')
+
+    # -- the loop (ros/polling.run_loop): driven by the joint states (and, in lockstep, the images) ------------
+    def next_deadline(self) -> int | None:
+        """No deadlines of its own: the controller answers its inputs."""
+        return None
+
+    def on_deadline(self, now: int) -> None:
+        """Not used (no deadlines)."""
+
+    def finished(self) -> bool:
+        """A start-up failure, or ``max_wall_time`` reached."""
+        limit = float(self.values['max_wall_time'])
+        if limit > 0 and not self._over and time.monotonic() - self._t_start > limit:
+            self._over = True
+            self.get_logger().info(f'max_wall_time = {limit:g} s reached: stopping')
+        return self.failure is not None or self._over
+
+    def run(self, executor: Any) -> int:
+        """Run the loop until shutdown, a start-up failure or ``max_wall_time``; the exit status."""
+        try:
+            run_loop(executor, [self])
+        finally:
+            self.rt.stop()
+        if self.failure is not None:
+            self.get_logger().error(self.failure)
+            print(f'controller: error: {self.failure}', file=sys.stderr, flush=True)
+            return 1
+        return 0
+
+    def close(self) -> None:
+        """End of the process: the statistics file (published counts, overruns, step times)."""
+        path = self.values['stats_file']
+        if not path:
+            return
+        import json
+        from pathlib import Path
+
+        d = {'mode': self.mode, 'steps': self.steps, 'published': self.published, 'overruns': self.overruns,
+             'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
+             'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
+             'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
+             'realtime': self.rt.as_dict()}
+        try:
+            Path(path).write_text(json.dumps(d, indent=1))
+        except OSError as e:
+            self.get_logger().error(f'stats_file = {path!r}: cannot write: {e}')
 
     # -- parameters -----------------------------------------------------------------------------------------
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -352,9 +448,25 @@ class ControllerNode(Node):
                                         f"(> max_stamp_lead = {self.values['max_stamp_lead']:g} s)")
         return None, ''
 
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _reject_joint_state(self, reason: str, text: str) -> None:
+        self.js_rejects[reason] += 1
+        self.get_logger().warning(f'joint state rejected ({self.rejected_joint_states} so far): {reason}: {text}',
+                                  throttle_duration_sec=1.0)
+        self.status.event(LEVEL_WARN)
+
+    def _on_joint_state(self, raw: bytes, info: dict[str, Any]) -> None:
+        t_arrival = time.monotonic_ns()
+        if not self.js_lock.accept(info.get('publication_sequence_number')):
+            self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
+                                     f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
+            return
+        try:
+            msg = cdr.read_joint_state(raw)
+        except cdr.CdrError as e:
+            self._reject_joint_state('malformed', str(e))
+            return
         q, v, reason, text = self.order.check(msg, self._max_v)
-        stamp = stamp_ns(msg.header.stamp)
+        stamp = msg.stamp
         if reason is None:
             reason, text = self._stamp_problem(stamp, self._last_js_ns, strict=True)
         if reason is not None:
@@ -365,16 +477,28 @@ class ControllerNode(Node):
             self.status.event(LEVEL_WARN)
             return
         self.joint_states_received += 1
+        last = self._last_js_ns
+        if not self.lockstep and last is not None and stamp - last > self.dt_ns + self.dt_ns // 2:
+            self.overruns['skipped_periods'] += round((stamp - last) / self.dt_ns) - 1
         self._last_js_ns = stamp
-        self._js_queue.append((stamp, q, v))
+        self._js_queue.append((stamp, q.copy(), v.copy(), t_arrival))
         self._update()
 
-    def _on_image(self, msg: PoseArray) -> None:
-        x = image_values(msg)
-        reason, text = check_image_points(x, self.core.cfg.m, self._max_x)
+    def _on_image(self, raw: bytes, info: dict[str, Any]) -> None:
+        if not self.img_lock.accept(info.get('publication_sequence_number')):
+            self.img_rejects['foreign_publisher'] += 1     # not our camera's: no lockstep slot either
+            self.get_logger().warning(f'image points rejected ({self.rejected_images} so far): from another '
+                                      f'publisher than {self.img_lock.peer}', throttle_duration_sec=1.0)
+            self.status.event(LEVEL_WARN)
+            return
+        try:
+            stamp, frame, x = cdr.read_image_points(raw)
+            reason, text = check_image_points(x, self.core.cfg.m, self._max_x)
+        except cdr.CdrError as e:
+            stamp, frame, x = 0, '', self._nan_x
+            reason, text = 'malformed', str(e)
         # an empty frame_id: the camera has no frame yet (no capture time); see sim_plant.camera_node
-        has_frame = bool(msg.header.frame_id)
-        stamp = stamp_ns(msg.header.stamp)
+        has_frame = bool(frame)
         if reason is None and has_frame:
             reason, text = self._stamp_problem(stamp, self._last_img_ns, strict=False)
         if reason is not None:
@@ -402,7 +526,7 @@ class ControllerNode(Node):
         if self.lockstep:
             dt = self.core.cfg.dt
             while self._js_queue and self._img_queue:
-                stamp, q, v = self._js_queue.popleft()
+                stamp, q, v, _ = self._js_queue.popleft()
                 x, x_ns = self._img_queue.popleft()
                 # times as the offline loop computes them: k * dt (captures happen at control steps)
                 x_stamp = None if x_ns is None else round(x_ns / self.dt_ns) * dt
@@ -413,7 +537,8 @@ class ControllerNode(Node):
                                         'image messages waiting: one input has stopped')
         else:
             while self._js_queue:
-                stamp, q, v = self._js_queue.popleft()
+                stamp, q, v, t_arrival = self._js_queue.popleft()
+                self._arrival = t_arrival
                 if self._t0_ns is None:
                     self._t0_ns = stamp
                 if self._js_timeout_ns:
@@ -458,19 +583,29 @@ class ControllerNode(Node):
         if not (np.isfinite(tau).all() and np.isfinite(new_state.theta_hat).all()):
             self._withhold('non_finite_output', f'tau = {tau.tolist()}, theta_hat = {new_state.theta_hat.tolist()}')
             return
-        self.cmd_pub.publish(self._cmd_writer.fill(tau))
+        self.cmd_pub.publish(self._cmd_writer.fill(tau))    # the command first, then the diagnostics
+        self.published[TOPIC_COMMANDS] += 1
+        age = 0.0
+        if not self.lockstep:
+            age_ns = time.time_ns() - stamp
+            age = age_ns * 1e-9
+            self.step_time.add(time.monotonic_ns() - self._arrival)
+            self.input_age.add(age_ns)
+            if age_ns > self.dt_ns:
+                self.overruns['late_inputs'] += 1
         if publish_state:   # diagnostics: only serialized when someone listens
             if self.state_pub.get_subscription_count():
-                age = 0.0 if self.lockstep else (time.time_ns() - stamp) * 1e-9
                 if self.layout is None or self._state_writer is None:
                     self.layout = StateVector(x, state.theta_hat, out)
-                    self._state_writer = NamedVectorWriter(self.layout.names)
+                    self._state_writer = cdr.NamedVectorWriter(self.layout.names)
                 counters = (self.rejected_joint_states, self.rejected_images, self.withheld['stale_joint_state'],
                             sum(self.withheld.values()), self.last_withheld)
                 self.state_pub.publish(self._state_writer.fill(stamp, self.layout.values(
                     t, x, state, new_state, out, counters, age)))
+                self.published[TOPIC_CONTROLLER_STATE] += 1
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
+                self.published[TOPIC_DESIRED_POINTS] += 1
         if self._path_every and self.steps % self._path_every == 0:
             self._ee_path.append(out.r[:2].tolist())
             self._image_path.append(x[:2].tolist())
@@ -494,18 +629,32 @@ class ControllerNode(Node):
         values |= {f'image.rejected.{k}': n for k, n in self.img_rejects.items()}
         values |= {f'withheld.{k}': n for k, n in self.withheld.items()}
         values['last_withheld'] = self._last_withheld_text
+        values |= {f'overruns.{k}': n for k, n in self.overruns.items()}
+        values['step_time_p99_ms'] = self.step_time.percentile(99)
+        values['input_age_p99_ms'] = self.input_age.percentile(99)
+        values |= self.js_lock.describe() | self.img_lock.describe()
+        values |= {f'published.{t}': n for t, n in self.published.items()}
+        values |= {f'realtime.{k}': v for k, v in self.rt.as_dict().items()}
         out = self.last_output
         if out is not None:
             values |= {'phase': out.phase.name.lower(), 'visible': out.visible}
         last_rejected, last_withheld = self._faults_at_status
+        overruns = sum(self.overruns.values())
+        guard = self.rt.guard.tripped if self.rt.guard is not None else None
         if withheld > last_withheld:
             level = LEVEL_ERROR
             text = f'{withheld - last_withheld} torque commands withheld: {self._last_withheld_text}'
+        elif guard:
+            level, text = LEVEL_ERROR, guard
+        elif overruns > self._overruns_at_status:
+            level, text = LEVEL_WARN, (f'{overruns - self._overruns_at_status} overruns (periods without a joint '
+                                       'state, inputs older than a period)')
         elif rejected > last_rejected:
             level, text = LEVEL_WARN, f'{rejected - last_rejected} input messages rejected'
         else:
             level, text = LEVEL_OK, 'ok'
         self._faults_at_status = (rejected, withheld)
+        self._overruns_at_status = overruns
         return level, text, values
 
     # -- markers (RViz / Foxglove) --------------------------------------------------------------------------

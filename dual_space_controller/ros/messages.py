@@ -142,10 +142,11 @@ class JointOrder:
 
 
 #: Reasons for rejecting a joint state (controller), in the order they are checked.
-JOINT_STATE_REJECTS = ('unknown_joint', 'missing_joint', 'wrong_size', 'non_finite', 'out_of_range',
-                       'stamp_backwards', 'stamp_future')
+JOINT_STATE_REJECTS = ('foreign_publisher', 'malformed', 'unknown_joint', 'missing_joint', 'wrong_size',
+                       'non_finite', 'out_of_range', 'stamp_backwards', 'stamp_future')
 #: Reasons for rejecting an image-points message (controller).
-IMAGE_REJECTS = ('wrong_size', 'non_finite', 'out_of_range', 'stamp_backwards', 'stamp_future')
+IMAGE_REJECTS = ('foreign_publisher', 'malformed', 'wrong_size', 'non_finite', 'out_of_range', 'stamp_backwards',
+                 'stamp_future')
 
 
 def _float_array(values: Any) -> Array:

@@ -31,65 +31,6 @@ Array = NDArray[np.float64]
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Scheduling
-
-
-
-def set_realtime_priority(priority: int, logger: Any) -> bool:
-    """Put every thread of this process (executor and middleware threads) under SCHED_FIFO ``priority``.
-
-    Also sets the timer slack of the calling thread to 1 ns (sleeps end closer to their deadline). Returns
-    False (after a warning) when the system refuses. Linux only.
-    """
-    if priority <= 0:
-        return False
-    try:
-        tids = [int(t) for t in os.listdir('/proc/self/task')]
-        for tid in tids:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as e:
-        logger.warning(f'realtime.priority = {priority}: SCHED_FIFO refused ({e}); normal scheduling')
-        return False
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)   # PR_SET_TIMERSLACK, 1 ns
-    except (OSError, AttributeError):
-        pass
-    logger.info(f'SCHED_FIFO priority {priority} on {len(tids)} threads')
-    return True
-
-
-class ProcessPriority:
-    """Context manager: SCHED_FIFO ``priority`` on every thread of this process, normal scheduling after.
-
-    For a process that only collects (the experiment runner during a realtime run), so that its middleware
-    threads are not starved by the node processes running under SCHED_FIFO. ``priority`` 0: no change.
-    """
-
-    def __init__(self, priority: int) -> None:
-        self.priority = priority
-        self._tids: list[int] = []
-
-    def __enter__(self) -> ProcessPriority:
-        if self.priority > 0:
-            try:
-                for t in os.listdir('/proc/self/task'):
-                    os.sched_setscheduler(int(t), os.SCHED_FIFO, os.sched_param(self.priority))
-                    self._tids.append(int(t))
-            except (OSError, AttributeError):
-                pass
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for tid in [int(t) for t in os.listdir('/proc/self/task')] if self._tids else []:
-            try:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                pass
-
-
-# ---------------------------------------------------------------------------------------------------------
 # Executors and main()
 
 
@@ -107,6 +48,27 @@ def make_executor(kind: str = 'events', context: Any = None) -> Executor:
     if kind == 'single':
         return SingleThreadedExecutor(context=context)
     raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
+
+
+def subscribe_with_info(node: Node, msg_type: Any, topic: str, callback: Callable[[Any, dict[str, Any]], None],
+                        qos: Any, *, raw: bool = True) -> Any:
+    """A subscription whose callback gets ``(message, message_info)`` with either executor.
+
+    rclpy (Jazzy) hands a callback the MessageInfo dict (``source_timestamp``, ``received_timestamp``,
+    ``publication_sequence_number``, ...) when its subscription is of ``CallbackType.WithMessageInfo``; the
+    SingleThreadedExecutor then calls it with two arguments, rclpy's experimental EventsExecutor with one
+    ``(message, info)`` tuple. The wrapper accepts both. ``raw``: the message is the serialized bytes.
+    """
+    from rclpy.subscription import Subscription
+
+    def on_message(msg: Any, info: Any = None) -> None:
+        if info is None and isinstance(msg, tuple) and len(msg) == 2:
+            msg, info = msg
+        callback(msg, info or {})
+
+    sub = node.create_subscription(msg_type, topic, on_message, qos, raw=raw)
+    sub._callback_type = Subscription.CallbackType.WithMessageInfo
+    return sub
 
 
 class RunnableNode(Protocol):
@@ -160,16 +122,38 @@ def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec
     return False
 
 
+#: Environment variable a runner sets to its pid: a child node then dies with it (see :func:`run_node`).
+PARENT_PID_ENV = 'DSC_PARENT_PID'
+
+
+def shutting_down(executor: Executor | None) -> bool:
+    """The process is being stopped (SIGINT/SIGTERM shut the context down)."""
+    return executor is not None and not executor.context.ok()
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
              executor_kind: str = 'events') -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
 
     ``factory()`` builds the node after ``rclpy.init(args)``; its ``executor`` parameter, if it has one,
-    chooses the executor (else ``executor_kind``). A node with a ``run(executor)`` method drives
-    its own loop and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A
-    ConfigError (or another DscError) from the constructor: error log naming the parameter, the same text
-    on stderr, status 1.
+    chooses the executor (else ``executor_kind``). A node with a ``run(executor)`` method drives its own loop
+    and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A ConfigError (or
+    another DscError) from the constructor: error log naming the parameter, the same text on stderr, status 1.
+
+    Ending: SIGINT (Ctrl-C) and SIGTERM shut rclpy's context down; the loop ends, the node is destroyed and the
+    status is 0, without a traceback (an rclpy error raised *because* the context went away while a publish or
+    a take was under way is part of stopping, not a failure). When the environment has ``DSC_PARENT_PID``
+    (set by the experiment runner), the kernel sends SIGTERM when that parent dies (PR_SET_PDEATHSIG), and a
+    child whose parent is already gone exits at once: a run's processes end with it, whatever kills it.
     """
+    parent = os.environ.get(PARENT_PID_ENV)
+    if parent:
+        from dual_space_controller.ros.realtime import die_with_parent
+
+        if not die_with_parent(int(parent)):
+            print(f'{prog or "node"}: error: the runner (pid {parent}) is gone; not starting', file=sys.stderr,
+                  flush=True)
+            return 1
     try:
         rclpy.init(args=list(args) if args is not None else None)
     except Exception as e:   # rcl refuses the arguments (e.g. a parameter file it cannot parse)
@@ -201,7 +185,15 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
             node.get_logger().error(str(e))
             print(f'{prog or node.get_name()}: error: {e}', file=sys.stderr, flush=True)
             status = 1
+        except Exception:
+            if not shutting_down(executor):
+                raise
+    except KeyboardInterrupt:
+        pass
     finally:
+        closer = getattr(node, 'close', None)
+        if callable(closer):
+            closer()
         if executor is not None:
             executor.shutdown()
         if node is not None:

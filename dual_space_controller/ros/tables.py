@@ -10,6 +10,8 @@ nodes declare.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
 
 from dual_space_controller.core.config import CONTROLLER_PARAMS
 from dual_space_controller.core.params import ParamSpec, ParamTable
@@ -39,8 +41,63 @@ def executor_spec() -> ParamSpec:
 def priority_spec() -> ParamSpec:
     """The ``realtime.priority`` parameter of the nodes of the control loop."""
     return ParamSpec('realtime.priority', 'integer', 0, 'realtime: SCHED_FIFO priority of every thread of the '
-                     'process (needs CAP_SYS_NICE; refused: a warning, normal scheduling); 0: normal scheduling',
-                     min=0, max=99, read_only=True)
+                     'process (needs CAP_SYS_NICE; refused: a warning, normal scheduling), under the CPU budget '
+                     '(realtime.cpu_budget); 0: normal scheduling', min=0, max=98, read_only=True)
+
+
+def realtime_specs() -> list[ParamSpec]:
+    """Scheduling of a node of the control loop in realtime mode (see :mod:`dual_space_controller.ros.realtime`)."""
+    return [
+        priority_spec(),
+        ParamSpec('realtime.cpus', 'integer_array', [], 'realtime: CPUs every thread of the process may run on '
+                  '(sched_setaffinity); []: no pinning', min=0, max=1023, length=0, read_only=True),
+        ParamSpec('realtime.cpu_budget', 'double', 0.6, 'realtime with SCHED_FIFO: largest share of one core the '
+                  'process may use over realtime.budget_window; above it every thread goes back to normal '
+                  'scheduling (logged, on the status topic), so a runaway loop cannot take the machine', min=0.05,
+                  max=1.0, read_only=True),
+        ParamSpec('realtime.budget_window', 'double', 0.5, 'window of the CPU budget', 's', min=0.05, max=10.0,
+                  read_only=True),
+    ]
+
+
+def _stats_file_rule(value: Any) -> str | None:
+    """``stats_file``: '' or a path in an existing directory (checked at start-up, not when writing)."""
+    if value and not Path(value).expanduser().resolve().parent.is_dir():
+        return f'the directory {str(Path(value).expanduser().resolve().parent)!r} does not exist'
+    return None
+
+
+def stats_file_spec() -> ParamSpec:
+    """``stats_file``: where a node writes its statistics and published counts as JSON at the end."""
+    return ParamSpec('stats_file', 'string', '', "write the node's statistics (loop, published counts, faults) "
+                     "as JSON here at the end; '': do not write", read_only=True, check=_stats_file_rule)
+
+
+def max_wall_time_spec() -> ParamSpec:
+    """``max_wall_time``: a node's own wall-clock limit (a safety net when its runner cannot stop it)."""
+    return ParamSpec('max_wall_time', 'double', 0.0, 'exit 0 after this much wall-clock time since start-up, '
+                     'whatever happens (a run whose runner is starved or killed still ends); 0: no limit', 's',
+                     min=0.0, read_only=True)
+
+
+def peer_spec(name: str, default: str, what: str) -> ParamSpec:
+    """``peers.<name>``: the fully qualified name of the node this node trusts for ``what``."""
+    return ParamSpec(f'peers.{name}', 'string', default, f'fully qualified name of the node that {what}; messages '
+                     "from another node's publisher are refused and counted once it is known; '': any publisher",
+                     read_only=True, check=_node_name_rule)
+
+
+def _node_name_rule(value: object) -> str | None:
+    if value and not (isinstance(value, str) and value.startswith('/') and ' ' not in value):
+        return "must be '' or a fully qualified node name such as /controller"
+    return None
+
+
+def wait_for_nodes_spec(what: str) -> ParamSpec:
+    """``wait_for_nodes``: further nodes that must subscribe before the node starts (e.g. the recorder)."""
+    return ParamSpec('wait_for_nodes', 'string_array', [], f'fully qualified names of further nodes that must '
+                     f'have subscribed to {what} before the first step (e.g. /recorder), besides the peers', length=0,
+                     read_only=True)
 
 
 def status_period_spec() -> ParamSpec:
@@ -61,7 +118,12 @@ def combine_tables(node_name: str, *tables: ParamTable | Iterable[ParamSpec]) ->
 CONTROLLER_NODE_PARAMS = [
     mode_spec(),
     executor_spec(),
-    priority_spec(),
+    *realtime_specs(),
+    max_wall_time_spec(),
+    peer_spec('plant', '/scara_plant', 'publishes /joint_states'),
+    peer_spec('camera', '/psd_camera', 'publishes the image points'),
+    wait_for_nodes_spec('the command and controller_state topics'),
+    stats_file_spec(),
     ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the command topic must have before '
               'the controller takes joint states', min=0, read_only=True),
     ParamSpec('wait_for_state_subscribers', 'integer', 0, 'matched subscriptions the controller_state topic '

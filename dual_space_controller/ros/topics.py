@@ -48,6 +48,10 @@ DIAGNOSTICS_QOS = LOOP_QOS
 #: keep-last 1, so a consumer that fell behind acts on the newest sample instead of working through a backlog.
 LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+#: Realtime, the inputs a node's own loop takes (ros/polling.py): reliable, keep-last 100. The loop takes every
+#: message waiting and acts on the newest; the depth bounds what a loop that fell behind has to take.
+INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 #: Status topics and the static markers: reliable, transient local, depth 1 (a late subscriber, e.g. RViz or

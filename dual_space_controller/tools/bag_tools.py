@@ -67,7 +67,8 @@ from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros import messages as ros_messages
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.ros.tables import MODES
-from dual_space_controller.tools.experiment import ChildSpec, Recording, _field_slices, _step_output, build_table
+from dual_space_controller.tools.experiment import Recording, _field_slices, _step_output, build_table
+from dual_space_controller.tools.harness import ChildSpec
 
 Array = NDArray[np.float64]
 
@@ -107,7 +108,7 @@ def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PA
             '-p', f'output:={Path(bag_dir)}', '-p', f'topics:=[{",".join(topics)}]',
             '-p', f'discovery_period:={float(discovery_period)!r}',
             '-p', f'max_chunk_duration:={float(max_chunk_duration)!r}']
-    return ChildSpec(name, argv, subscribes=True)
+    return ChildSpec(name, argv, subscribes=True, node=f'/{name}')
 
 
 def _strict_json(obj: Any) -> Any:

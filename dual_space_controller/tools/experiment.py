@@ -34,151 +34,46 @@ Exit status 0 on success, 1 on any error, 2 on bad usage.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import itertools
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.graph import (
+    COLLECT_LOCKSTEP,
+    COLLECT_REALTIME,
+    REALTIME_PRIORITY,
+    RECORDER_NICE,
+    cpu_layout,
+    node_params,
+    node_specs,
+    ros_args,
+    time_limit,
+)
+from dual_space_controller.tools.harness import (
+    STOP_TIMEOUT,
+    Child,
+    ChildSpec,
+    Interruption,
+    child_env,
+    fifo,
+    start_child,
+    stop_all,
+    supervise,
+)
+from dual_space_controller.tools.metrics import compute_metrics
 from dual_space_controller.tools.scenario import Scenario, load_scenario
-
-#: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
-STOP_TIMEOUT = 5.0
-
-#: Realtime mode: SCHED_FIFO priority of the node processes (the machine's 2 cores are shared; see the report).
-REALTIME_PRIORITY = 20
-
-PLANT_MODULE = 'sim_plant.plant_node'
-CAMERA_MODULE = 'sim_plant.camera_node'
-CONTROLLER_MODULE = 'dual_space_controller.ros.controller_node'
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Child processes
-
-
-@dataclass
-class ChildSpec:
-    """A process of the run: a name (log file ``<name>.log``) and its argv."""
-
-    name: str
-    argv: list[str]
-    subscribes: bool = False    #: subscribes to the loop topics (counted in wait_for_subscribers)
-
-
-@dataclass
-class Child:
-    """A running child process."""
-
-    spec: ChildSpec
-    proc: subprocess.Popen[bytes]
-    log: IO[bytes]
-    signals: list[str] = field(default_factory=list)
-
-    @property
-    def name(self) -> str:
-        """The child's name."""
-        return self.spec.name
-
-    def stop(self, timeout: float = STOP_TIMEOUT) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL (each after ``timeout`` s); the exit status."""
-        for sig, name in ((signal.SIGINT, 'SIGINT'), (signal.SIGTERM, 'SIGTERM'), (signal.SIGKILL, 'SIGKILL')):
-            if self.proc.poll() is not None:
-                break
-            self.signals.append(name)
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                continue
-        rc = self.proc.wait()
-        self.log.close()
-        return rc
-
-
-def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment of a node process: loopback-only DDS (always), this package importable."""
-    env = dict(os.environ if base is None else base)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['PYTHONUNBUFFERED'] = '1'
-    root = str(Path(__file__).resolve().parents[2])
-    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
-    if root not in paths:
-        env['PYTHONPATH'] = os.pathsep.join([root, *paths])
-    prefixes = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    if sys.prefix not in prefixes:     # the pip-installed ROS 2 message packages (ament index) live here
-        env['AMENT_PREFIX_PATH'] = os.pathsep.join([*prefixes, sys.prefix])
-    return env
-
-
-def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
-    """``--ros-args --params-file F ... -p name:=value ...``."""
-    out = ['--ros-args']
-    for f in files:
-        out += ['--params-file', str(f)]
-    for k, v in params.items():
-        text = ('true' if v else 'false') if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
-        out += ['-p', f'{k}:={text}']
-    return out
-
-
-def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[str] | None = None,
-                priority: int = 0, executor: str = 'events') -> dict[str, dict[str, Any]]:
-    """The per-node ``-p`` overrides of a run (``priority``: realtime SCHED_FIFO priority, 0: none).
-
-    ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
-    default, the mode's), and ``extra`` subscribers of every loop topic (e.g. a recorder process).
-    """
-    c = set(collect if collect is not None else (COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME))
-    plant_subs = 1 + extra + int('joint_states' in c and 'marker' in c)
-    out = {
-        'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': plant_subs},
-        'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('image_points' in c)},
-        'controller': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('commands' in c),
-                       # + the plant's latency probe in realtime
-                       'wait_for_state_subscribers': extra + int('controller_state' in c) + int(mode == 'realtime')},
-    }
-    if priority:
-        for p in out.values():
-            p['realtime.priority'] = priority
-    if mode == 'realtime':
-        out['scara_plant']['realtime.measure_latency'] = True
-    if executor != 'events':
-        for p in out.values():
-            p['executor'] = executor
-    return out
-
-
-def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
-               collect: Sequence[str] | None = None, priority: int = 0, executor: str = 'events') -> list[ChildSpec]:
-    """The three node processes of a run (plant last in the list: it starts the loop)."""
-    p = node_params(mode, duration, extra, collect, priority, executor)
-    py = [sys.executable, '-m']
-    return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
-            ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
-            ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]
-
-
-def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str]) -> Child:
-    """Start one child with stdout and stderr into ``run_dir/<name>.log``."""
-    log = open(run_dir / f'{spec.name}.log', 'wb')
-    proc = subprocess.Popen(spec.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            env=dict(env))
-    return Child(spec, proc, log)
-
 
 # ---------------------------------------------------------------------------------------------------------
 # Collector and the time series
@@ -235,12 +130,6 @@ class Recording:
             self.states.append((ros_messages.stamp_ns(sm.header.stamp), np.array(sm.position)))
         self.commands = [np.array(deserialize_message(b, Float64MultiArray).data)
                          for b in raw.get(ros_topics.TOPIC_COMMANDS, [])]
-
-
-#: What the collector subscribes to: every loop topic (lockstep), the three the time series needs (realtime:
-#: fewer deliveries per period on a 2-core machine; x and tau come from controller_state).
-COLLECT_LOCKSTEP = ('joint_states', 'marker', 'image_points', 'controller_state', 'commands')
-COLLECT_REALTIME = ('joint_states', 'marker', 'controller_state')
 
 
 #: The collector's subscriptions: reliable and deep (10 s at 1 kHz), so a briefly starved collector catches up.
@@ -384,134 +273,145 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
 
 @dataclass
 class ExperimentResult:
-    """A finished run on the graph."""
+    """A finished (or interrupted) run on the graph."""
 
     status: int
     table: dict[str, np.ndarray] | None
     metrics: dict[str, Any] | None
     meta: dict[str, Any] | None
-    recording: Recording
+    recording: Recording | None
     children: dict[str, int]
     errors: list[str]
     wall_time: float
-
-
-def _time_limit(mode: str, duration: float) -> float:
-    """Longest wall time the plant may take (lockstep: at >= 0.05x real time; plus start-up)."""
-    return 60.0 + (duration * 1.5 if mode == 'realtime' else duration * 20.0)
+    interrupted: str | None = None                 #: the signal that stopped the run, if one did
+    nodes: dict[str, Any] = field(default_factory=dict)   #: each node's stats file (published counts, loop)
 
 
 def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, in_process: bool = False,
                    extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
-                   priority: int = REALTIME_PRIORITY, log: Any = None) -> ExperimentResult:
-    """Run the three nodes (processes, or in-process) with the collector; return what was recorded.
+                   priority: int = REALTIME_PRIORITY, log: Any = None, collect: bool = True,
+                   interruption: Interruption | None = None) -> ExperimentResult:
+    """Run the three nodes (processes, or in-process) with ``extra`` children; return what was recorded.
 
-    ``priority``: SCHED_FIFO priority of the node processes in realtime mode (not in-process, where it would
-    apply to this process; 0: normal scheduling).
+    ``collect``: an in-process collector records what the nodes publish and the table is built from it (else
+    the caller reads the recording of an ``extra`` recorder: nothing grows in this process's memory, and this
+    process does not run rclpy at all, so in realtime it supervises under SCHED_FIFO above the nodes, where
+    nothing can starve it). ``priority``: SCHED_FIFO priority of the node processes in realtime mode (0: normal
+    scheduling; not in-process, where it would apply to this process). ``interruption``: SIGINT/SIGTERM of the
+    caller end the run early (the children are stopped; ``interrupted`` says which signal).
     """
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.utilities import try_shutdown
-
-    from dual_space_controller.ros.process import ProcessPriority, make_executor
-
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # this process runs ROS 2 code too
-    files = list(scn.files)
-    ctx = Context()
-    init_args = ros_args(files, {}) if in_process else []
-    rclpy.init(args=['experiment', *init_args], context=ctx)
-    executor = make_executor('events', context=ctx)
-    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
-    executor.add_node(collector)
-    children: list[Child] = []
-    statuses: dict[str, int] = {}
-    errors: list[str] = []
-    nodes: list[Any] = []
-    stats_file = run_dir / 'plant_stats.json'
-    if stats_file.exists():
-        stats_file.unlink()
+    realtime = mode == 'realtime'
+    for f in run_dir.glob('*_stats.json'):
+        f.unlink()
     t_start = time.monotonic()
-    stack = contextlib.ExitStack()
-    try:
-        subscribers = sum(1 for s in extra if s.subscribes)
-        if in_process:
-            nodes = _in_process_nodes(ctx, mode, duration, subscribers, stats_file)
-            for n in nodes:
-                executor.add_node(n)
-            plant = nodes[-1]
-            status = plant.run(executor)
-            statuses = {'scara_plant': status}
-            if status != 0:
-                errors.append(f'scara_plant: {plant.failure or "failed"}')
-        else:
+    limit = time_limit(mode, duration)
+    errors: list[str] = []
+    statuses: dict[str, int] = {}
+    collector: Any = None
+    if in_process:
+        collector, statuses, errors = _run_in_process(scn, mode, duration, run_dir, extra)
+    else:
+        loop_cpus, other_cpus = cpu_layout() if realtime else ([], [])
+        subscribers = [s for s in extra if s.subscribes]
+        for s in subscribers:
+            if realtime:
+                s.nice = RECORDER_NICE if s.nice is None else s.nice
+                s.cpus = s.cpus or other_cpus
+        specs = [*extra, *node_specs(list(scn.files), mode, duration, len(subscribers),
+                                     None if collect else (), priority if realtime else 0,
+                                     wait_for_nodes=[s.node for s in subscribers if s.node], loop_cpus=loop_cpus,
+                                     stats_dir=run_dir, max_wall_time=limit + 2 * STOP_TIMEOUT)]
+        children: list[Child] = []
+        ctx: Any = None
+        executor: Any = None
+        if collect:
+            ctx, executor, collector = _start_collector(mode)
+        try:
             environment = child_env(env)
-            specs = [*extra, *node_specs(files, mode, duration, subscribers,
-                                         priority=priority if mode == 'realtime' else 0)]
-            specs[-1].argv += ['-p', f'stats_file:={stats_file}']
             for spec in specs:
                 children.append(start_child(spec, run_dir, environment))
-            plant_child = children[-1]
-            # realtime with SCHED_FIFO nodes: the collector's threads too (same priority), else they starve
-            stack.enter_context(ProcessPriority(priority if mode == 'realtime' else 0))
-            limit = time.monotonic() + _time_limit(mode, duration)
-            while True:
-                next_check = time.monotonic() + 0.05    # serve messages in bursts, look at the children at 20 Hz
-                while time.monotonic() < next_check:
-                    executor.spin_once(timeout_sec=0.05)
-                if plant_child.proc.poll() is not None:
-                    break
-                dead = [c for c in children[:-1] if c.proc.poll() is not None]
-                if dead:
-                    errors.append(f'{dead[0].name} exited early with status {dead[0].proc.returncode} '
-                                  f'(see {run_dir / (dead[0].name + ".log")})')
-                    break
-                if time.monotonic() > limit:
-                    errors.append(f'scara_plant did not finish within {_time_limit(mode, duration):.0f} s')
-                    break
-        _drain(executor, collector.rec)
-    finally:
-        stack.close()
-        for c in reversed(children):
-            statuses[c.name] = c.stop()
-            if c.signals[1:]:
-                errors.append(f'{c.name} needed {", ".join(c.signals)} to stop')
-        for n in nodes:
-            executor.remove_node(n)
-            n.destroy_node()
-        executor.remove_node(collector)
-        collector.destroy_node()
-        executor.shutdown()
-        try_shutdown(context=ctx)
+            between = None if executor is None else (lambda: _spin_for(executor, 0.05))
+            if other_cpus and not collect:
+                os.sched_setaffinity(0, set(other_cpus))
+            # realtime and not collecting: supervise above the nodes (this thread only sleeps and waits)
+            with fifo(min(priority + 10, 98) if realtime and priority and not collect else 0):
+                errors += supervise(children, children[-1], limit, interruption, between=between)
+                if executor is not None:
+                    _drain(executor, collector.rec)
+                statuses = stop_all(children)       # the nodes, then the recorders: before dropping priority
+            for c in children:
+                if c.signals[1:]:
+                    errors.append(f'{c.name} needed {", ".join(c.signals)} to stop')
+        finally:
+            for c in children:
+                if c.proc.poll() is None:
+                    statuses[c.name] = c.stop()
+            if executor is not None:
+                _stop_collector(ctx, executor, collector)
     wall = time.monotonic() - t_start
+    interrupted = interruption.signal if interruption is not None else None
     for name, rc in statuses.items():
-        if rc != 0:
+        if rc != 0 and not (interrupted and rc in (-2, -15, 130)):
             errors.append(f'{name} exited with status {rc}' + ('' if in_process else
                                                               f' (see {run_dir / (name + ".log")})'))
-    rec = collector.rec
-    rec.decode(list(scn.controller['joint_names']))
+    nodes = {f.name[:-len('_stats.json')]: json.loads(f.read_text()) for f in sorted(run_dir.glob('*_stats.json'))}
+    rec = collector.rec if collector is not None else None
     table = metrics = meta = None
-    if not errors:
-        from dual_space_controller.tools.metrics import compute_metrics
-
+    if rec is not None and not errors:
+        rec.decode(list(scn.controller['joint_names']))
         try:
             table, meta = build_table(rec, scn, mode)
             metrics = compute_metrics(table, meta)
         except DscError as e:
             errors.append(str(e))
+    if metrics is not None and rec is not None:
+        metrics['messages'] = {'joint_states': len(rec.joint_states), 'image_points': len(rec.images),
+                               'controller_state': len(rec.states), 'commands': len(rec.commands)}
     if metrics is not None:
         metrics['mode'] = mode
         metrics['in_process'] = in_process
         metrics['wall_time_s'] = wall
         metrics['steps_per_second'] = metrics['steps'] / wall
-        metrics['messages'] = {'joint_states': len(rec.joint_states), 'image_points': len(rec.images),
-                               'controller_state': len(rec.states), 'commands': len(rec.commands)}
-        if stats_file.exists():
-            metrics['plant_loop'] = json.loads(stats_file.read_text())
+        if 'scara_plant' in nodes:
+            metrics['plant_loop'] = nodes['scara_plant']
     for text in errors:
         say(f'error: {text}')
-    return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall)
+    return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall, interrupted,
+                            nodes)
+
+
+def _start_collector(mode: str) -> tuple[Any, Any, Any]:
+    """An rclpy context, executor and collector node in this process."""
+    import rclpy
+    from rclpy.context import Context
+
+    from dual_space_controller.ros.process import make_executor
+
+    ctx = Context()
+    rclpy.init(args=['experiment'], context=ctx)
+    executor = make_executor('events', context=ctx)
+    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
+    executor.add_node(collector)
+    return ctx, executor, collector
+
+
+def _stop_collector(ctx: Any, executor: Any, collector: Any) -> None:
+    from rclpy.utilities import try_shutdown
+
+    executor.remove_node(collector)
+    collector.destroy_node()
+    executor.shutdown()
+    try_shutdown(context=ctx)
+
+
+def _spin_for(executor: Any, seconds: float) -> None:
+    """Serve messages in a burst of ``seconds`` (the supervision loop looks at the children in between)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
 
 def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0) -> None:
@@ -523,6 +423,44 @@ def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0
         executor.spin_once(timeout_sec=0.02)
         if count() != last:
             last, last_t = count(), time.monotonic()
+
+
+def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
+                    extra: Sequence[ChildSpec]) -> tuple[Any, dict[str, int], list[str]]:
+    """Controller, camera and plant on one executor in this process, with the collector."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.utilities import try_shutdown
+
+    from dual_space_controller.ros.process import make_executor
+
+    ctx = Context()
+    rclpy.init(args=['experiment', *ros_args(list(scn.files), {})], context=ctx)
+    executor = make_executor('events', context=ctx)
+    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
+    executor.add_node(collector)
+    nodes: list[Any] = []
+    errors: list[str] = []
+    status = 1
+    try:
+        nodes = _in_process_nodes(ctx, mode, duration, sum(1 for s in extra if s.subscribes),
+                                  run_dir / 'scara_plant_stats.json')
+        for n in nodes:
+            executor.add_node(n)
+        plant = nodes[-1]
+        status = plant.run(executor)
+        if status != 0:
+            errors.append(f'scara_plant: {plant.failure or "failed"}')
+        _drain(executor, collector.rec)
+    finally:
+        for n in nodes:
+            executor.remove_node(n)
+            n.destroy_node()
+        executor.remove_node(collector)
+        collector.destroy_node()
+        executor.shutdown()
+        try_shutdown(context=ctx)
+    return collector, {'scara_plant': status}, errors
 
 
 def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, stats_file: Path) -> list[Any]:
@@ -574,11 +512,33 @@ def build_parser() -> argparse.ArgumentParser:
                          'bags/<scenario>-<mode>-<timestamp>); the report is computed from the bag')
     ap.add_argument('--no-record', action='store_true',
                     help='do not record (the report then comes from the in-process collector)')
+    ap.add_argument('--accept-incomplete', action='store_true',
+                    help='exit 0 even when the bag lacks messages the nodes published (the report says so)')
     return ap
 
 
+def scenario_meta(scn: Scenario) -> dict[str, Any]:
+    """The report's meta of a scenario (theta_true from the plant's inertial parameters), without a recording."""
+    from dual_space_controller.core.config import build_config
+    from dual_space_controller.core.controller import DualSpaceController
+    from dual_space_controller.tools.metrics import run_meta
+    from sim_plant.plant import ScaraPlant
+
+    ctrl = DualSpaceController(build_config(scn.controller))
+    try:
+        theta_true = ctrl.reg.base_from_inertial(ScaraPlant.from_params(scn.plant).true_inertial_parameters())
+    except ValueError:
+        theta_true = np.full(ctrl.n_theta, np.nan)
+    return run_meta(scn, theta_true)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``experiment`` executable."""
+    """Entry point of the ``experiment`` executable.
+
+    Exit status: 0 on success; 1 on any error (a node failed, the recording is incomplete without
+    ``--accept-incomplete``, the bag cannot be reported); 130 when interrupted by SIGINT or SIGTERM (after the
+    children are stopped, the bag is closed with the run's meta and the report of what ran is written).
+    """
     args = build_parser().parse_args(argv)
     from dual_space_controller.tools.report import write_report
 
@@ -608,60 +568,156 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         bag.parent.mkdir(parents=True, exist_ok=True)
         extra.append(recorder_spec(bag))
-    try:
-        res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
-                             priority=args.priority, extra=extra)
-    except (DscError, ValueError, OSError) as e:
-        print(f'experiment: error: {e}', file=sys.stderr)
-        return 1
-    if res.status != 0 or res.table is None or res.metrics is None or res.meta is None:
-        return 1
-    table, metrics, meta = res.table, res.metrics, res.meta
-    if record:
+    with Interruption() as interruption:
         try:
-            table, metrics, meta = report_from_bag(bag, scn, args.mode, res)
+            res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
+                                 priority=args.priority, extra=extra, collect=not record,
+                                 interruption=interruption)
         except (DscError, ValueError, OSError) as e:
-            print(f'experiment: error: the recording {bag} cannot be reported: {e}', file=sys.stderr)
+            print(f'experiment: error: {e}', file=sys.stderr)
             return 1
-    paths = write_report(out, table, metrics, meta, plots=not args.no_plots)
+        interrupted = res.interrupted or interruption.signal
+        if interrupted:
+            print('experiment: interrupted', file=sys.stderr, flush=True)
+        if res.status != 0 and not interrupted:
+            return 1
+        if record:
+            try:
+                table, metrics, meta = report_from_bag(bag, scn, args.mode, res)
+            except (DscError, ValueError, OSError) as e:
+                print(f'experiment: error: the recording {bag} cannot be reported: {e}', file=sys.stderr)
+                return 130 if interrupted else 1
+        elif res.table is None or res.metrics is None or res.meta is None:
+            return 130 if interrupted else 1
+        else:
+            table, metrics, meta = res.table, res.metrics, res.meta
+        if interrupted:
+            meta = dict(meta) | {'notes': [*meta.get('notes', []), f'interrupted by {interrupted}']}
+        paths = write_report(out, table, metrics, meta, plots=not args.no_plots)
     m = metrics
     rt = m.get('plant_loop')
     rt_info = ''
     if rt and args.mode == 'realtime':
-        rt_info = (f", state-to-command latency median {rt['latency_median_ms']} ms, p99 {rt['latency_p99_ms']} ms, "
-                   f"missed periods {rt['missed_share']}")
+        rt_info = (f", state-to-command latency median {_ms(rt.get('latency_median_ms'))}, p99 "
+                   f"{_ms(rt.get('latency_p99_ms'))}, missed periods {_share(rt.get('missed_share'))}, commands "
+                   f"missing at a deadline {_share(rt.get('missing_command_share'))}")
+    rec_info = ''
+    complete = m.get('recording')
+    if complete is not None:
+        rec_info = ', ' + complete['summary']
     print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
-          f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){rt_info} "
-          f"-> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
+          f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){rt_info}"
+          f"{rec_info} -> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
+    if interrupted:
+        return 130
+    if complete is not None and not complete['complete'] and not args.accept_incomplete:
+        print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
+              'accept it)', file=sys.stderr)
+        return 1
     return 0
+
+
+def _ms(x: float | None) -> str:
+    return 'n/a' if x is None else f'{x:.3f} ms'
+
+
+def _share(x: float | None) -> str:
+    return 'n/a' if x is None else f'{100 * x:.2f} %'
 
 
 def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
                     ) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
     """Store the run's meta in the bag, then compute the time series and metrics from the bag itself.
 
-    The collector's table is kept as a cross-check: ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder
-    got every message the collector got) over the columns both have.
+    The recording is checked against what the nodes say they published (:func:`recording_completeness`):
+    ``metrics['recording']``. When the run also had a collector, its table is kept as a cross-check:
+    ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder got every message the collector got).
     """
     from dual_space_controller.tools.bag_tools import bag_to_run, write_run_meta
-    from dual_space_controller.tools.metrics import compute_metrics
 
-    assert res.meta is not None and res.metrics is not None and res.table is not None  # checked by the caller
-    write_run_meta(bag, res.meta, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)
+    meta0 = res.meta if res.meta is not None else scenario_meta(scn)
+    write_run_meta(bag, meta0, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)
     table, meta = bag_to_run(bag)
     metrics = compute_metrics(table, meta)
-    for key in ('mode', 'in_process', 'wall_time_s', 'steps_per_second', 'plant_loop'):
-        if key in res.metrics:
+    recording = recording_completeness(bag, res.nodes)
+    metrics['recording'] = recording
+    if not recording['complete']:
+        meta = dict(meta) | {'notes': [*meta.get('notes', []), f"incomplete recording: {recording['summary']}"]}
+    for key in ('mode', 'in_process', 'steps_per_second', 'plant_loop'):
+        if res.metrics is not None and key in res.metrics:
             metrics[key] = res.metrics[key]
+    metrics['wall_time_s'] = res.wall_time
+    metrics['steps_per_second'] = metrics['steps'] / res.wall_time if res.wall_time > 0 else None
+    if 'scara_plant' in res.nodes:
+        metrics['plant_loop'] = res.nodes['scara_plant']
+    metrics['nodes'] = res.nodes
     metrics['bag'] = str(bag)
-    metrics['messages_collected'] = res.metrics.get('messages')
-    n = min(table['t'].shape[0], res.table['t'].shape[0])
-    diffs = [float(np.nanmax(np.abs(table[c][:n] - res.table[c][:n])))
-             for c in table if c in res.table and np.isfinite(table[c][:n]).any()]
-    metrics['bag_vs_collector_rows'] = [int(table['t'].shape[0]), int(res.table['t'].shape[0])]
-    metrics['bag_vs_collector_max_abs_diff'] = max(diffs) if diffs else None
+    if res.table is not None and res.metrics is not None:
+        metrics['messages_collected'] = res.metrics.get('messages')
+        n = min(table['t'].shape[0], res.table['t'].shape[0])
+        diffs = [float(np.nanmax(np.abs(table[c][:n] - res.table[c][:n])))
+                 for c in table if c in res.table and np.isfinite(table[c][:n]).any()]
+        metrics['bag_vs_collector_rows'] = [int(table['t'].shape[0]), int(res.table['t'].shape[0])]
+        metrics['bag_vs_collector_max_abs_diff'] = max(diffs) if diffs else None
     return table, metrics, meta
+
+
+def recording_completeness(bag: Path, nodes: Mapping[str, Any]) -> dict[str, Any]:
+    """Is every message the nodes published in the bag, in order? (judged by the publishers' own counts).
+
+    ``nodes``: the nodes' stats files (``published``: topic -> count). Returns per-topic published / recorded
+    counts, the joint-state stamp gaps beside the plant's skipped periods, how many messages were written with
+    a log time before an earlier one (``mcap doctor``'s warning), ``complete`` and a one-line ``summary``.
+    """
+    from mcap.reader import make_reader
+
+    from dual_space_controller.bag.reader import BagReader
+    from dual_space_controller.ros import cdr
+    from dual_space_controller.ros.topics import TOPIC_JOINT_STATES
+
+    published: dict[str, int] = {}
+    for stats in nodes.values():
+        for topic, n in (stats.get('published') or {}).items():
+            if n:
+                published[topic] = published.get(topic, 0) + int(n)
+    recorded: dict[str, int] = {}
+    backwards = 0
+    stamps: list[int] = []
+    with BagReader(bag) as reader:
+        files = reader.files
+    for f in files:
+        with open(f, 'rb') as fh:
+            last = -1
+            chan_topic: dict[int, str] = {}
+            for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+                chan_topic[channel.id] = channel.topic
+                recorded[channel.topic] = recorded.get(channel.topic, 0) + 1
+                if message.log_time < last:
+                    backwards += 1
+                last = max(last, message.log_time)
+                if channel.topic == TOPIC_JOINT_STATES:
+                    stamps.append(cdr.read_stamp(message.data))
+    per_topic = {t: {'published': n, 'recorded': recorded.get(t, 0)} for t, n in sorted(published.items())}
+    missing = {t: v['published'] - v['recorded'] for t, v in per_topic.items() if v['recorded'] < v['published']}
+    gaps = 0
+    if len(stamps) > 1:
+        d = np.diff(np.sort(np.array(stamps, dtype=np.int64))).astype(np.float64)
+        step = float(np.median(d))
+        gaps = int(np.sum(np.maximum(np.round(d / step) - 1.0, 0.0))) if step > 0 else 0
+    skipped = int((nodes.get('scara_plant') or {}).get('skipped_periods') or 0)
+    total_pub = sum(published.values())
+    total_missing = sum(missing.values())
+    complete = bool(published) and not missing and backwards == 0 and gaps <= skipped
+    if not published:
+        summary = 'no publisher counts (the nodes wrote no stats files): completeness unknown'
+    else:
+        summary = (f'recorded {total_pub - total_missing} of {total_pub} published messages'
+                   + (f" (missing: {', '.join(f'{t} {n}' for t, n in missing.items())})" if missing else '')
+                   + f'; joint-state stamp gaps {gaps} (plant skipped {skipped} periods)'
+                   + (f'; {backwards} messages out of log-time order' if backwards else ''))
+    return {'complete': complete, 'summary': summary, 'topics': per_topic, 'missing': missing,
+            'stamp_gaps': gaps, 'plant_skipped_periods': skipped, 'log_time_backwards': backwards}
 
 
 if __name__ == '__main__':

@@ -46,6 +46,8 @@ from typing import Any
 import numpy as np
 
 from dual_space_controller.core.params import ParamSpec, ParamTable, write_param_file
+from dual_space_controller.ros import realtime
+from dual_space_controller.tools import graph, harness
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 # ---------------------------------------------------------------------------------------------------------
@@ -240,7 +242,7 @@ def _lockstep(res: CaseResult, scenario: str, duration: float, run_dir: Path,
               f'peak {_torque_text(peak.tolist())}, limit {limit.tolist()}')
     res.figures['peak torque'] = _torque_text(peak.tolist())
     rec = exp.recording
-    if rec.state_names:
+    if rec is not None and rec.state_names:
         last = rec.states[-1][1]
         idx = {n: i for i, n in enumerate(rec.state_names)}
         rejected = int(last[idx['rejected_joint_states']] + last[idx['rejected_images']])
@@ -444,7 +446,7 @@ class Graph:
         rclpy.init(args=['faults'], context=self.ctx)
         try:
             self.executor = ros_process.make_executor('events', context=self.ctx)
-            self.collector = ex.make_collector(self.ctx, ex.COLLECT_REALTIME)
+            self.collector = ex.make_collector(self.ctx, graph.COLLECT_REALTIME)
             self._rec = self.collector.rec
             self.monitor = Node('fault_monitor', context=self.ctx)
             self._status_subs = []
@@ -460,15 +462,23 @@ class Graph:
                                                                           ros_topics.STATUS_QOS))
             for n in (self.collector, self.monitor):
                 self.executor.add_node(n)
-            self._priority = ros_process.ProcessPriority(ex.REALTIME_PRIORITY)
-            self.env = ex.child_env()
+            # the loop's nodes on their CPU at SCHED_FIFO, this collector on the others at nice -10
+            loop_cpus, other_cpus = graph.cpu_layout()
+            if other_cpus:
+                os.sched_setaffinity(0, set(other_cpus))
+                for tid in realtime.thread_ids():
+                    with contextlib.suppress(OSError):
+                        os.sched_setaffinity(tid, set(other_cpus))
+            realtime.set_nice(graph.RECORDER_NICE)
+            self.env = harness.child_env()
             stats = self.run_dir / 'plant_stats.json'
-            self.specs = {s.name: s for s in ex.node_specs(list(self.scn.files), 'realtime', self.duration,
-                                                              priority=ex.REALTIME_PRIORITY)}
+            self.specs = {s.name: s for s in graph.node_specs(list(self.scn.files), 'realtime', self.duration,
+                                                                priority=graph.REALTIME_PRIORITY,
+                                                                loop_cpus=loop_cpus,
+                                                                max_wall_time=self.duration + 60.0)}
             self.specs['scara_plant'].argv += ['-p', f'stats_file:={stats}']
             for name in ('controller', 'psd_camera', 'scara_plant'):   # the plant last: it starts the loop
-                self.children[name] = ex.start_child(self.specs[name], self.run_dir, self.env)
-            self._priority.__enter__()
+                self.children[name] = harness.start_child(self.specs[name], self.run_dir, self.env)
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -480,9 +490,6 @@ class Graph:
         for name, child in list(self.children.items()):
             self.finished.append((child.name, child.stop()))
             del self.children[name]
-        priority = getattr(self, '_priority', None)
-        if priority is not None:
-            priority.__exit__()
         executor = getattr(self, 'executor', None)
         for n in (getattr(self, 'collector', None), getattr(self, 'monitor', None)):
             if n is not None:
@@ -583,12 +590,10 @@ class Graph:
 
     def restart(self, name: str) -> int:
         """Start a node again with the same arguments (log ``<name>-restart<k>.log``); the system time (ns)."""
-        from dual_space_controller.tools import experiment as ex
-
         k = self._restarts[name] = self._restarts.get(name, 0) + 1
-        spec = ex.ChildSpec(f'{name}-restart{k}', self.specs[name].argv)
+        spec = harness.ChildSpec(f'{name}-restart{k}', self.specs[name].argv)
         t = time.time_ns()
-        self.children[name] = ex.start_child(spec, self.run_dir, self.env)
+        self.children[name] = harness.start_child(spec, self.run_dir, self.env)
         return t
 
     def stop(self) -> dict[str, int]:
@@ -1017,8 +1022,6 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     kept-last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque
     within the limit); after the flood the arm tracks again below 1.3 mV.
     """
-    from dual_space_controller.tools import experiment as ex
-
     res = CaseResult('rogue_publisher')
     counts_file = run_dir / 'rogue_counts.json'
     with Graph('line', run_dir) as g:
@@ -1027,8 +1030,8 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
             g.stop()
             g.common_checks(res)
             return res
-        rogue = ex.start_child(ex.ChildSpec('rogue', [sys.executable, '-m', 'dual_space_controller.tools.faults',
-                                                     'rogue',
+        rogue_argv = [sys.executable, '-m', 'dual_space_controller.tools.faults', 'rogue']
+        rogue = harness.start_child(harness.ChildSpec('rogue', [*rogue_argv,
                                                       '--counts', str(counts_file)]), run_dir, g.env)
         try:
             g.spin_until(lambda: rogue.proc.poll() is not None, 60.0)
@@ -1233,13 +1236,12 @@ def parameter_files(run_dir: Path) -> CaseResult:
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
-    from dual_space_controller.tools import experiment as ex
     from dual_space_controller.tools.scenario import scenario_files
 
     res = CaseResult('parameter_files')
     run_dir.mkdir(parents=True, exist_ok=True)
     tables = node_tables()
-    env = ex.child_env()
+    env = harness.child_env()
     base = scenario_files('line')
     procs = []
     try:

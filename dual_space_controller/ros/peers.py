@@ -1,0 +1,130 @@
+# mypy: allow-untyped-calls
+"""One graph per run: named peers, publisher locks, duplicate nodes (application level, no DDS security).
+
+A run is one graph: the plant must apply the commands of *its* controller only, the controller must act on *its*
+plant's joint states and camera's image points, and a second graph on the same ROS_DOMAIN_ID must be refused,
+not mixed in (issue 10: two experiments on one domain each drove the other's plant; a second publisher of
+well-formed commands moved the arm). rclpy's MessageInfo carries no publisher GID, so a subscription cannot ask
+"who sent this?". What it has is the graph (which node owns which endpoint, with its GID) and, per message, the
+publication sequence number that the sending DDS writer counts up by one per message. :class:`PublisherLock`
+combines the two:
+
+* while the configured peer node is the only publisher of the topic, every message is accepted and its sequence
+  number remembered;
+* while another node also publishes on the topic (the graph says so, or a sequence number jumps backwards or far
+  ahead, which a single writer never does), only messages that continue the remembered sequence (at most
+  :data:`SEQUENCE_WINDOW` ahead; keep-last-1 subscriptions may skip a few) are accepted; the rest are refused and
+  counted;
+* when the peer's publisher is replaced (the peer restarted: a new writer counts from 1) and it is again the only
+  publisher, the lock follows it.
+
+That decides what a message *is*, not who may speak: it is not authentication (anyone on the domain can publish
+anything, and a writer that imitates the sequence could pass). Transport security is SROS2's job (README). The
+checks that keep the graph whole at start-up are :func:`duplicate_nodes` (two nodes with this node's name: another
+run on the domain) and :func:`missing_subscribers` (named peers have not subscribed yet).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from rclpy.node import Node
+
+#: How far ahead of the last accepted sequence number a message of the locked writer may be (keep-last-1 drops).
+SEQUENCE_WINDOW = 1000
+#: Longest interval between two looks at the graph (s); an anomaly in the sequence looks at once.
+GRAPH_PERIOD = 0.2
+
+
+def full_name(name: str, namespace: str) -> str:
+    """``/ns/name`` of a node."""
+    ns = namespace.rstrip('/')
+    return f'{ns}/{name}' if ns else f'/{name}'
+
+
+def duplicate_nodes(node: Node) -> int:
+    """How many other nodes on the domain have this node's fully qualified name."""
+    me = full_name(node.get_name(), node.get_namespace())
+    return sum(1 for n, ns in node.get_node_names_and_namespaces() if full_name(n, ns) == me) - 1
+
+
+def subscriber_nodes(node: Node, topic: str) -> list[str]:
+    """Fully qualified names of the nodes subscribed to ``topic``."""
+    return [full_name(i.node_name, i.node_namespace) for i in node.get_subscriptions_info_by_topic(topic)]
+
+
+def missing_subscribers(node: Node, topic: str, names: list[str]) -> list[str]:
+    """The names among ``names`` (fully qualified; '' skipped) that have no subscription to ``topic`` yet."""
+    subs = set(subscriber_nodes(node, topic))
+    return [n for n in names if n and n not in subs]
+
+
+class PublisherLock:
+    """Accept messages on ``topic`` from the publisher of node ``peer`` only (see the module docstring).
+
+    ``accept(seq)`` is called per message with its publication sequence number. ``refused`` counts what was
+    refused; ``foreign`` lists the other publishers last seen.
+    """
+
+    def __init__(self, node: Node, topic: str, peer: str) -> None:
+        self.node = node
+        self.topic = topic
+        self.peer = peer
+        self.refused = 0
+        self.relocks = 0
+        self.foreign: list[str] = []
+        self._peer_gids: list[tuple[int, ...]] = []
+        self._all_gids: list[tuple[int, ...]] = []
+        self._gid: tuple[int, ...] | None = None      # the locked writer
+        self._last_seq: int | None = None
+        self._next_look = 0.0
+        self._next_forced = 0.0
+
+    @property
+    def peer_publishers(self) -> int:
+        """Publishers of the peer node on the topic at the last look."""
+        return len(self._peer_gids)
+
+    @property
+    def locked(self) -> bool:
+        """A writer is locked."""
+        return self._gid is not None
+
+    def look(self, force: bool = False) -> None:
+        """Read the topic's publishers from the graph: every GRAPH_PERIOD s, or now (at most every 10 ms)."""
+        now = time.monotonic()
+        if now < (self._next_forced if force else self._next_look):
+            return
+        self._next_look, self._next_forced = now + GRAPH_PERIOD, now + 0.01
+        infos = self.node.get_publishers_info_by_topic(self.topic)
+        named = [(full_name(i.node_name, i.node_namespace), tuple(i.endpoint_gid)) for i in infos]
+        self._peer_gids = [g for n, g in named if n == self.peer]
+        self._all_gids = [g for _, g in named]
+        self.foreign = sorted(n for n, _ in named if n != self.peer)
+
+    def accept(self, seq: int | None) -> bool:
+        """Whether the message with publication sequence number ``seq`` comes from the locked writer."""
+        if not self.peer:
+            return True
+        self.look()
+        last = self._last_seq
+        if self._gid is not None and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
+            self._last_seq = seq
+            return True
+        self.look(force=True)
+        if self._gid is not None and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
+            self._last_seq = seq        # our writer alone, after a gap (a starved subscriber skipped messages)
+            return True
+        if len(self._peer_gids) == 1 and self._all_gids == self._peer_gids:
+            if self._gid is not None and self._peer_gids[0] != self._gid:
+                self.relocks += 1       # the peer restarted: a new writer
+            self._gid, self._last_seq = self._peer_gids[0], seq
+            return True
+        self.refused += 1
+        return False
+
+    def describe(self) -> dict[str, Any]:
+        """Status key-values."""
+        return {f'{self.topic} foreign publishers': ', '.join(self.foreign) or 'none',
+                f'{self.topic} refused (foreign)': self.refused}

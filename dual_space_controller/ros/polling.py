@@ -1,0 +1,221 @@
+# mypy: allow-untyped-calls
+"""Polled subscriptions and a wait set: the nodes' own loops take their 1 kHz inputs directly, one wake a period.
+
+Why (measured, ``bench/bench_ros.py`` and issue 9): on this machine every message delivered through an
+executor costs its receiver 60-120 us of CPU (middleware thread, wake-up, take, callback), and a node of the
+1 kHz loop receives two or three such messages per period; with a recorder beside them the graph asked for more
+CPU than two cores have, and the realtime loop fell behind. A real-time node does not let an executor wake it
+for every message: its loop blocks until the one input it needs (the plant: its deadline; the controller: the
+joint state; the camera: its frame time), then *takes* whatever else arrived meanwhile without waiting for it.
+So the loop topics are subscribed here, outside any executor (:class:`PolledSubscription`: an rcl subscription of
+the node, so the graph shows it under the node's name, that no executor knows), and waited on with
+:class:`WaitSet`. The node's executor (parameter services, status timers, markers) is spun by the loop itself
+now and then, at low rate (``executor.spin_once(0)`` every few periods).
+
+A message taken here comes with rmw's MessageInfo (``source_timestamp``, ``received_timestamp``,
+``publication_sequence_number``), so a loop that takes a command at its deadline still knows when it arrived.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rclpy.type_support import check_is_valid_msg_type
+
+
+class PolledSubscription:
+    """A raw subscription of ``node`` that no executor serves: :meth:`take` returns ``(bytes, info)`` or None."""
+
+    def __init__(self, node: Node, msg_type: Any, topic: str, qos: QoSProfile) -> None:
+        check_is_valid_msg_type(msg_type)
+        self.msg_type = msg_type
+        self.topic = node.resolve_topic_name(topic)
+        with node.handle:
+            self.handle = _rclpy.Subscription(node.handle, msg_type, self.topic, qos.get_c_qos_profile())
+        self._destroyed = False
+
+    def take(self) -> tuple[bytes, dict[str, Any]] | None:
+        """The oldest message not taken yet (serialized) and its MessageInfo, or None."""
+        got = self.handle.take_message(self.msg_type, True)
+        return None if got is None else (got[0], got[1])
+
+    def take_all(self) -> list[tuple[bytes, dict[str, Any]]]:
+        """Every message waiting, oldest first."""
+        out: list[tuple[bytes, dict[str, Any]]] = []
+        while True:
+            got = self.handle.take_message(self.msg_type, True)
+            if got is None:
+                return out
+            out.append((got[0], got[1]))
+
+    def get_publisher_count(self) -> int:
+        """Matched publishers."""
+        return int(self.handle.get_publisher_count())
+
+    def destroy(self) -> None:
+        """Release the rcl subscription (before the node is destroyed)."""
+        if not self._destroyed:
+            self._destroyed = True
+            self.handle.destroy_when_not_in_use()
+
+
+class WaitSet:
+    """Blocks until one of some polled subscriptions has a message, or a timeout (an rcl wait set)."""
+
+    def __init__(self, node: Node, subs: Sequence[PolledSubscription]) -> None:
+        self.subs = list(subs)
+        self._ws = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, node.context.handle)
+
+    def wait(self, timeout_ns: int) -> bool:
+        """Wait at most ``timeout_ns`` (>= 0) for a message on any of the subscriptions; True if one is ready."""
+        ws = self._ws
+        ws.clear_entities()
+        for s in self.subs:
+            ws.add_subscription(s.handle)
+        ws.wait(max(0, int(timeout_ns)))
+        return any(ws.is_ready('subscription', i) for i in range(len(self.subs)))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The loop that drives one or several nodes
+
+
+class Input:
+    """A polled input of a node: its subscription, the handler of each message, whether it wakes the loop."""
+
+    __slots__ = ('handler', 'sub', 'wakes')
+
+    def __init__(self, sub: PolledSubscription, handler: Any, *, wakes: bool) -> None:
+        self.sub = sub
+        self.handler = handler
+        self.wakes = wakes
+
+
+def destroy_inputs(inputs: Sequence[Input]) -> None:
+    """Release the polled subscriptions of a node (call before ``Node.destroy_node``)."""
+    for i in inputs:
+        i.sub.destroy()
+
+
+class LoopNode(Protocol):
+    """What :func:`run_loop` drives: polled inputs, and optionally deadlines (monotonic ns)."""
+
+    inputs: list[Input]
+
+    def next_deadline(self) -> int | None:
+        """The next time the node must act (monotonic ns), or None (driven by its inputs only)."""
+        ...
+
+    def on_deadline(self, now: int) -> None:
+        """Act at (just after) the deadline."""
+        ...
+
+    def finished(self) -> bool:
+        """The node's run is over (the loop ends when every node's is)."""
+        ...
+
+
+#: How often the loop lets the executor serve services, timers and the rest (s).
+SERVICE_PERIOD_NS = 10_000_000
+#: Longest single wait (the loop looks at the context, deadlines and the executor at least this often).
+MAX_WAIT_NS = 50_000_000
+
+
+def _drain(inputs: Sequence[Input]) -> int:
+    n = 0
+    for i in inputs:
+        take = i.sub.handle.take_message
+        msg_type = i.sub.msg_type
+        while True:
+            got = take(msg_type, True)
+            if got is None:
+                break
+            i.handler(got[0], got[1])
+            n += 1
+    return n
+
+
+def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_000,
+             idle: Any = None) -> None:
+    """Drive ``nodes`` until the first is finished or the context shuts down (the loop of every node process).
+
+    The first node owns the loop; the others (in-process runs: every node of the executor) ride along.
+
+    Each pass takes every message waiting on every input (oldest first, input by input, in the order the nodes
+    list them) and hands it to its handler; then acts on a deadline that has come; then blocks: in the wait set
+    of the waking inputs until the next deadline minus ``margin_ns`` (then in a sleep to the deadline itself,
+    and the inputs are taken once more just before acting), or until the executor is due, at most
+    :data:`MAX_WAIT_NS`. The executor (services, timers) is spun without waiting every
+    :data:`SERVICE_PERIOD_NS`. Nothing polls: with no input and no deadline the loop sleeps.
+    ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
+    """
+    import time as _time
+
+    from dual_space_controller.ros.process import spin_once_guarded
+    from dual_space_controller.ros.realtime import sleep_until
+
+    ctx = executor.context
+    waitset: WaitSet | None = None
+    wake_key: tuple[int, ...] = ()
+    next_service = 0
+    anchor = nodes[0]
+    while ctx.ok():
+        inputs = [i for n in nodes for i in n.inputs]
+        key = tuple(id(i.sub) for i in inputs if i.wakes)
+        if key != wake_key:
+            wake_key = key
+            waiting = [i.sub for i in inputs if i.wakes]
+            waitset = WaitSet(anchor, waiting) if waiting else None   # type: ignore[arg-type]
+        took = _drain(inputs)
+        if nodes[0].finished():
+            return
+        if idle is not None and idle():
+            return
+        now = _time.monotonic_ns()
+        deadlines = [d for d in (n.next_deadline() for n in nodes) if d is not None]
+        due = min(deadlines) if deadlines else None
+        if due is not None and now >= due - margin_ns:
+            sleep_until(due)
+            _drain(inputs)
+            now = _time.monotonic_ns()
+            for n in nodes:
+                d = n.next_deadline()
+                if d is not None and now >= d:
+                    n.on_deadline(now)
+            continue
+        if now >= next_service:
+            next_service = now + SERVICE_PERIOD_NS
+            spin_once_guarded(executor, 0.0)
+            continue
+        if took:
+            continue
+        timeout = min(MAX_WAIT_NS, next_service - now, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
+        if waitset is not None:
+            waitset.wait(timeout)
+        else:
+            sleep_until(now + timeout)
+
+
+def loop_nodes(executor: Any) -> list[Any]:
+    """The nodes of ``executor`` that have polled inputs."""
+    return [n for n in executor.get_nodes() if hasattr(n, 'inputs')]
+
+
+def spin_once(executor: Any, timeout_sec: float) -> int:
+    """One turn for nodes embedded in an executor that nobody's :func:`run_loop` drives (tests, tools).
+
+    Takes every waiting message of every loop node of ``executor``, then spins the executor once (for the other
+    nodes' callbacks, services and timers), then takes again; returns how many messages the loop nodes took.
+    Use it instead of ``executor.spin_once`` when a controller, plant or camera node shares your executor.
+    """
+    from dual_space_controller.ros.process import spin_once_guarded
+
+    inputs = [i for n in loop_nodes(executor) for i in n.inputs]
+    took = _drain(inputs)
+    spin_once_guarded(executor, timeout_sec)
+    inputs = [i for n in loop_nodes(executor) for i in n.inputs]
+    return took + _drain(inputs)

@@ -1,0 +1,253 @@
+"""Real-time process set-up that cannot take the machine: SCHED_FIFO with a CPU budget, CPU affinity, bounded stats.
+
+No rclpy here (the experiment runner and the bench use it too). Linux only.
+
+SCHED_FIFO and its budget
+    A SCHED_FIFO thread runs until it blocks; one that spins (a loop that polls, a bug, a storm of events) takes its
+    CPU from every normal process, and two of them took both cores of this machine for 12 minutes (issue 9). So
+    every process that raises its priority here also starts a :class:`CpuGuard`: a thread one priority above the
+    loop that wakes every ``window`` s, reads the process's CPU time (``CLOCK_PROCESS_CPUTIME_ID``, every thread)
+    and, when the process used more than ``budget`` of one core over that window, puts every thread of the process
+    back under normal scheduling (SCHED_OTHER) for good and reports it (the node logs it and shows it on its
+    status topic). The loops themselves block while they wait (see the plant's deadline loop); the guard is the
+    second line, for what nobody foresaw. It does not depend on the kernel's RT throttling
+    (``sched_rt_runtime_us``), which only leaves 5 % to everyone else.
+
+Affinity
+    :func:`set_affinity` pins every thread of the process (middleware threads included) to a set of CPUs; threads
+    created later inherit it. The experiment puts the loop's three nodes on the last CPU and everything else (the
+    recorder, the runner) on the others, so that even a runaway realtime thread leaves a CPU to the rest.
+
+Bounded statistics
+    :class:`Histogram` keeps a distribution of durations in 1 us bins up to a ceiling (plus an overflow count and the
+    maximum): constant memory however long a node runs, percentiles exact to 1 us.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+_PR_SET_TIMERSLACK = 29
+_PR_SET_PDEATHSIG = 1
+
+
+def _prctl(option: int, arg: int) -> bool:
+    try:
+        return int(ctypes.CDLL(None, use_errno=True).prctl(option, arg, 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def thread_ids() -> list[int]:
+    """The thread ids of this process."""
+    return [int(t) for t in os.listdir('/proc/self/task')]
+
+
+def set_affinity(cpus: Sequence[int]) -> list[int]:
+    """Pin every thread of this process to ``cpus`` (empty: no change); returns the CPUs now allowed.
+
+    Raises ValueError naming the CPUs when none of them exists on this machine.
+    """
+    if not cpus:
+        return sorted(os.sched_getaffinity(0))
+    allowed = set(cpus) & set(range(os.cpu_count() or 1))
+    if not allowed:
+        raise ValueError(f'realtime.cpus = {list(cpus)}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}')
+    for tid in thread_ids():
+        try:
+            os.sched_setaffinity(tid, allowed)
+        except OSError:   # a thread that ended meanwhile
+            pass
+    return sorted(allowed)
+
+
+def set_nice(value: int) -> None:
+    """The nice value of every thread of this process (Linux schedules threads; threads made later inherit it)."""
+    for tid in thread_ids():
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, value)
+        except OSError:
+            pass
+
+
+def set_fifo(priority: int) -> str | None:
+    """SCHED_FIFO ``priority`` for every thread of this process; None, or the reason it was refused."""
+    try:
+        for tid in thread_ids():
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        set_normal()
+        return str(e)
+    _prctl(_PR_SET_TIMERSLACK, 1)
+    return None
+
+
+def set_normal(skip: Sequence[int] = ()) -> None:
+    """Normal scheduling (SCHED_OTHER) for every thread of this process but ``skip``."""
+    for tid in thread_ids():
+        if tid in skip:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
+def die_with_parent(parent_pid: int) -> bool:
+    """Ask the kernel to send SIGTERM when the parent ends (PR_SET_PDEATHSIG); False if it already has.
+
+    Call early in a child process; ``parent_pid`` is the pid the parent gave it (an environment variable), so a
+    parent that died before the call is noticed (the child was re-parented already).
+    """
+    _prctl(_PR_SET_PDEATHSIG, 15)
+    return os.getppid() == parent_pid
+
+
+class CpuGuard:
+    """Demotes this process to normal scheduling when it uses more than ``budget`` of a core (see the module).
+
+    ``on_trip(text)`` is called once, from the guard's thread, after the demotion. ``priority`` is the guard
+    thread's own SCHED_FIFO priority (above the loop's, so that it runs while the loop spins).
+    """
+
+    def __init__(self, budget: float, window: float, priority: int, on_trip: Callable[[str], None]) -> None:
+        self.budget = budget
+        self.window = window
+        self.priority = min(priority, 99)
+        self.on_trip = on_trip
+        self.tripped: str | None = None
+        self.peak_share = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='dsc-cpu-guard', daemon=True)
+
+    def start(self) -> None:
+        """Start the guard thread."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the guard thread (returns at once; the thread ends within one window)."""
+        self._stop.set()
+
+    def _run(self) -> None:
+        me = threading.get_native_id()
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+        except OSError:
+            pass
+        cpu0, wall0 = time.clock_gettime_ns(time.CLOCK_PROCESS_CPUTIME_ID), time.monotonic_ns()
+        while not self._stop.wait(self.window):
+            cpu, wall = time.clock_gettime_ns(time.CLOCK_PROCESS_CPUTIME_ID), time.monotonic_ns()
+            share = (cpu - cpu0) / max(1, wall - wall0)
+            cpu0, wall0 = cpu, wall
+            self.peak_share = max(self.peak_share, share)
+            if share > self.budget:
+                set_normal()
+                self.tripped = (f'SCHED_FIFO dropped: the process used {100 * share:.0f} % of a core over '
+                                f'{self.window:g} s (> realtime.cpu_budget = {100 * self.budget:.0f} %); '
+                                'normal scheduling from now on')
+                try:
+                    os.sched_setscheduler(me, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
+                self.on_trip(self.tripped)
+                return
+
+
+class RealtimeSetup:
+    """What :func:`enter_realtime` did: priority and CPUs granted, the guard (None without SCHED_FIFO)."""
+
+    def __init__(self) -> None:
+        self.priority = 0
+        self.cpus: list[int] = []
+        self.refused: str | None = None
+        self.guard: CpuGuard | None = None
+
+    def stop(self) -> None:
+        """Stop the guard (the process keeps its scheduling)."""
+        if self.guard is not None:
+            self.guard.stop()
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (for stats files)."""
+        g = self.guard
+        return {'priority': self.priority, 'cpus': self.cpus, 'refused': self.refused,
+                'guard_tripped': None if g is None else g.tripped,
+                'peak_cpu_share': None if g is None else round(g.peak_share, 4)}
+
+
+def enter_realtime(priority: int, cpus: Sequence[int], budget: float, window: float,
+                   on_trip: Callable[[str], None]) -> RealtimeSetup:
+    """Affinity, then SCHED_FIFO ``priority`` (0: none) with a :class:`CpuGuard` of ``budget`` (share of a core).
+
+    Raises ValueError for CPUs that do not exist; a refused SCHED_FIFO (no CAP_SYS_NICE) is reported in
+    ``refused`` and the process stays under normal scheduling.
+    """
+    setup = RealtimeSetup()
+    setup.cpus = set_affinity(cpus)
+    if priority <= 0:
+        return setup
+    reason = set_fifo(priority)
+    if reason is not None:
+        setup.refused = reason
+        return setup
+    setup.priority = priority
+    setup.guard = CpuGuard(budget, window, priority + 1, on_trip)
+    setup.guard.start()
+    return setup
+
+
+def sleep_until(deadline_ns: int) -> None:
+    """Block (never spin) until ``time.monotonic_ns() >= deadline_ns``."""
+    remaining = deadline_ns - time.monotonic_ns()
+    if remaining > 0:
+        time.sleep(remaining * 1e-9)
+
+
+class Histogram:
+    """Durations (ns) in 1 us bins up to ``ceiling_ns``, plus overflow count and maximum: constant memory."""
+
+    def __init__(self, ceiling_ns: int = 100_000_000) -> None:
+        self.bins = np.zeros(ceiling_ns // 1000 + 1, dtype=np.int64)
+        self.count = 0
+        self.overflow = 0
+        self.max_ns = 0
+        self.sum_ns = 0
+
+    def add(self, ns: int) -> None:
+        """One duration (ns; negative values count as 0)."""
+        ns = max(0, int(ns))
+        i = ns // 1000
+        if i < self.bins.shape[0]:
+            self.bins[i] += 1
+        else:
+            self.overflow += 1
+        self.count += 1
+        self.sum_ns += ns
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile(self, q: float) -> float | None:
+        """The q-th percentile in ms (bin centre; the maximum for the overflow), None when empty."""
+        if not self.count:
+            return None
+        rank = q / 100.0 * (self.count - 1)
+        c = np.cumsum(self.bins)
+        i = int(np.searchsorted(c, rank, side='right'))
+        if i >= self.bins.shape[0]:
+            return self.max_ns * 1e-6
+        return min((i + 0.5) * 1e-3, self.max_ns * 1e-6)
+
+    def share_above(self, ns: int) -> float | None:
+        """Share of the durations above ``ns``."""
+        if not self.count:
+            return None
+        i = ns // 1000 + 1
+        return float((self.bins[i:].sum() + self.overflow) / self.count) if i < self.bins.shape[0] else \
+            self.overflow / self.count

@@ -1,0 +1,120 @@
+"""Bring-up of the package's graph as processes: which nodes, with which parameters, on which CPUs.
+
+One place for what ``experiment``, the fault suite and the benchmarks start: the three node processes
+(``python -m sim_plant.plant_node --ros-args --params-file F1 ... -p mode:=... -p duration:=...``, likewise the
+camera and the controller), their per-run parameter overrides (:func:`node_params`), and the CPU layout of a
+realtime run (:func:`cpu_layout`). The processes themselves are started and stopped by
+:mod:`dual_space_controller.tools.harness`.
+
+CPU layout (realtime, measured in ``bench/bench_ros.py``)
+    On a machine with two or more CPUs, the loop's three nodes run on the last CPU at SCHED_FIFO ``priority``
+    (their own CPU guard caps each at ``realtime.cpu_budget`` of a core), and everything else (the recorder at
+    nice -10, the runner, any other process) on the others; a runaway realtime thread can then take at most one
+    CPU. On one CPU there is no pinning.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from dual_space_controller.tools.harness import ChildSpec
+
+#: Realtime mode: SCHED_FIFO priority of the node processes (0: normal scheduling).
+REALTIME_PRIORITY = 20
+#: Nice value of the recorder in realtime runs (it must keep up with ~6 kHz of messages beside busy processes).
+RECORDER_NICE = -10
+
+PLANT_MODULE = 'sim_plant.plant_node'
+CAMERA_MODULE = 'sim_plant.camera_node'
+CONTROLLER_MODULE = 'dual_space_controller.ros.controller_node'
+
+#: What a collector (the runner's in-process subscriber) takes: every loop topic (lockstep), the three the time
+#: series needs (realtime: x and tau come from controller_state).
+COLLECT_LOCKSTEP = ('joint_states', 'marker', 'image_points', 'controller_state', 'commands')
+COLLECT_REALTIME = ('joint_states', 'marker', 'controller_state')
+
+
+def time_limit(mode: str, duration: float) -> float:
+    """Longest wall time the plant may take (lockstep: at >= 0.05x real time; plus start-up)."""
+    return 60.0 + (duration * 1.5 if mode == 'realtime' else duration * 20.0)
+
+
+def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
+    """(CPUs of the loop's nodes, CPUs of everything else) of a realtime run; ([], []) on one CPU."""
+    n = n_cpus if n_cpus is not None else len(os.sched_getaffinity(0))
+    cpus = sorted(os.sched_getaffinity(0)) if n_cpus is None else list(range(n))
+    if n < 2:
+        return [], []
+    return cpus[-1:], cpus[:-1]
+
+
+def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
+    """``--ros-args --params-file F ... -p name:=value ...``."""
+    out = ['--ros-args']
+    for f in files:
+        out += ['--params-file', str(f)]
+    for k, v in params.items():
+        if isinstance(v, bool):
+            text = 'true' if v else 'false'
+        elif isinstance(v, float):
+            text = repr(v)
+        elif isinstance(v, list | tuple):
+            text = '[' + ', '.join(repr(x) if isinstance(x, float) else str(x) for x in v) + ']'
+        else:
+            text = str(v)
+        out += ['-p', f'{k}:={text}']
+    return out
+
+
+def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[str] | None = None,
+                priority: int = 0, executor: str = 'events', *, wait_for_nodes: Sequence[str] = (),
+                loop_cpus: Sequence[int] = (), stats_dir: Path | None = None,
+                max_wall_time: float = 0.0) -> dict[str, dict[str, Any]]:
+    """The per-node ``-p`` overrides of a run.
+
+    ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
+    default, the mode's; ``()``: no collector), and ``extra`` subscribers of every loop topic (e.g. a recorder
+    process); ``wait_for_nodes`` names such subscribers (``/recorder``), so a stranger's subscription does not
+    count. ``priority``: realtime SCHED_FIFO priority (0: none); ``loop_cpus``: their affinity;
+    ``stats_dir``: each node writes ``<node>_stats.json`` there; ``max_wall_time``: each node's own limit.
+    """
+    c = set(collect if collect is not None else (COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME))
+    plant_subs = 1 + extra + int('joint_states' in c and 'marker' in c)
+    out: dict[str, dict[str, Any]] = {
+        'scara_plant': {'mode': mode, 'duration': float(duration), 'wait_for_subscribers': plant_subs},
+        'psd_camera': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('image_points' in c)},
+        'controller': {'mode': mode, 'wait_for_subscribers': 1 + extra + int('commands' in c),
+                       # + the plant's latency probe in realtime
+                       'wait_for_state_subscribers': extra + int('controller_state' in c) + int(mode == 'realtime')},
+    }
+    for name, p in out.items():
+        if wait_for_nodes:
+            p['wait_for_nodes'] = list(wait_for_nodes)
+        if priority:
+            p['realtime.priority'] = priority
+        if loop_cpus:
+            p['realtime.cpus'] = list(loop_cpus)
+        if executor != 'events':
+            p['executor'] = executor
+        if stats_dir is not None:
+            p['stats_file'] = str(stats_dir / f'{name}_stats.json')
+        if max_wall_time > 0:
+            p['max_wall_time'] = float(max_wall_time)
+    if mode == 'realtime':
+        out['scara_plant']['realtime.measure_latency'] = True
+    return out
+
+
+def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
+               collect: Sequence[str] | None = None, priority: int = 0, executor: str = 'events',
+               **kwargs: Any) -> list[ChildSpec]:
+    """The three node processes of a run (plant last in the list: it starts the loop); see :func:`node_params`."""
+    p = node_params(mode, duration, extra, collect, priority, executor, **kwargs)
+    py = [sys.executable, '-m']
+    return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
+            ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
+            ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]

@@ -1,0 +1,237 @@
+"""The graph harness: the processes of one run, started, supervised and stopped so that none outlives it.
+
+Every tool that runs the graph as processes (``experiment``, the fault suite, the benchmarks) starts its children
+here. What it guarantees (issue 10):
+
+* **Children end with the run, whatever kills it.** Each child gets ``DSC_PARENT_PID`` and asks the kernel for
+  SIGTERM when the runner dies (PR_SET_PDEATHSIG, in :func:`dual_space_controller.ros.process.run_node`); a child
+  whose runner is already gone does not start. Each also has its own ``max_wall_time`` (set by the runner from
+  the run's time limit), so even a starved runner's run ends. Children run in their own session, so a Ctrl-C
+  at the terminal reaches the runner only, which then stops them in order.
+* **Stopping escalates in bounded time**: SIGINT, then SIGTERM after ``timeout`` s, then SIGKILL
+  (:meth:`Child.stop`); :func:`stop_all` stops the loop's nodes before the recorder, so the recorder sees their
+  last messages and closes a complete bag.
+* **Supervision cannot be starved**: :func:`supervise` blocks in short sleeps (never polls in a loop) and may
+  run under SCHED_FIFO above the nodes (``priority``); it also watches each child's CPU time from ``/proc`` and
+  puts a child that uses more than ``cpu_limit`` of a core at SCHED_FIFO back under normal scheduling (the
+  outer line behind each node's own CPU guard, see :mod:`dual_space_controller.ros.realtime`).
+* **Signals**: :class:`Interruption` turns SIGINT/SIGTERM of the runner into a flag that the supervision loop
+  checks, so the runner stops its children, keeps what they recorded and reports it (exit status 130).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import IO
+
+#: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
+STOP_TIMEOUT = 5.0
+#: Environment variable of the runner's pid (see :func:`dual_space_controller.ros.process.run_node`).
+PARENT_PID_ENV = 'DSC_PARENT_PID'
+_CLK_TCK = os.sysconf('SC_CLK_TCK')
+
+
+@dataclass
+class ChildSpec:
+    """A process of the run: a name (log file ``<name>.log``), its argv, and how to schedule it."""
+
+    name: str
+    argv: list[str]
+    subscribes: bool = False    #: subscribes to the loop topics (the nodes wait for it)
+    node: str = ''              #: its fully qualified ROS node name, when it subscribes (e.g. /recorder)
+    nice: int | None = None     #: nice value set right after the start (before the child makes its threads)
+    cpus: Sequence[int] = ()    #: CPU affinity set likewise (empty: no change)
+
+
+@dataclass
+class Child:
+    """A running child process."""
+
+    spec: ChildSpec
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+    signals: list[str] = field(default_factory=list)
+    demoted: str | None = None          #: set when the harness took SCHED_FIFO away (see :func:`supervise`)
+    _cpu: tuple[float, float] | None = None   # (CPU s, monotonic s) at the last look
+
+    @property
+    def name(self) -> str:
+        """The child's name."""
+        return self.spec.name
+
+    def stop(self, timeout: float = STOP_TIMEOUT) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL (each after ``timeout`` s); the exit status."""
+        for sig, name in ((signal.SIGINT, 'SIGINT'), (signal.SIGTERM, 'SIGTERM'), (signal.SIGKILL, 'SIGKILL')):
+            if self.proc.poll() is not None:
+                break
+            self.signals.append(name)
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        rc = self.proc.wait()
+        self.log.close()
+        return rc
+
+
+def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child: loopback-only DDS (always), this package importable, this runner's pid."""
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    env[PARENT_PID_ENV] = str(os.getpid())
+    root = str(Path(__file__).resolve().parents[2])
+    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    if root not in paths:
+        env['PYTHONPATH'] = os.pathsep.join([root, *paths])
+    prefixes = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    if sys.prefix not in prefixes:     # the pip-installed ROS 2 message packages (ament index) live here
+        env['AMENT_PREFIX_PATH'] = os.pathsep.join([*prefixes, sys.prefix])
+    return env
+
+
+def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str]) -> Child:
+    """Start one child (own session) with stdout and stderr into ``run_dir/<name>.log``."""
+    log = open(run_dir / f'{spec.name}.log', 'wb')
+    environment = dict(env)
+    environment[PARENT_PID_ENV] = str(os.getpid())
+    proc = subprocess.Popen(spec.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            env=environment, start_new_session=True)
+    # the child is still starting Python: its middleware threads, made later, inherit these
+    if spec.nice is not None:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, proc.pid, spec.nice)
+    if spec.cpus:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(proc.pid, set(spec.cpus) & set(range(os.cpu_count() or 1)))
+    return Child(spec, proc, log)
+
+
+def stop_all(children: Sequence[Child], timeout: float = STOP_TIMEOUT) -> dict[str, int]:
+    """Stop every child: the ones that do not subscribe (the loop's nodes) first, then the recorders."""
+    order = [c for c in children if not c.spec.subscribes] + [c for c in children if c.spec.subscribes]
+    return {c.name: c.stop(timeout) for c in order}
+
+
+class Interruption:
+    """SIGINT/SIGTERM of this process as a flag (``signal``: the first one's name), restored on exit."""
+
+    def __init__(self) -> None:
+        self.signal: str | None = None
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> Interruption:
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            if self.signal is None:
+                self.signal = signal.Signals(signum).name
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, on_signal)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)   # type: ignore[arg-type]
+
+
+@contextlib.contextmanager
+def fifo(priority: int) -> Iterator[bool]:
+    """SCHED_FIFO ``priority`` for the calling thread while inside (True if granted); normal scheduling after."""
+    granted = False
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
+            granted = True
+        except OSError:
+            granted = False
+    try:
+        yield granted
+    finally:
+        if granted:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+def _demote(pid: int) -> int:
+    """SCHED_OTHER for every SCHED_FIFO/RR thread of ``pid``; how many were demoted."""
+    n = 0
+    try:
+        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                n += 1
+        except OSError:
+            continue
+    return n
+
+
+def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 1.0) -> list[str]:
+    """Demote a child that used more than ``cpu_limit`` of a core over the last ``window`` s (see the module)."""
+    out = []
+    now = time.monotonic()
+    for c in children:
+        if c.demoted or c.proc.poll() is not None:
+            continue
+        cpu = _cpu_seconds(c.proc.pid)
+        if cpu is None:
+            continue
+        if c._cpu is None:
+            c._cpu = (cpu, now)
+            continue
+        if now - c._cpu[1] < window:
+            continue
+        share = (cpu - c._cpu[0]) / (now - c._cpu[1])
+        c._cpu = (cpu, now)
+        if share > cpu_limit and _demote(c.proc.pid):
+            c.demoted = (f'{c.name} used {100 * share:.0f} % of a core over {window:g} s under SCHED_FIFO: put back '
+                         'to normal scheduling by the runner')
+            out.append(c.demoted)
+    return out
+
+
+def supervise(children: Sequence[Child], main: Child, time_limit: float, interruption: Interruption | None,
+              *, poll: float = 0.05, cpu_limit: float = 0.9, between: Callable[[], None] | None = None) -> list[str]:
+    """Wait until ``main`` ends, another child dies, ``time_limit`` s pass or a signal arrives; the problems.
+
+    Blocks in sleeps of ``poll`` s (or in ``between()``, e.g. an executor's spin, when the runner also
+    collects). Watches the children's CPU (:func:`watch_cpu`). Returns error texts (empty: ``main`` ended).
+    """
+    errors: list[str] = []
+    limit = time.monotonic() + time_limit
+    while True:
+        if between is None:
+            time.sleep(poll)
+        else:
+            between()
+        errors += watch_cpu(children, cpu_limit)
+        if main.proc.poll() is not None:
+            return errors
+        if interruption is not None and interruption.signal:
+            return [*errors, f'interrupted ({interruption.signal})']
+        dead = [c for c in children if c is not main and c.proc.poll() is not None]
+        if dead:
+            return [*errors, f'{dead[0].name} exited early with status {dead[0].proc.returncode}']
+        if time.monotonic() > limit:
+            return [*errors, f'{main.name} did not finish within {time_limit:.0f} s']
