@@ -20,7 +20,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller.bag import BagFormatError, BagReader, BagWriter, recover_bag
+from dual_space_controller.bag import BagFormatError, BagReader, BagWriteError, BagWriter, recover_bag, recovery_notes
 
 T0 = 1_700_000_000_000_000_000  # ns
 STEP = 1_000  # ns between log times: message i has log time T0 + i * STEP
@@ -176,7 +176,12 @@ def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path, ros_domain: int,
     with AnyReader([tmp_path / 'recovered']) as r:
         assert [_value(raw) for _, _, raw in r.messages()] == values
     with BagReader(tmp_path / 'recovered') as r2:
-        assert r2.complete and 'recovery' in r2.custom_data
+        assert r2.complete
+        assert r2.custom_data['recovery.messages'] == str(len(values))
+        assert r2.custom_data['recovery.source_messages'] == 'unknown'   # no summary in a killed file
+        assert r2.custom_data['recovery'].endswith('(no summary: the messages after the last complete chunk are '
+                                                   'lost)')
+        assert 'scan stopped' in r2.custom_data['recovery.lost']
 
 
 def test_malformed_bags_give_clear_errors(tmp_path: Path) -> None:
@@ -203,22 +208,110 @@ def test_malformed_bags_give_clear_errors(tmp_path: Path) -> None:
         BagReader(bad_yaml)
 
 
-def test_corrupt_chunk_in_complete_file(tmp_path: Path) -> None:
-    d = tmp_path / 'corrupt'
-    with BagWriter(d, chunk_size=1024) as bag:
-        bag.add_topic('/counter', 'std_msgs/msg/Float64MultiArray')
-        for i in range(300):
-            bag.write('/counter', serialize_message(Float64MultiArray(data=[float(i)])), T0 + i * STEP)
-    path = d / 'corrupt_0.mcap'
+def corrupt_chunks(path: Path, which: list[int]) -> list[tuple[int, int]]:
+    """Overwrite 8 bytes inside the compressed data of the chunks ``which`` (file order) of a complete MCAP
+    file; return each damaged chunk's (message count, first value) from its time range."""
     with path.open('rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
-    ci = summary.chunk_indexes[len(summary.chunk_indexes) // 2]
     raw = bytearray(path.read_bytes())
-    middle = ci.chunk_start_offset + ci.chunk_length - 20  # inside the compressed data
-    raw[middle:middle + 8] = b'\xff' * 8
+    out = []
+    indexes = sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
+    for k in which:
+        ci = indexes[k]
+        middle = ci.chunk_start_offset + ci.chunk_length - 20  # inside the compressed data
+        raw[middle:middle + 8] = b'\xff' * 8
+        out.append(((ci.message_end_time - ci.message_start_time) // STEP + 1, (ci.message_start_time - T0) // STEP))
     path.write_bytes(bytes(raw))
+    return out
+
+
+def _counter_bag(d: Path, n: int = 300) -> Path:
+    with BagWriter(d, chunk_size=1024) as bag:
+        bag.add_topic('/counter', 'std_msgs/msg/Float64MultiArray')
+        for i in range(n):
+            bag.write('/counter', serialize_message(Float64MultiArray(data=[float(i)])), T0 + i * STEP)
+    return d / f'{d.name}_0.mcap'
+
+
+def test_corrupt_chunk_in_complete_file(tmp_path: Path) -> None:
+    d = tmp_path / 'corrupt'
+    path = _counter_bag(d)
+    with BagReader(d) as reader:
+        assert reader.verify() == []  # the intact file
+    (lost, first), = corrupt_chunks(path, [5])
     with BagReader(d) as reader:
         assert reader.complete  # the summary is intact ...
-        with pytest.raises(BagFormatError, match='corrupt data'):  # ... the chunk is not
+        with pytest.raises(BagFormatError, match=r'corrupt_0\.mcap: chunk 6 of \d+ \(bytes \d+-\d+, log times '
+                           r'\d+-\d+ ns\) is unreadable: '):  # ... the chunk is not, and the error names it
             list(reader.messages())
+        (damage,) = reader.damaged
+        assert damage.index == 5
+    with BagReader(d) as reader:
+        (damage,) = reader.verify()  # found up front, without reading the messages
+        assert damage.index == 5 and str(damage).startswith('corrupt_0.mcap: chunk 6 of')
+        values = [_value(m.data) for m in reader.messages(skip_damaged=True)]
+    # every message of the readable chunks, in order, nothing of the damaged one
+    assert values == [i for i in range(300) if not first <= i < first + lost]
+    assert lost > 0
+
+
+def test_recover_bag_skips_damaged_chunks_and_marks_the_bag(tmp_path: Path) -> None:
+    d = tmp_path / 'src'
+    path = _counter_bag(d)
+    damaged = corrupt_chunks(path, [2, 7])
+    lost = sum(n for n, _ in damaged)
+    dst = tmp_path / 'recovered'
+    summary = recover_bag(d, dst)
+    assert summary.bag_dir == dst and summary.message_count == 300 - lost
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['recovered', 'src']  # no temporary left
+    with BagReader(dst) as r:
+        assert r.complete and r.verify() == []
+        custom = r.custom_data
+        assert custom['recovery.messages'] == str(300 - lost)
+        assert custom['recovery.source_messages'] == '300'
+        assert custom['recovery.source'] == str(d.resolve()) and custom['recovery.files'] == 'src_0.mcap'
+        assert custom['recovery'] == f'recovered {300 - lost} of 300 messages from src_0.mcap ({lost} lost in 2 ' \
+            'damaged chunk(s))'
+        assert 'chunk 3 of' in custom['recovery.lost'] and 'chunk 8 of' in custom['recovery.lost']
+        assert recovery_notes(r)[0].startswith(f'recovered bag: recovered {300 - lost} of 300 messages')
+    with AnyReader([dst]) as r2:  # an independent reader agrees
+        assert sum(1 for _ in r2.messages()) == 300 - lost
+
+
+def test_recover_bag_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    d = tmp_path / 'src'
+    _counter_bag(d)
+    dst = tmp_path / 'out'
+
+    # A failure half-way (here: the 100th message cannot be written) leaves neither dst nor a temporary.
+    real_write = BagWriter.write
+    calls = {'n': 0}
+
+    def failing_write(self: BagWriter, *args: object, **kwargs: object) -> None:
+        calls['n'] += 1
+        if calls['n'] == 100:
+            raise OSError(28, 'No space left on device')
+        real_write(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(BagWriter, 'write', failing_write)
+    with pytest.raises(OSError, match='No space left'):
+        recover_bag(d, dst)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['src']
+    monkeypatch.undo()
+    # An existing non-empty target is refused, and left alone.
+    dst.mkdir()
+    (dst / 'keep.txt').write_text('mine')
+    with pytest.raises(BagWriteError, match='exists and is not an empty directory'):
+        recover_bag(d, dst)
+    assert [p.name for p in dst.iterdir()] == ['keep.txt']
+    # An unreadable source: the error names it, nothing is created.
+    with pytest.raises(BagFormatError, match='does not exist'):
+        recover_bag(tmp_path / 'nothing', tmp_path / 'never')
+    assert not (tmp_path / 'never').exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out', 'src']
+    # An intact source: everything copied, and the mark says nothing was lost.
+    summary = recover_bag(d, tmp_path / 'copy')
+    assert summary.message_count == 300
+    with BagReader(tmp_path / 'copy') as r:
+        assert r.custom_data['recovery'] == 'recovered 300 of 300 messages from src_0.mcap (nothing was lost)'

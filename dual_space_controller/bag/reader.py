@@ -5,7 +5,15 @@ file is read through its summary (chunk indexes, statistics) with mcap's seeking
 usable summary -- its writer was SIGKILLed before :meth:`BagWriter.close` -- is scanned linearly: records are
 taken in file order while they are complete, a chunk only as a whole (its CRC checked), and the scan stops
 cleanly at the first incomplete or corrupt record; :attr:`BagReader.recovery` says how many messages were
-recovered and why the scan stopped. :func:`recover_bag` rewrites such a bag into a complete one.
+recovered and why the scan stopped.
+
+A complete file whose chunk is damaged (bad CRC, undecodable compressed data) has an intact summary, so the
+damage shows only when that chunk is read. :meth:`BagReader.messages` then raises
+:class:`~dual_space_controller.bag.errors.BagFormatError` naming the chunk (its number, byte range and log
+times); ``messages(skip_damaged=True)`` yields every message of the readable chunks instead and lists the
+others in :attr:`BagReader.damaged`; :meth:`BagReader.verify` reads every chunk once to find them up front.
+:func:`~dual_space_controller.bag.recover.recover_bag` rewrites a killed or damaged bag into a complete one
+that says what was recovered.
 
 No rclpy at import time: :meth:`BagReader.decoded` imports ``rclpy.serialization`` when first used.
 """
@@ -28,13 +36,11 @@ import yaml
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
 from dual_space_controller.bag.errors import BagFormatError, MessageDefinitionError
 from dual_space_controller.bag.msgdefs import normalize_type_name
-from dual_space_controller.bag.qos import QosProfile, load_qos
-from dual_space_controller.bag.writer import BagSummary, BagWriter
 
 MAGIC = b'\x89MCAP0\r\n'
 _RECORD_HEADER = struct.Struct('<BQ')
@@ -85,6 +91,25 @@ class Recovery:
                 f'({self.bytes_used} of {self.file_size} bytes); scan stopped: {self.reason}')
 
 
+@dataclass(frozen=True)
+class DamagedChunk:
+    """A chunk of a complete file (one with a summary) that cannot be read."""
+
+    path: Path
+    index: int            #: 0-based, in file order
+    chunks: int           #: chunks in the file
+    start: int            #: byte offset of the chunk record
+    length: int           #: bytes of the chunk record
+    start_time_ns: int    #: log time of its first message, as the chunk index says
+    end_time_ns: int
+    reason: str
+
+    def __str__(self) -> str:
+        return (f'{self.path.name}: chunk {self.index + 1} of {self.chunks} (bytes {self.start}-'
+                f'{self.start + self.length}, log times {self.start_time_ns}-{self.end_time_ns} ns) is '
+                f'unreadable: {self.reason}')
+
+
 @dataclass
 class _Channels:
     schemas: dict[int, Schema] = field(default_factory=dict)
@@ -114,6 +139,8 @@ class _McapFile:
             self.recovery: Recovery | None = None
             self._scanned: list[Message] | None = None
             self._reader: SeekingReader | None = None
+            self._chunk_indexes: list[ChunkIndex] = []
+            self.damaged: dict[int, DamagedChunk] = {}     # chunk start offset -> damage found so far
             self.rosbag2_metadata: str | None = None
             if not self._open_summary():
                 self._scan()
@@ -135,6 +162,7 @@ class _McapFile:
         if summary is None or summary.statistics is None:
             return False
         self._reader = reader
+        self._chunk_indexes = sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
         self.meta.schemas = dict(summary.schemas)
         self.meta.channels = dict(summary.channels)
         self.counts = dict(summary.statistics.channel_message_counts)
@@ -214,8 +242,75 @@ class _McapFile:
         self.end_time = messages[-1].log_time if messages else 0
         self.recovery = Recovery(self.path, len(messages), chunks, pos, self.size, reason)
 
+    # -- chunks of complete files ------------------------------------------------------------------------
+    def _read_chunk(self, number: int) -> list[Message]:
+        """The messages of chunk ``number`` (file order); raises BagFormatError (and records it) if damaged."""
+        ci = self._chunk_indexes[number]
+        known = self.damaged.get(ci.chunk_start_offset)
+        if known is not None:
+            raise BagFormatError(str(known))
+        try:
+            self._file.seek(ci.chunk_start_offset)
+            head = self._file.read(_RECORD_HEADER.size)
+            if len(head) < _RECORD_HEADER.size:
+                raise ValueError('the file ends inside the record header')
+            op, length = _RECORD_HEADER.unpack(head)
+            if op != Opcode.CHUNK:
+                raise ValueError(f'no chunk record there ({_opname(op)})')
+            body = self._file.read(length)
+            if len(body) < length:
+                raise ValueError(f'the file ends inside the chunk ({len(body)} of {length} bytes)')
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+            return [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
+        except Exception as e:  # mcap, zstd, struct and CRC errors alike: the chunk is damaged
+            damage = DamagedChunk(self.path, number, len(self._chunk_indexes), ci.chunk_start_offset,
+                                  ci.chunk_length, ci.message_start_time, ci.message_end_time,
+                                  f'{type(e).__name__}: {e}')
+            self.damaged[ci.chunk_start_offset] = damage
+            raise BagFormatError(str(damage)) from e
+
+    def verify(self) -> list[DamagedChunk]:
+        """Read (decompress, CRC-check) every chunk once; the damaged ones, in file order."""
+        for number in range(len(self._chunk_indexes)):
+            try:
+                self._read_chunk(number)
+            except BagFormatError:
+                pass
+        return sorted(self.damaged.values(), key=lambda d: d.start)
+
+    def _chunkwise(self, topics: set[str] | None, skip_damaged: bool) -> Iterator[BagMessage]:
+        """Messages in log-time order, chunk by chunk (chunks loaded when their first log time is due)."""
+        meta = self.meta
+        wanted = None if topics is None else {cid for cid, ch in meta.channels.items() if ch.topic in topics}
+        # A chunk's index lists the channels it has messages of: skip the chunks without a wanted one.
+        order = sorted((i for i, ci in enumerate(self._chunk_indexes)
+                        if wanted is None or not ci.message_index_offsets
+                        or not wanted.isdisjoint(ci.message_index_offsets)),
+                       key=lambda i: (self._chunk_indexes[i].message_start_time, i))
+        heap: list[tuple[int, int, int, Message]] = []
+        nxt = 0
+        while nxt < len(order) or heap:
+            while nxt < len(order) and (not heap or self._chunk_indexes[order[nxt]].message_start_time
+                                        <= heap[0][0]):
+                number = order[nxt]
+                nxt += 1
+                try:
+                    messages = self._read_chunk(number)
+                except BagFormatError:
+                    if skip_damaged:
+                        continue
+                    raise
+                for k, m in enumerate(messages):
+                    ch = meta.channels.get(m.channel_id)
+                    if ch is not None and (topics is None or ch.topic in topics):
+                        heapq.heappush(heap, (m.log_time, number, k, m))
+            if heap:
+                m = heapq.heappop(heap)[3]
+                ch = meta.channels[m.channel_id]
+                yield BagMessage(ch.topic, meta.type_of(ch), m.data, m.log_time, m.publish_time)
+
     # -- messages ----------------------------------------------------------------------------------------
-    def iter_messages(self, topics: set[str] | None) -> Iterator[BagMessage]:
+    def iter_messages(self, topics: set[str] | None, skip_damaged: bool = False) -> Iterator[BagMessage]:
         meta = self.meta
         if self._scanned is not None:
             for m in self._scanned:
@@ -223,7 +318,10 @@ class _McapFile:
                 if topics is None or ch.topic in topics:
                     yield BagMessage(ch.topic, meta.type_of(ch), m.data, m.log_time, m.publish_time)
             return
-        assert self._reader is not None
+        if self._chunk_indexes:
+            yield from self._chunkwise(topics, skip_damaged)
+            return
+        assert self._reader is not None   # a file with a summary but no chunks (unchunked messages)
         try:
             for _schema, ch, m in self._reader.iter_messages(topics=topics, log_time_order=True):
                 yield BagMessage(ch.topic, meta.type_of(ch), m.data, m.log_time, m.publish_time)
@@ -326,6 +424,18 @@ class BagReader:
         return [f.recovery for f in self._files if f.recovery is not None]
 
     @property
+    def damaged(self) -> list[DamagedChunk]:
+        """Chunks of complete files found unreadable so far (by :meth:`verify` or while reading)."""
+        return [d for f in self._files for d in sorted(f.damaged.values(), key=lambda d: d.start)]
+
+    def verify(self) -> list[DamagedChunk]:
+        """Read every chunk of the complete files once (decompress, check CRCs); the damaged ones.
+
+        Scanned files (:attr:`recovery`) need no check: their scan took only chunks that read intact.
+        """
+        return [d for f in self._files for d in f.verify()]
+
+    @property
     def message_count(self) -> int:
         """Messages in the bag (recovered ones for scanned files)."""
         return sum(f.message_count for f in self._files)
@@ -375,21 +485,26 @@ class BagReader:
         return None
 
     # -- messages ----------------------------------------------------------------------------------------
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """Yield ``(topic, type_name, data, log_time_ns, publish_time_ns)`` in log-time order."""
+    def messages(self, topics: Iterable[str] | None = None, *, skip_damaged: bool = False) -> Iterator[BagMessage]:
+        """Yield ``(topic, type_name, data, log_time_ns, publish_time_ns)`` in log-time order.
+
+        A damaged chunk raises BagFormatError naming it, when it is reached; with ``skip_damaged`` its
+        messages are left out instead and it is listed in :attr:`damaged`.
+        """
         wanted = None if topics is None else ({topics} if isinstance(topics, str) else set(topics))
-        its = [f.iter_messages(wanted) for f in self._files]
+        its = [f.iter_messages(wanted, skip_damaged) for f in self._files]
         if len(its) == 1:
             yield from its[0]
         else:
             yield from heapq.merge(*its, key=lambda m: m.log_time_ns)
 
-    def decoded(self, topics: Iterable[str] | None = None) -> Iterator[DecodedMessage]:
+    def decoded(self, topics: Iterable[str] | None = None, *,
+                skip_damaged: bool = False) -> Iterator[DecodedMessage]:
         """Like :meth:`messages` but deserialized with rclpy into the installed message classes."""
         from rclpy.serialization import deserialize_message
 
         classes: dict[str, Any] = {}
-        for m in self.messages(topics):
+        for m in self.messages(topics, skip_damaged=skip_damaged):
             cls = classes.get(m.type_name)
             if cls is None:
                 cls = classes[m.type_name] = get_message_class(m.type_name)
@@ -430,29 +545,3 @@ def get_message_class(type_name: str) -> Any:
         return get_message(full)
     except (AttributeError, ModuleNotFoundError, ValueError) as e:
         raise MessageDefinitionError(f'message type {full} is not importable: {e}') from e
-
-
-def recover_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str],
-                **writer_options: Any) -> BagSummary:
-    """Copy every readable message of ``src`` (e.g. a SIGKILLed recording) into a new complete bag ``dst``.
-
-    Topics keep their type, stored definition, offered QoS and type hash; ``custom_data`` gets
-    ``recovered_from`` and, for a scanned source, ``recovery`` (the :class:`Recovery` text).
-    ``writer_options`` go to :class:`BagWriter`.
-    """
-    with BagReader(src) as reader:
-        custom = dict(reader.custom_data)
-        custom['recovered_from'] = str(Path(src).resolve())
-        if reader.recovery:
-            custom['recovery'] = '; '.join(str(r) for r in reader.recovery)
-        with BagWriter(dst, custom_data=custom, **writer_options) as writer:
-            for name, info in reader.topics().items():
-                try:
-                    qos: list[QosProfile] | None = load_qos(info.offered_qos_profiles) or None
-                except BagFormatError:
-                    qos = None
-                writer.add_topic(name, info.type_name, qos=qos, type_hash=info.type_hash,
-                                 message_definition=reader.schema(info.type_name))
-            for m in reader.messages():
-                writer.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
-        return writer.close()

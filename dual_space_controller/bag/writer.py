@@ -69,6 +69,14 @@ _U64 = 1 << 64
 _U32 = 1 << 32
 
 
+def _reason(e: BaseException) -> str:
+    """The OS's words for an error (``No space left on device``), else the exception's text."""
+    for x in (e, e.__cause__):
+        if isinstance(x, OSError) and x.strerror:
+            return x.strerror
+    return str(e)
+
+
 class _Sink:
     """Unbuffered file output for mcap's Writer: every ``write`` reaches the OS before it returns."""
 
@@ -211,7 +219,12 @@ class BagWriter:
                                      compression=COMPRESSIONS[compression], index_types=IndexType.ALL,
                                      repeat_channels=True, repeat_schemas=True, use_chunking=True,
                                      use_statistics=True, use_summary_offsets=True, enable_crcs=True)
-        self._mcap.start(profile='ros2', library=LIBRARY)
+        try:
+            self._mcap.start(profile='ros2', library=LIBRARY)
+        except OSError as e:   # e.g. ENOSPC: nothing that looks like a bag is left behind
+            self._sink.close()
+            self.mcap_path.unlink(missing_ok=True)
+            raise BagWriteError(f'cannot write bag {self.mcap_path}: {e.strerror}') from e
 
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -438,25 +451,26 @@ class BagWriter:
             self._closed = True
             self._wake.notify_all()
             info = self._metadata_locked()
-            errors: list[str] = []
+            errors: list[tuple[str, str]] = []     # (what failed, the OS's reason)
             try:
                 self._flush_chunk()
                 self._mcap.add_metadata('rosbag2', {'serialized_metadata': yaml.dump(
                     info, Dumper=_IndentDumper, sort_keys=False, default_flow_style=False, width=1 << 16)})
                 self._mcap.finish()
             except (OSError, BagWriteError) as e:
-                errors.append(f'cannot finish {self.mcap_path}: {e}')
+                errors.append((f'the summary of {self.mcap_path.name}', _reason(e)))
             finally:
                 try:
                     self._sink.close()
                 except OSError as e:
-                    errors.append(f'cannot close {self.mcap_path}: {e.strerror}')
+                    errors.append((f'closing {self.mcap_path.name}', _reason(e)))
+            tmp = self.metadata_path.with_name('.metadata.yaml.tmp')
             try:
-                tmp = self.metadata_path.with_name('.metadata.yaml.tmp')
                 tmp.write_text(dump_metadata(info), encoding='utf-8')
                 os.replace(tmp, self.metadata_path)
             except OSError as e:
-                errors.append(f'cannot write {self.metadata_path}: {e.strerror}')
+                tmp.unlink(missing_ok=True)
+                errors.append((self.metadata_path.name, _reason(e)))
             self._summary = BagSummary(
                 bag_dir=self.bag_dir, mcap_path=self.mcap_path, message_count=self._count,
                 start_time_ns=info['starting_time']['nanoseconds_since_epoch'],
@@ -466,5 +480,7 @@ class BagWriter:
         if self._flusher is not None and self._flusher is not threading.current_thread():
             self._flusher.join(timeout=5.0)
         if errors:
-            raise BagWriteError('; '.join(errors))
+            reasons = list(dict.fromkeys(r for _, r in errors))
+            raise BagWriteError(f'cannot close bag {self.bag_dir}: {"; ".join(reasons)} (not written: '
+                                f'{", ".join(w for w, _ in errors)})')
         return self._summary
