@@ -23,8 +23,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.bag import BagReader
-from dual_space_controller.bag.recorder_node import Recorder, make_executor
+from dual_space_controller.bag.recorder_node import Recorder
 from dual_space_controller.core.errors import ConfigError
+from dual_space_controller.ros.process import make_executor
 
 pytestmark = pytest.mark.ros
 
@@ -139,7 +140,7 @@ def test_records_published_messages_in_process(tmp_path: Path, context: rclpy.Co
 
 def test_bad_parameters_name_themselves(tmp_path: Path, context: rclpy.Context) -> None:
     cases = [('compression', 'gzip', 'one of zstd, none'), ('max_chunk_duration', 0.0, '>= 0.001'),
-             ('chunk_size', 10, '>= 1024'), ('discovery_period', 'fast', 'type double'),
+             ('chunk_size', 10, '>= 1024'), ('discovery_period', 'fast', 'must be a number'),
              ('topics', ['bad topic name'], 'not a valid topic name')]
     for name, value, rule in cases:
         with pytest.raises(ConfigError, match=rule) as info:
@@ -200,5 +201,6 @@ def test_recorder_process_rejects_bad_parameter(tmp_path: Path, ros_domain: int,
     proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args',
                            '-p', f'output:={tmp_path / "x"}', '-p', 'max_chunk_duration:=-1.0'],
                           env=env, capture_output=True, text=True, timeout=30)
-    assert proc.returncode == 2
-    assert "parameter 'max_chunk_duration' = -1.0" in proc.stderr
+    assert proc.returncode == 1
+    assert "recorder: error: parameter 'max_chunk_duration' = -1.0" in proc.stderr
+    assert 'Traceback' not in proc.stderr

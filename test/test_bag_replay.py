@@ -230,4 +230,5 @@ def test_replay_parameter_errors(bag: Path, ros_domain: int, tmp_path: Path,
     finally:
         rclpy.try_shutdown(context=ctx)
     proc = _replay([str(tmp_path / 'missing')], ros_domain)
-    assert proc.returncode == 2 and "parameter 'bag'" in proc.stderr
+    assert proc.returncode == 1 and "replay: error: parameter 'bag'" in proc.stderr
+    assert 'Traceback' not in proc.stderr

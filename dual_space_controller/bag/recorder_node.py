@@ -31,21 +31,24 @@ one. Both executors thus deliver the MessageInfo (tested with both).
 Per-topic received/written counters are logged at the end and stored in ``metadata.yaml``'s
 ``custom_data`` (``recorder.received.<topic>``, ``recorder.written.<topic>``).
 
-SIGINT and SIGTERM close the bag with its summary. The executable spins with the EventsExecutor
-(parameter ``executor``), driven by ``spin_once(timeout)``: its own ``spin()`` keeps a core busy while idle.
-:class:`Recorder` can also be embedded in another process: add it to an executor, and call
-:meth:`Recorder.close` (or ``destroy_node``) at the end.
+SIGINT and SIGTERM close the bag with its summary; the process exits 0, or 1 with one line on stderr
+(``recorder: error: ...``, e.g. ``cannot close bag bags/x: No space left on device``) when the bag could not be
+closed or messages could not be written; :func:`~dual_space_controller.bag.recover.recorder_failure` reads
+that line back for a runner. ``main()`` is :func:`~dual_space_controller.ros.process.run_node` (as every node's):
+the executor comes from :func:`~dual_space_controller.ros.process.make_executor` (parameter ``executor``,
+EventsExecutor by default, driven by ``spin_once(timeout)``), and :meth:`Recorder.run` spins until shutdown,
+then closes the bag. :class:`Recorder` can also be embedded in another process: add it to an executor, and
+call :meth:`Recorder.close` (or ``destroy_node``) at the end.
 
 What a SIGKILL loses: the writer's open chunk (at most ``max_chunk_duration`` s of messages, see
 :mod:`~dual_space_controller.bag.writer`), plus what the middleware had received but the executor not yet
 handed to the callback (normally well under a millisecond's worth); the bag then has no summary and no
 metadata.yaml, and :class:`~dual_space_controller.bag.reader.BagReader` or
-:func:`~dual_space_controller.bag.reader.recover_bag` recover the rest.
+:func:`~dual_space_controller.bag.recover.recover_bag` recover the rest.
 """
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
@@ -53,57 +56,30 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
-import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.expand_topic_name import expand_topic_name
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from rclpy.topic_endpoint_info import TopicEndpointInfo
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
-from rclpy.utilities import ok, try_shutdown
 
 from dual_space_controller.bag.errors import BagError
-from dual_space_controller.bag.node_params import declare_table
 from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_request_to_offers
 from dual_space_controller.bag.reader import get_message_class
+from dual_space_controller.bag.recover import RECORDER_ERROR_PREFIX
+from dual_space_controller.bag.tables import RECORDER_PARAMS
 from dual_space_controller.bag.writer import BagSummary, BagWriter
 from dual_space_controller.core.errors import ConfigError
-from dual_space_controller.core.params import ParamSpec, ParamTable
+from dual_space_controller.ros.params import declare_params, validate_on_set
+from dual_space_controller.ros.process import run_node, spin_until_shutdown
+
+__all__ = ['RECORDER_PARAMS', 'Recorder', 'TopicCounters', 'default_output', 'main', 'qos_from_rclpy']
 
 _UINT32 = 0xFFFFFFFF
-
-RECORDER_PARAMS = ParamTable('recorder', [
-    ParamSpec('output', 'string', '',
-              'bag directory to create (must not exist or be empty); empty: bags/recording-<timestamp>',
-              read_only=True),
-    ParamSpec('topics', 'string_array', [],
-              'topics to record (relative names are expanded in the node namespace); empty: every topic '
-              'discovered', length=0, read_only=True),
-    ParamSpec('exclude_topics', 'string_array', [], 'topics never to record', length=0, read_only=True),
-    ParamSpec('include_hidden_topics', 'bool', False,
-              'with topics empty, also record hidden topics (a name part starting with _)', read_only=True),
-    ParamSpec('discovery_period', 'double', 1.0, 'period of the graph scan for new topics', units='s',
-              min=0.01, max=3600.0, read_only=True),
-    ParamSpec('max_chunk_duration', 'double', 0.5,
-              'an MCAP chunk is written when its first message is this old; bounds the loss on SIGKILL',
-              units='s', min=0.001, max=3600.0, read_only=True),
-    ParamSpec('chunk_size', 'integer', 1 << 20, 'an MCAP chunk is written when it holds this much data',
-              units='bytes', min=1024, max=1 << 30, read_only=True),
-    ParamSpec('compression', 'string', 'zstd', 'compression of the MCAP chunks', choices=('zstd', 'none'),
-              read_only=True),
-    ParamSpec('queue_depth', 'integer', 1000, 'history depth (keep_last) of each subscription',
-              units='messages', min=1, max=1_000_000, read_only=True),
-    ParamSpec('executor', 'string', 'events',
-              'executor the recorder executable spins with (an embedding process brings its own)',
-              choices=('events', 'single'), read_only=True),
-])
-
 
 def default_output() -> str:
     """``bags/recording-<YYYYmmdd-HHMMSS>`` relative to the working directory."""
@@ -152,9 +128,11 @@ class Recorder(Node):
         self._counters: dict[str, TopicCounters] = {}
         self._skipped: set[str] = set()
         self._summary: BagSummary | None = None
+        self._first_write_error: str | None = None
         self._timer: Any = None
         try:
-            self.params = declare_table(self, RECORDER_PARAMS)
+            self.params = declare_params(self, RECORDER_PARAMS)
+            self.add_on_set_parameters_callback(validate_on_set(RECORDER_PARAMS))
             p = self.params
             self._explicit = [self._expand('topics', t) for t in p['topics']]
             self._exclude = {self._expand('exclude_topics', t) for t in p['exclude_topics']}
@@ -273,6 +251,8 @@ class Recorder(Node):
                 counters.failed += 1
                 if counters.failed == 1:
                     logger.error(f'cannot write a message of {topic}: {e}')
+                    if self._first_write_error is None:
+                        self._first_write_error = str(e)
                 return
             counters.written += 1
 
@@ -298,14 +278,49 @@ class Recorder(Node):
             writer.custom_data[f'recorder.received.{topic}'] = str(c.received)
             writer.custom_data[f'recorder.written.{topic}'] = str(c.written)
         writer.custom_data['recorder.node'] = self.get_fully_qualified_name()
-        self._summary = writer.close()
+        error: BagError | None = None
+        try:
+            summary = writer.close()
+        except BagError as e:
+            error = e
+            summary = writer.close()   # closing again returns what the first close attempted, without raising
+        self._summary = summary
         logger = self.get_logger()
-        logger.info(f'closed {self._summary.mcap_path}: {self._summary.message_count} messages, '
-                    f'{self._summary.chunk_count} chunks')
+        if error is None:
+            logger.info(f'closed {summary.mcap_path}: {summary.message_count} messages, '
+                        f'{summary.chunk_count} chunks')
+        else:
+            logger.error(f'{error}; {summary.message_count} messages were given to the bag')
         for topic, c in counters.items():
             logger.info(f'  {topic}: received {c.received}, written {c.written}'
                         + (f', FAILED {c.failed}' if c.failed else ''))
-        return self._summary
+        if error is not None:
+            raise error
+        return summary
+
+    def run(self, executor: Executor) -> int:
+        """The executable's loop: spin until SIGINT/SIGTERM (or shutdown), then close the bag.
+
+        Returns 0, or 1 after one line on stderr (``recorder: error: ...``) when the bag could not be closed
+        (e.g. No space left on device) or messages could not be written.
+        """
+        try:
+            spin_until_shutdown(executor)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        errors: list[str] = []
+        try:
+            self.close()
+        except BagError as e:
+            errors.append(str(e))
+        failed = {t: c.failed for t, c in self.counters().items() if c.failed}
+        if failed:
+            first = self._first_write_error or 'unknown'
+            errors.append(f'{sum(failed.values())} messages could not be written '
+                          f'({", ".join(f"{t}: {n}" for t, n in failed.items())}; first error: {first})')
+        for text in errors:
+            print(f'{RECORDER_ERROR_PREFIX}{text}', file=sys.stderr, flush=True)
+        return 1 if errors else 0
 
     def destroy_node(self) -> None:
         """Close the bag (if open), then destroy the node."""
@@ -317,50 +332,13 @@ class Recorder(Node):
         super().destroy_node()
 
 
-def make_executor(kind: str = 'events', context: Any = None) -> Any:
-    """``'events'``: rclpy.experimental.EventsExecutor (lower latency, higher throughput); ``'single'``."""
-    if kind == 'events':
-        from rclpy.experimental.events_executor import EventsExecutor
+def main(args: Sequence[str] | None = None) -> int:
+    """Run the recorder until SIGINT/SIGTERM (``run_node``).
 
-        return EventsExecutor(context=context)
-    if kind == 'single':
-        return SingleThreadedExecutor(context=context)
-    raise ConfigError('executor', kind, 'must be events or single')
-
-
-def main(args: list[str] | None = None) -> int:
-    """Run the recorder until SIGINT/SIGTERM; exit code 0, or 2 for a bad parameter or bag path."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    recorder: Recorder | None = None
-    executor: Any = None
-    code = 0
-    try:
-        recorder = Recorder()
-        executor = make_executor(recorder.params['executor'])
-        executor.add_node(recorder)
-
-        # After the executor: the EventsExecutor installs its own SIGINT/SIGTERM handlers, these replace them.
-        def on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        # spin_once with a timeout: the EventsExecutor's own spin() keeps a core busy while idle.
-        while not stop.is_set() and ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (ConfigError, BagError) as e:
-        print(f'recorder: {e}', file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if recorder is not None:
-            recorder.destroy_node()
-        if executor is not None:
-            executor.shutdown()
-        try_shutdown()
-    return code
+    Exit status 0, or 1 (one line on stderr) for a bad parameter, a bag that cannot be created or closed, or
+    messages that could not be written.
+    """
+    return run_node(Recorder, args, prog='recorder')
 
 
 if __name__ == '__main__':

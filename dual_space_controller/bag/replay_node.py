@@ -24,79 +24,51 @@ wall second, carrying the bag time of the playback position, ``log_time_first + 
 recorded in the bag is not replayed in that case.)
 
 The node exits when the bag has been played (unless ``--loop``), optionally after waiting for reliable
-subscribers to acknowledge (``--wait-for-all-acked``); SIGINT/SIGTERM stop it cleanly.
+subscribers to acknowledge (``--wait-for-all-acked``); SIGINT/SIGTERM stop it cleanly (exit status 0).
+``main()`` is :func:`~dual_space_controller.ros.process.run_node`, as every node's: :meth:`Replayer.run` plays
+in a thread while the executor spins, so the node's parameter services answer during playback.
+
+**Damaged bags are refused up front.** Before anything is published, every chunk of the bag is read once
+(decompressed, CRC-checked: :meth:`~dual_space_controller.bag.reader.BagReader.verify`); a damaged chunk
+makes the node exit 1 with one line naming it (``replay: error: ...: chunk 5 of 12 (bytes ...) is
+unreadable: ...``), nothing played; ``recover_bag BAG NEW`` writes a bag of the readable messages, which
+plays. A bag whose recorder was killed (no summary) is read up to its last complete chunk and played with a
+warning saying so. Should a read still fail while playing (the file changed), the node stops publishing,
+says how many messages it had published, and exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
 
-import rclpy
 from builtin_interfaces.msg import Time
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import try_shutdown
 from rosgraph_msgs.msg import Clock
 
 from dual_space_controller.bag.errors import BagError, BagFormatError
-from dual_space_controller.bag.node_params import declare_table
 from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_offer_to_recorded, load_qos
 from dual_space_controller.bag.reader import BagReader, get_message_class
+from dual_space_controller.bag.tables import REPLAY_PARAMS
 from dual_space_controller.core.errors import ConfigError
-from dual_space_controller.core.params import ParamSpec, ParamTable
+from dual_space_controller.ros.params import declare_params, validate_on_set
+from dual_space_controller.ros.process import run_node, spin_until_shutdown
+
+__all__ = ['CLOCK_TOPIC', 'DEFAULT_CLOCK_HZ', 'REPLAY_PARAMS', 'ReplayStats', 'Replayer', 'main', 'parse_args',
+           'qos_to_rclpy', 'split_ros_args']
 
 CLOCK_TOPIC = '/clock'
 DEFAULT_CLOCK_HZ = 40.0  # as ros2 bag play --clock without a value
-
-
-def _check_remap(values: list[str]) -> str | None:
-    for v in values:
-        old, sep, new = v.partition(':=')
-        if not sep or not old or not new:
-            return f'each entry must be old:=new, not {v!r}'
-    return None
-
-
-def _check_bag(value: str) -> str | None:
-    return None if value else 'must name a bag directory or .mcap file'
-
-
-REPLAY_PARAMS = ParamTable('replay', [
-    ParamSpec('bag', 'string', '', 'bag directory or .mcap file to play', read_only=True, check=_check_bag),
-    ParamSpec('rate', 'double', 1.0, 'playback speed factor (2: twice as fast)', min=0.0, min_exclusive=True,
-              max=1000.0, read_only=True),
-    ParamSpec('start_offset', 'double', 0.0, 'start this long after the first message of the bag', units='s',
-              min=0.0, read_only=True),
-    ParamSpec('topics', 'string_array', [], 'topics to play (empty: all)', length=0, read_only=True),
-    ParamSpec('remap', 'string_array', [], 'topic renames, each old:=new', length=0, read_only=True,
-              check=_check_remap),
-    ParamSpec('loop', 'bool', False, 'start again at the end, until stopped', read_only=True),
-    ParamSpec('clock_hz', 'double', 0.0, 'publish /clock from the recorded times at this rate (0: off)',
-              units='Hz', min=0.0, max=10000.0, read_only=True),
-    ParamSpec('delay', 'double', 0.0, 'wait this long after creating the publishers before playing',
-              units='s', min=0.0, max=3600.0, read_only=True),
-    ParamSpec('wait_for_subscribers', 'double', 0.0,
-              'before playing, wait up to this long until every played topic has a subscriber', units='s',
-              min=0.0, max=3600.0, read_only=True),
-    ParamSpec('wait_for_all_acked', 'double', 0.0,
-              'at the end, wait up to this long until reliable subscribers acknowledged all (0: no wait)',
-              units='s', min=0.0, max=3600.0, read_only=True),
-    ParamSpec('queue_depth', 'integer', 100, 'history depth (keep_last) of each publisher', units='messages',
-              min=1, max=1_000_000, read_only=True),
-])
 
 
 def qos_to_rclpy(offer: QosProfile | None, depth: int) -> QoSProfile:
@@ -141,7 +113,8 @@ class ReplayStats:
 class Replayer(Node):
     """Plays a bag (see the module docstring); construct, then call :meth:`play`.
 
-    Raises ConfigError naming the parameter for a bad parameter, an unknown topic or an unreadable bag.
+    Raises ConfigError naming the parameter for a bad parameter, an unknown topic or an unreadable bag, and
+    BagFormatError naming the chunk for a bag with a damaged chunk (see the module docstring).
     """
 
     _reader: BagReader  # set in __init__ (which raises if the bag cannot be opened)
@@ -149,11 +122,17 @@ class Replayer(Node):
     def __init__(self, node_name: str = 'replay', **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
         try:
-            self.params = p = declare_table(self, REPLAY_PARAMS)
+            self.params = p = declare_params(self, REPLAY_PARAMS)
+            self.add_on_set_parameters_callback(validate_on_set(REPLAY_PARAMS))
             try:
                 self._reader = BagReader(p['bag'])
             except BagFormatError as e:
                 raise ConfigError('bag', p['bag'], str(e)) from e
+            damaged = self._reader.verify()
+            if damaged:
+                raise BagFormatError(
+                    f'{p["bag"]}: {len(damaged)} damaged chunk(s), nothing played; the first: {damaged[0]} '
+                    f'(recover_bag {p["bag"]} NEW writes a bag of the readable messages)')
             self._setup(p)
         except Exception:
             self.destroy_node()
@@ -218,8 +197,12 @@ class Replayer(Node):
             if time.monotonic() >= deadline or stop.wait(0.01):
                 return False
 
-    def play(self, stop: threading.Event | None = None) -> ReplayStats:
-        """Publish the bag (repeatedly if ``loop``) until done or ``stop`` is set; return statistics."""
+    def play(self, stop: threading.Event | None = None, progress: dict[str, int] | None = None) -> ReplayStats:
+        """Publish the bag (repeatedly if ``loop``) until done or ``stop`` is set; return statistics.
+
+        ``progress['messages']``, if given, counts the messages published so far. Raises BagFormatError if
+        the bag cannot be read while playing.
+        """
         stop = stop or threading.Event()
         stats = ReplayStats(published={t: 0 for t in self.topics})
         reader = self._reader
@@ -256,6 +239,8 @@ class Replayer(Node):
                 stats.max_late_s = max(stats.max_late_s, late)
                 self._bag_publishers[m.topic].publish(m.data)
                 stats.published[m.topic] += 1
+                if progress is not None:
+                    progress['messages'] += 1
                 last_played = m.log_time_ns
             if stop.is_set() or not self.loop:
                 break
@@ -278,6 +263,37 @@ class Replayer(Node):
             + (f'; {stats.late} more than 1 ms late (max {stats.max_late_s * 1e3:.1f} ms)'
                if stats.late else ''))
         return stats
+
+    def run(self, executor: Executor) -> int:
+        """The executable's loop: :meth:`play` in a thread while ``executor`` spins (parameter services).
+
+        SIGINT/SIGTERM (context shutdown) stop the playback: 0. A read error while playing: one line on
+        stderr, 1.
+        """
+        stop = threading.Event()
+        failure: list[BaseException] = []
+        played = {'messages': 0}
+
+        def play() -> None:
+            try:
+                self.play(stop, progress=played)
+            except BagError as e:
+                failure.append(e)
+
+        thread = threading.Thread(target=play, name='replay', daemon=True)
+        thread.start()
+        try:
+            spin_until_shutdown(executor, until=lambda: not thread.is_alive())
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            stop.set()
+            thread.join()
+        if failure:
+            print(f'replay: error: {failure[0]} (stopped after {played["messages"]} messages)', file=sys.stderr,
+                  flush=True)
+            return 1
+        return 0
 
     @staticmethod
     def _sleep_until(t_ns: int, stop: threading.Event) -> bool:
@@ -341,34 +357,16 @@ def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return ours, ros
 
 
-def main(args: list[str] | None = None) -> int:
-    """Play a bag; exit code 0 when done or stopped by SIGINT/SIGTERM, 2 for bad arguments or bag."""
+def main(args: Sequence[str] | None = None) -> int:
+    """Play a bag (``run_node``).
+
+    Exit status 0 when done or stopped by SIGINT/SIGTERM; 1 (one line on stderr) for a bad parameter, an
+    unreadable or damaged bag, or a read error while playing; 2 for bad command-line options.
+    """
     argv = list(sys.argv if args is None else args)
     ours, ros = split_ros_args(argv)
     overrides = parse_args(ours)
-    rclpy.init(args=[argv[0], *ros], signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    node: Replayer | None = None
-    code = 0
-    try:
-        node = Replayer(parameter_overrides=overrides)
-        node.play(stop)
-    except ConfigError as e:
-        print(f'replay: {e}', file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        try_shutdown()
-    return code
+    return run_node(lambda: Replayer(parameter_overrides=overrides), [argv[0], *ros], prog='replay')
 
 
 if __name__ == '__main__':
