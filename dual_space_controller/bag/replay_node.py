@@ -4,7 +4,7 @@
 
 Usage::
 
-    replay <bag> [--rate R] [--start-offset S] [--topics T ...] [--remap old:=new ...] [--loop]
+    replay [<bag>] [--rate R] [--start-offset S] [--topics T ...] [--remap old:=new ...] [--loop]
            [--clock [HZ]] [--delay S] [--wait-for-subscribers S] [--wait-for-all-acked S]
            [--queue-depth N] [--ros-args ...]
 
@@ -312,7 +312,8 @@ class Replayer(Node):
 def parse_args(argv: Sequence[str]) -> list[Parameter]:
     """Command-line options (without ``--ros-args``) -> parameter overrides for :class:`Replayer`."""
     ap = argparse.ArgumentParser(prog='replay', description='Republish an MCAP bag with its recorded timing.')
-    ap.add_argument('bag', help='bag directory or .mcap file')
+    ap.add_argument('bag', nargs='?', help='bag directory or .mcap file (or the parameter bag, e.g. from a '
+                    '--params-file)')
     ap.add_argument('--rate', type=float, help='playback speed factor (default 1)')
     ap.add_argument('--start-offset', type=float, metavar='S', help='start S seconds into the bag')
     ap.add_argument('--topics', nargs='+', metavar='T', help='play only these topics')

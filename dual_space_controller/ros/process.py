@@ -185,6 +185,14 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
             rclpy.logging.get_logger(prog or 'dual_space_controller').error(str(e))
             print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
             return 1
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 0
+        except Exception:
+            if rclpy.ok():
+                raise
+            # SIGINT/SIGTERM while the node was being built: rcl refuses to create entities on the shut-down
+            # context (RCLError "context is invalid"); that is a stop, not a failure.
+            return 0
         if node.has_parameter('executor'):
             executor_kind = str(node.get_parameter('executor').value)
         executor = make_executor(executor_kind)

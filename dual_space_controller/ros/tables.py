@@ -10,8 +10,9 @@ nodes declare.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import replace
 
-from dual_space_controller.core.config import CONTROLLER_PARAMS
+from dual_space_controller.core.config import CONTROLLER_PARAMS, RUNTIME_TUNABLE
 from dual_space_controller.core.params import ParamSpec, ParamTable
 
 #: Time modes of the graph (parameter ``mode`` of every node).
@@ -84,5 +85,9 @@ CONTROLLER_NODE_PARAMS = [
     status_period_spec(),
 ]
 
-#: Every parameter of the controller node: the core's and the node's own.
-CONTROLLER_NODE_TABLE = combine_tables('controller', CONTROLLER_PARAMS, CONTROLLER_NODE_PARAMS)
+#: Every parameter of the controller node: the core's and the node's own. On the node, the core's parameters
+#: outside :data:`~dual_space_controller.core.config.RUNTIME_TUNABLE` (structure: URDF, regions, trajectory,
+#: camera model, ...) are read-only; the tunable ones change at run time, at the top of the next cycle.
+CONTROLLER_NODE_TABLE = combine_tables(
+    'controller', [replace(s, read_only=s.read_only or s.name not in RUNTIME_TUNABLE) for s in CONTROLLER_PARAMS],
+    CONTROLLER_NODE_PARAMS)
