@@ -22,7 +22,7 @@ from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import try_shutdown
+from rclpy.utilities import ok, try_shutdown
 
 from dual_space_controller.core.errors import DscError
 from dual_space_controller.ros.tables import EXECUTORS
@@ -188,7 +188,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         except (KeyboardInterrupt, ExternalShutdownException):
             return 0
         except Exception:
-            if rclpy.ok():
+            if ok():
                 raise
             # SIGINT/SIGTERM while the node was being built: rcl refuses to create entities on the shut-down
             # context (RCLError "context is invalid"); that is a stop, not a failure.
