@@ -15,6 +15,7 @@ ENTRY_POINTS = {
     'experiment': 'dual_space_controller.tools.experiment:main',
     'recorder': 'dual_space_controller.bag.recorder_node:main',
     'replay': 'dual_space_controller.bag.replay_node:main',
+    'recover_bag': 'dual_space_controller.bag.recover:main',
     'report': 'dual_space_controller.tools.report:main',
     'rerun': 'dual_space_controller.tools.rerun:main',
     'compare': 'dual_space_controller.tools.study:compare_main',

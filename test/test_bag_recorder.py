@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,7 +23,7 @@ from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dual_space_controller.bag import BagReader
+from dual_space_controller.bag import BagReader, BagWriter, recorder_failure
 from dual_space_controller.bag.recorder_node import Recorder
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.process import make_executor
@@ -204,3 +205,76 @@ def test_recorder_process_rejects_bad_parameter(tmp_path: Path, ros_domain: int,
     assert proc.returncode == 1
     assert "recorder: error: parameter 'max_chunk_duration' = -1.0" in proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+def _tmpfs_in_user_namespace() -> bool:
+    """True if this machine lets an unprivileged process mount a tmpfs in its own user+mount namespace."""
+    if shutil.which('unshare') is None:
+        return False
+    r = subprocess.run(['unshare', '--user', '--map-root-user', '--mount', 'sh', '-c',
+                        'mount -t tmpfs -o size=64k tmpfs /tmp && true'], capture_output=True, timeout=30)
+    return r.returncode == 0
+
+
+@pytest.mark.skipif(not _tmpfs_in_user_namespace(), reason='needs unshare --user --mount (a tmpfs of its own)')
+def test_recorder_on_a_full_disk_exits_non_zero_naming_the_cause(tmp_path: Path, ros_domain: int,
+                                                                  no_leftover_processes: None) -> None:
+    """The bag's filesystem fills up while recording (a 256 KiB tmpfs in the recorder's own mount namespace,
+    no root needed); on SIGINT the recorder cannot close the bag: exit status 1, one line naming the cause,
+    and recorder_failure() reads that cause back from the log."""
+    small = tmp_path / 'small'
+    small.mkdir()
+    bag_dir = small / 'bag'
+    env = ros_env(ros_domain)
+    env['PYTHONPATH'] = str(REPO)
+    recorder = (f'exec {sys.executable} -m dual_space_controller.bag.recorder_node --ros-args -p output:={bag_dir} '
+                f'-p "topics:=[/chatter]" -p max_chunk_duration:=0.05 -p compression:=none')
+    proc = subprocess.Popen(['unshare', '--user', '--map-root-user', '--mount', 'sh', '-c',
+                             f'mount -t tmpfs -o size=256k tmpfs {small} && {recorder}'],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = None
+    try:
+        node = Node('talker', context=ctx)
+        pub = node.create_publisher(Float64MultiArray, '/chatter', 10)
+        _wait(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 30, 'the recorder')
+        assert proc.poll() is None, proc.communicate()[0]
+        for i in range(100):      # 100 x 16 KiB: six times the filesystem
+            pub.publish(Float64MultiArray(data=[float(i)] * 2048))
+            time.sleep(0.01)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert proc.returncode == 1, out[-3000:]
+    errors = [ln for ln in out.splitlines() if ln.startswith('recorder: error: ')]
+    assert len(errors) == 1, out[-3000:]    # one line, the cause first
+    assert errors[0].startswith(f'recorder: error: cannot close bag {bag_dir}: No space left on device'), errors
+    assert 'messages could not be written' in errors[0]
+    assert 'Traceback' not in out and 'context is invalid' not in out, out[-3000:]
+    log = tmp_path / 'recorder.log'
+    log.write_text(out)
+    cause = recorder_failure(bag_dir, log)
+    assert cause is not None and 'No space left on device' in cause, cause
+
+
+def test_recorder_failure_from_the_bag_directory(tmp_path: Path) -> None:
+    """Without a log line, the bag directory says what went wrong (and an intact bag is no failure)."""
+    assert 'does not exist' in str(recorder_failure(tmp_path / 'none'))
+    killed = tmp_path / 'killed'
+    killed.mkdir()
+    (killed / 'killed_0.mcap').write_bytes(b'\x89MCAP0\r\n')
+    assert 'no metadata.yaml' in str(recorder_failure(killed))
+    log = tmp_path / 'other.log'
+    log.write_text('[ERROR] [recorder]: cannot write a message of /x: cannot write to y: Disk quota exceeded\n')
+    assert str(recorder_failure(killed, log)).startswith('Disk quota exceeded')
+    with BagWriter(tmp_path / 'good') as w:
+        w.add_topic('/x', 'std_msgs/msg/Float64MultiArray')
+    assert recorder_failure(tmp_path / 'good') is None

@@ -5,7 +5,13 @@ parameter tables (:mod:`.tables`) do not import rclpy; only the node modules (:m
 :mod:`.replay_node`) do.
 """
 
-from dual_space_controller.bag.errors import BagError, BagFormatError, BagWriteError, MessageDefinitionError
+from dual_space_controller.bag.errors import (
+    BagError,
+    BagFormatError,
+    BagWriteError,
+    DamagedBagError,
+    MessageDefinitionError,
+)
 from dual_space_controller.bag.qos import QosProfile, QosTime
 from dual_space_controller.bag.reader import (
     BagMessage,
@@ -20,6 +26,6 @@ from dual_space_controller.bag.writer import BagSummary, BagWriter
 
 __all__ = [
     'BagError', 'BagFormatError', 'BagMessage', 'BagReader', 'BagSummary', 'BagWriteError', 'BagWriter',
-    'DamagedChunk', 'DecodedMessage', 'MessageDefinitionError', 'QosProfile', 'QosTime', 'Recovery', 'TopicInfo',
-    'recorder_failure', 'recover_bag', 'recovery_notes',
+    'DamagedBagError', 'DamagedChunk', 'DecodedMessage', 'MessageDefinitionError', 'QosProfile', 'QosTime',
+    'Recovery', 'TopicInfo', 'recorder_failure', 'recover_bag', 'recovery_notes',
 ]

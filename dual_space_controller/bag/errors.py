@@ -13,6 +13,13 @@ class BagFormatError(BagError, ValueError):
     """A file or directory is not a readable rosbag2/MCAP bag; the message names the path and the defect."""
 
 
+class DamagedBagError(BagFormatError):
+    """A chunk of a complete bag file cannot be read (bad CRC, undecodable data); the message names it."""
+
+    #: What a tool adds for its user.
+    HINT = 'recover_bag BAG NEW writes a bag of its readable messages'
+
+
 class BagWriteError(BagError, RuntimeError):
     """A bag cannot be written (directory exists, unknown topic, writer closed, ...)."""
 

@@ -39,7 +39,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
-from dual_space_controller.bag.errors import BagFormatError, MessageDefinitionError
+from dual_space_controller.bag.errors import BagFormatError, DamagedBagError, MessageDefinitionError
 from dual_space_controller.bag.msgdefs import normalize_type_name
 
 MAGIC = b'\x89MCAP0\r\n'
@@ -244,11 +244,11 @@ class _McapFile:
 
     # -- chunks of complete files ------------------------------------------------------------------------
     def _read_chunk(self, number: int) -> list[Message]:
-        """The messages of chunk ``number`` (file order); raises BagFormatError (and records it) if damaged."""
+        """The messages of chunk ``number`` (file order); raises DamagedBagError (and records it) if damaged."""
         ci = self._chunk_indexes[number]
         known = self.damaged.get(ci.chunk_start_offset)
         if known is not None:
-            raise BagFormatError(str(known))
+            raise DamagedBagError(str(known))
         try:
             self._file.seek(ci.chunk_start_offset)
             head = self._file.read(_RECORD_HEADER.size)
@@ -267,14 +267,14 @@ class _McapFile:
                                   ci.chunk_length, ci.message_start_time, ci.message_end_time,
                                   f'{type(e).__name__}: {e}')
             self.damaged[ci.chunk_start_offset] = damage
-            raise BagFormatError(str(damage)) from e
+            raise DamagedBagError(str(damage)) from e
 
     def verify(self) -> list[DamagedChunk]:
         """Read (decompress, CRC-check) every chunk once; the damaged ones, in file order."""
         for number in range(len(self._chunk_indexes)):
             try:
                 self._read_chunk(number)
-            except BagFormatError:
+            except DamagedBagError:
                 pass
         return sorted(self.damaged.values(), key=lambda d: d.start)
 
@@ -296,7 +296,7 @@ class _McapFile:
                 nxt += 1
                 try:
                     messages = self._read_chunk(number)
-                except BagFormatError:
+                except DamagedBagError:
                     if skip_damaged:
                         continue
                     raise
@@ -488,7 +488,7 @@ class BagReader:
     def messages(self, topics: Iterable[str] | None = None, *, skip_damaged: bool = False) -> Iterator[BagMessage]:
         """Yield ``(topic, type_name, data, log_time_ns, publish_time_ns)`` in log-time order.
 
-        A damaged chunk raises BagFormatError naming it, when it is reached; with ``skip_damaged`` its
+        A damaged chunk raises DamagedBagError naming it, when it is reached; with ``skip_damaged`` its
         messages are left out instead and it is listed in :attr:`damaged`.
         """
         wanted = None if topics is None else ({topics} if isinstance(topics, str) else set(topics))

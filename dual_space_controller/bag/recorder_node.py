@@ -58,6 +58,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from rclpy import logging as rclpy_logging
 from rclpy.duration import Duration
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.expand_topic_name import expand_topic_name
@@ -285,7 +286,8 @@ class Recorder(Node):
             error = e
             summary = writer.close()   # closing again returns what the first close attempted, without raising
         self._summary = summary
-        logger = self.get_logger()
+        # After SIGINT/SIGTERM the context is shut down: a logger that is not the node's does not try /rosout.
+        logger = self.get_logger() if self.context.ok() else rclpy_logging.get_logger(f'{self.get_name()}.bag')
         if error is None:
             logger.info(f'closed {summary.mcap_path}: {summary.message_count} messages, '
                         f'{summary.chunk_count} chunks')
@@ -313,13 +315,14 @@ class Recorder(Node):
             self.close()
         except BagError as e:
             errors.append(str(e))
-        failed = {t: c.failed for t, c in self.counters().items() if c.failed}
+        counters = self.counters()
+        failed = sum(c.failed for c in counters.values())
         if failed:
-            first = self._first_write_error or 'unknown'
-            errors.append(f'{sum(failed.values())} messages could not be written '
-                          f'({", ".join(f"{t}: {n}" for t, n in failed.items())}; first error: {first})')
-        for text in errors:
-            print(f'{RECORDER_ERROR_PREFIX}{text}', file=sys.stderr, flush=True)
+            received = sum(c.received for c in counters.values())
+            errors.append(f'{failed} of {received} messages could not be written'
+                          + ('' if errors else f' ({self._first_write_error})'))
+        if errors:   # one line, the cause first
+            print(f'{RECORDER_ERROR_PREFIX}{"; ".join(errors)}', file=sys.stderr, flush=True)
         return 1 if errors else 0
 
     def destroy_node(self) -> None:

@@ -125,15 +125,15 @@ def recovery_notes(reader: BagReader) -> list[str]:
     """One line per way the bag is not a complete recording (empty for an intact, unrecovered bag).
 
     A recovered bag (``custom_data`` :data:`RECOVERY_KEY`, or the older ``recovered_from``): ``recovered
-    bag: <note>``; a file read by scanning: ``incomplete bag: <Recovery>``; chunks found damaged so far
-    (:attr:`BagReader.damaged`): ``damaged bag: <chunk>``.
+    bag: <note>`` first (one short line, for a console), then ``recovered bag, lost: <what>`` per loss; a file
+    read by scanning: ``incomplete bag: <Recovery>``; chunks found damaged so far (:attr:`BagReader.damaged`):
+    ``damaged bag: <chunk>``.
     """
     notes: list[str] = []
     custom = reader.custom_data
     if RECOVERY_KEY in custom or LEGACY_SOURCE_KEY in custom:
-        text = custom.get(RECOVERY_KEY) or f'recovered from {custom[LEGACY_SOURCE_KEY]}'
-        lost = custom.get('recovery.lost')
-        notes.append(f'recovered bag: {text}' + (f'; lost: {lost}' if lost and lost not in text else ''))
+        notes.append(f"recovered bag: {custom.get(RECOVERY_KEY) or 'recovered from ' + custom[LEGACY_SOURCE_KEY]}")
+        notes += [f'recovered bag, lost: {lost}' for lost in (custom.get('recovery.lost') or '').split('; ') if lost]
     notes += [f'incomplete bag: {r}' for r in reader.recovery]
     notes += [f'damaged bag: {d}' for d in reader.damaged]
     return notes

@@ -56,7 +56,7 @@ from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
-from dual_space_controller.bag.errors import BagError, BagFormatError
+from dual_space_controller.bag.errors import BagError, BagFormatError, DamagedBagError
 from dual_space_controller.bag.qos import QosProfile, QosTime, adapt_offer_to_recorded, load_qos
 from dual_space_controller.bag.reader import BagReader, get_message_class
 from dual_space_controller.bag.tables import REPLAY_PARAMS
@@ -130,9 +130,8 @@ class Replayer(Node):
                 raise ConfigError('bag', p['bag'], str(e)) from e
             damaged = self._reader.verify()
             if damaged:
-                raise BagFormatError(
-                    f'{p["bag"]}: {len(damaged)} damaged chunk(s), nothing played; the first: {damaged[0]} '
-                    f'(recover_bag {p["bag"]} NEW writes a bag of the readable messages)')
+                raise DamagedBagError(f'{p["bag"]}: {len(damaged)} damaged chunk(s), nothing played; the first: '
+                                      f'{damaged[0]} ({DamagedBagError.HINT.replace("BAG", p["bag"])})')
             self._setup(p)
         except Exception:
             self.destroy_node()
@@ -290,8 +289,9 @@ class Replayer(Node):
             stop.set()
             thread.join()
         if failure:
-            print(f'replay: error: {failure[0]} (stopped after {played["messages"]} messages)', file=sys.stderr,
-                  flush=True)
+            hint = f'; {DamagedBagError.HINT}' if isinstance(failure[0], DamagedBagError) else ''
+            print(f'replay: error: {failure[0]} (stopped after {played["messages"]} messages{hint})',
+                  file=sys.stderr, flush=True)
             return 1
         return 0
 

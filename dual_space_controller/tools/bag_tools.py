@@ -61,6 +61,7 @@ from numpy.typing import NDArray
 
 from dual_space_controller.bag.errors import BagError, BagFormatError
 from dual_space_controller.bag.reader import BagReader
+from dual_space_controller.bag.recover import recovery_notes
 from dual_space_controller.bag.writer import dump_metadata
 from dual_space_controller.core.config import CONTROLLER_PARAMS
 from dual_space_controller.core.errors import ConfigError
@@ -149,13 +150,13 @@ def write_run_meta(bag_dir: str | os.PathLike[str], meta: Mapping[str, Any], con
     file is not touched (its embedded ``rosbag2`` metadata record keeps the custom_data of the recording).
     Existing keys are kept; these two are replaced. Returns the two added entries.
     Raises BagFormatError if the bag has no (readable) metadata.yaml -- e.g. its recorder was killed:
-    :func:`~dual_space_controller.bag.reader.recover_bag` it first.
+    :func:`~dual_space_controller.bag.recover.recover_bag` it first.
     """
     path = Path(bag_dir)
     meta_path = path / 'metadata.yaml'
     if not meta_path.is_file():
         raise BagFormatError(f'{path}: no metadata.yaml (is the bag closed? a killed recording needs '
-                             'dual_space_controller.bag.recover_bag first)')
+                             'recover_bag BAG NEW first)')
     params = CONTROLLER_PARAMS.validate(dict(controller_params))
     doc_meta = dict(meta)
     if mode is not None:
@@ -429,8 +430,10 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
 
     ``bag``: a bag directory or one ``.mcap`` file. ``mode`` overrides the recorded or inferred time mode.
     The meta is the recorded one (custom_data :data:`META_KEY`) or what can be derived, plus ``mode``,
-    ``source`` (the bag), ``image_truth`` ('true projection' | 'measured'), ``has_marker``, ``has_true_V``
-    and ``notes``. Raises BagFormatError for an unreadable bag and BagRunError if it lacks
+    ``source`` (the bag), ``image_truth`` ('true projection' | 'measured'), ``has_marker``, ``has_true_V``,
+    ``notes`` and ``recovery`` (:func:`~dual_space_controller.bag.recover.recovery_notes`: why the bag is not
+    the complete recording; also in ``notes``). Raises BagFormatError for an unreadable bag (DamagedBagError
+    for a damaged chunk) and BagRunError if it lacks
     ``/controller/controller_state`` or ``/joint_states``.
     """
     path = Path(bag)
@@ -445,8 +448,8 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
         params = info.controller_params
         joint_names = list(params['joint_names']) if params else _first_joint_names(reader)
         rec = recording_from_bag(reader, joint_names)
-        notes = list(info.notes) + ([f'incomplete bag: {r}' for r in reader.recovery] if not reader.complete
-                                    else [])
+        recovery = recovery_notes(reader)       # a recovered bag's mark, a killed recording read up to its end
+        notes = list(info.notes) + recovery
         crowded = {t: k for t, k in publishers_per_topic(reader, RECORDING_TOPICS).items() if k > 1}
         if crowded:
             notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID '
@@ -487,7 +490,7 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None) -> tuple
         if not np.isfinite(table['V']).any():
             notes.append("no plant parameters: the true V (28) is NaN (V_hat is the controller's estimate)")
     meta.update({'mode': run_mode, 'source': str(path), 'image_truth': truth, 'has_marker': bool(rec.markers),
-                 'has_true_V': bool(np.isfinite(table['V']).any()), 'notes': notes})
+                 'has_true_V': bool(np.isfinite(table['V']).any()), 'notes': notes, 'recovery': recovery})
     return table, meta
 
 

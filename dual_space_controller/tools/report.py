@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dual_space_controller.bag.errors import DamagedBagError
 from dual_space_controller.tools.metrics import feature_count, image_error_norm
 
 Array = NDArray[np.float64]
@@ -275,8 +276,12 @@ def summary_markdown(metrics: Mapping[str, Any], meta: Mapping[str, Any], plots:
             return '[' + ', '.join(f(v, fmt) for v in x) + ']'
         return format(x, fmt) if isinstance(x, float | int) else str(x)
 
-    lines = [
-        f"# Run: {meta.get('scenario', '?')} ({meta.get('controller_type', 'dual_space')})", '',
+    lines = [f"# Run: {meta.get('scenario', '?')} ({meta.get('controller_type', 'dual_space')})", '']
+    recovery = meta.get('recovery') or []
+    if recovery:
+        lines += ['**Warning: this bag is not the complete recording**; the figures cover what could be read:', '']
+        lines += [f'- {note}' for note in recovery] + ['']
+    lines += [
         '| metric | value |', '|---|---|',
         f"| duration (s) | {f(metrics.get('duration'))} |",
         f"| t_v: feature enters the image region (s) | {f(metrics.get('t_v'))} |",
@@ -294,8 +299,9 @@ def summary_markdown(metrics: Mapping[str, Any], meta: Mapping[str, Any], plots:
     if meta.get('source'):
         lines += [f"Source: `{meta['source']}` ({meta.get('mode', '?')}); image error from the "
                   f"{meta.get('image_truth', 'true projection')} image points.", '']
-    lines += [f'- {note}' for note in meta.get('notes') or []]
-    if meta.get('notes'):
+    notes = [n for n in meta.get('notes') or [] if n not in recovery]
+    lines += [f'- {note}' for note in notes]
+    if notes:
         lines.append('')
     lines += [f'![{p.stem}]({p.name})' for p in plots]
     return '\n'.join(lines) + '\n'
@@ -340,6 +346,11 @@ def main(argv: list[str] | None = None) -> int:
     ``meta.json`` (as ``simulate`` and ``experiment`` write). Writes the plots, ``metrics.json``,
     ``meta.json`` and ``summary.md`` (and, for a bag with ``--csv``, ``timeseries.csv``) into DIR (default:
     :func:`default_out`). Exit status 0, or 1 with the reason on stderr.
+
+    A bag that is not the complete recording -- recovered by ``recover_bag`` (its mark in custom_data), or a
+    killed recording read up to its last complete chunk -- is reported with a warning on stderr, on the
+    console line and at the top of summary.md (exit status 0). A bag with a damaged chunk is refused (exit 1,
+    the chunk named, and how to recover the rest).
     """
     import argparse
     import sys
@@ -367,12 +378,13 @@ def main(argv: list[str] | None = None) -> int:
         elif is_bag(src):
             table, meta = bag_to_run(src, mode=args.mode)
         else:
-            print(f'report: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
+            print(f'report: error: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
                   'file) nor a run directory with timeseries.csv', file=sys.stderr)
             return 1
         metrics = compute_metrics(table, meta)
     except (OSError, ValueError, StopIteration, DscError) as e:
-        print(f'report: cannot read {src}: {e}', file=sys.stderr)
+        hint = f' ({DamagedBagError.HINT.replace("BAG", str(src))})' if isinstance(e, DamagedBagError) else ''
+        print(f'report: error: cannot read {src}: {e}{hint}', file=sys.stderr)
         return 1
     out = Path(args.out) if args.out else default_out(src)
     if from_bag:
@@ -382,11 +394,16 @@ def main(argv: list[str] | None = None) -> int:
         paths = write_report(out, table, metrics, meta, plots=not args.no_plots,
                              csv_file=from_bag and args.csv)
     except OSError as e:
-        print(f'report: cannot write {out}: {e}', file=sys.stderr)
+        print(f'report: error: cannot write {out}: {e}', file=sys.stderr)
         return 1
     rms = metrics.get('image_error_rms_last_2s')
+    recovery = meta.get('recovery') or []
+    for note in recovery:
+        print(f'report: warning: {src}: {note}', file=sys.stderr)
     print(f"report: {src}: {metrics['steps']} steps, t_v = {metrics.get('t_v')} s, t_r = {metrics.get('t_r')} s, "
-          f"image error RMS (last 2 s) = {'n/a' if rms is None else format(rms, '.3e')} V -> {paths['summary'].parent}")
+          f"image error RMS (last 2 s) = {'n/a' if rms is None else format(rms, '.3e')} V"
+          + (f"; WARNING: not the complete recording ({recovery[0]})" if recovery else '')
+          + f" -> {paths['summary'].parent}")
     return 0
 
 

@@ -67,7 +67,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dual_space_controller.bag.errors import DamagedBagError
 from dual_space_controller.bag.reader import BagReader
+from dual_space_controller.bag.recover import recovery_notes
 from dual_space_controller.core.config import CONTROLLER_PARAMS, build_config
 from dual_space_controller.core.controller import DualSpaceController
 from dual_space_controller.core.errors import ConfigError, DscError
@@ -546,6 +548,7 @@ def rerun_bag(bag: str | Path, params_files: Sequence[str | Path] = (), *, mode:
         params, overrides, limits = effective_parameters(info.controller_params, params_files)
         recorded_mode = (info.meta or {}).get('mode')
         inputs = load_inputs(reader, params, mode, recorded_mode, limits)
+        recovery = recovery_notes(reader)        # a recovered bag's mark, a killed recording read up to its end
     taus, withheld = run_core(inputs.steps, params)
     cmp = compare(inputs, taus, withheld)
     s = cmp.summary
@@ -560,6 +563,7 @@ def rerun_bag(bag: str | Path, params_files: Sequence[str | Path] = (), *, mode:
         'reproduced': s['max_abs_diff'] == 0.0 and s['commanded_only_in_rerun'] == 0
         and s['commanded_only_in_recording'] == 0,
         'rejected_inputs': inputs.rejected,
+        'recovery': recovery,
         'notes': info.notes + inputs.notes,
     }
     out_dir = out if out is not None else default_out(path)
@@ -572,9 +576,43 @@ def rerun_bag(bag: str | Path, params_files: Sequence[str | Path] = (), *, mode:
         what = 're-tuned' if params_files else 're-run'
         files['plot'] = str(plot_torques(out_dir / 'torque_rerun.png', inputs.steps, cmp.recorded, taus,
                                          f'Recorded vs {what} torque - {bag_name(path)}'))
+    files['summary'] = str(out_dir / 'summary.md')
     result['files'] = files
     (out_dir / 'rerun.json').write_text(json.dumps(_json_ready(result), indent=2) + '\n')
+    (out_dir / 'summary.md').write_text(summary_markdown(result))
     return result
+
+
+def console_line(res: Mapping[str, Any]) -> str:
+    """The one line ``rerun`` prints for a result of :func:`rerun_bag`."""
+    diff = res['max_abs_diff']
+    where = '' if diff in (None, 0.0) else f" (joint torques {res['max_abs_diff_per_joint']}, at step " \
+        f"{res['at_step']}, t = {res['at_t']:.6g} s)"
+    one_sided = res['commanded_only_in_rerun'] + res['commanded_only_in_recording']
+    recovery = res.get('recovery') or []
+    return (f"rerun: {res['bag']}: {res['steps']} steps, {res['recorded_commands']} recorded commands "
+            f"({res['pairing']}); parameters: {res['parameters']}; largest |tau_rerun - tau_recorded| = {diff!r} N m"
+            f"{where}" + (f"; {one_sided} steps commanded on one side only" if one_sided else '')
+            + (f"; WARNING: not the complete recording ({recovery[0]})" if recovery else '')
+            + f" -> {res['files']['result']}")
+
+
+def summary_markdown(res: Mapping[str, Any]) -> str:
+    """``summary.md`` of a re-run: the console line's figures, the recovery warning and the notes."""
+    lines = [f"# Re-run of `{res['bag']}`", '']
+    recovery = res.get('recovery') or []
+    if recovery:
+        lines += ['**Warning: this bag is not the complete recording**; the comparison covers what could be read:',
+                  ''] + [f'- {note}' for note in recovery] + ['']
+    rows = [('steps', res['steps']), ('recorded commands', res['recorded_commands']),
+            ('pairing', res['pairing']), ('parameters', res['parameters']),
+            ('largest abs(tau_rerun - tau_recorded) (N m)', res['max_abs_diff']),
+            ('reproduced exactly', res['reproduced']),
+            ('steps commanded by the re-run only', res['commanded_only_in_rerun']),
+            ('steps commanded in the recording only', res['commanded_only_in_recording'])]
+    lines += ['| figure | value |', '|---|---|'] + [f'| {k} | {v} |' for k, v in rows] + ['']
+    lines += [f'- {note}' for note in res.get('notes') or []]
+    return '\n'.join(lines) + '\n'
 
 
 def _json_ready(obj: Any) -> Any:
@@ -610,16 +648,12 @@ def main(argv: list[str] | None = None) -> int:
         res = rerun_bag(args.bag, args.params_file, mode=args.mode,
                         out=Path(args.out) if args.out else None)
     except (DscError, OSError) as e:
-        print(f'rerun: error: {e}', file=sys.stderr)
+        hint = f' ({DamagedBagError.HINT.replace("BAG", args.bag)})' if isinstance(e, DamagedBagError) else ''
+        print(f'rerun: error: {e}{hint}', file=sys.stderr)
         return 1
-    diff = res['max_abs_diff']
-    where = '' if diff in (None, 0.0) else f" (joint torques {res['max_abs_diff_per_joint']}, at step " \
-        f"{res['at_step']}, t = {res['at_t']:.6g} s)"
-    one_sided = res['commanded_only_in_rerun'] + res['commanded_only_in_recording']
-    print(f"rerun: {res['bag']}: {res['steps']} steps, {res['recorded_commands']} recorded commands "
-          f"({res['pairing']}); parameters: {res['parameters']}; largest |tau_rerun - tau_recorded| = {diff!r} N m"
-          f"{where}" + (f"; {one_sided} steps commanded on one side only" if one_sided else '')
-          + f" -> {res['files']['result']}")
+    for note in res['recovery']:
+        print(f"rerun: warning: {res['bag']}: {note}", file=sys.stderr)
+    print(console_line(res))
     for note in res['notes']:
         print(f'rerun: note: {note}')
     return 0
