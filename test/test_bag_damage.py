@@ -108,6 +108,7 @@ def test_recover_bag_then_report_rerun_and_replay_state_the_recovery(damaged: tu
                                                                      tmp_path: Path, ros_domain: int,
                                                                      no_leftover_processes: None) -> None:
     bag, lost, total = damaged
+    assert (total, lost) == (35014, 1091)    # the figures README's "Bad bags" quotes
     env = ros_env(ros_domain)
     rec = tmp_path / 'recovered'
     r = _run('dual_space_controller.bag.recover', [str(bag), str(rec)], env)

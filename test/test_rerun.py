@@ -118,7 +118,8 @@ def test_rerun_reproduces_a_lockstep_recording_exactly(lockstep_bag: Bag, ros_do
     assert res['reproduced'] and res['commanded_only_in_rerun'] == res['commanded_only_in_recording'] == 0
     assert res['rejected_inputs'] == {} and res['withheld_in_rerun'] == {}
     assert 'largest |tau_rerun - tau_recorded| = 0.0 N m' in proc.stdout
-    assert res['notes'] == [] and set(res['files']) == {'result'}     # nothing else to show when equal
+    assert res['notes'] == [] and res['recovery'] == []
+    assert set(res['files']) == {'result', 'summary'}     # no CSV and no plot when equal
 
 
 def test_rerun_with_retuned_K_v_gives_the_other_controllers_commands(lockstep_bag: Bag, tmp_path: Path,

@@ -36,6 +36,7 @@ RECORDER_PARAMS = ParamTable('recorder', [
 
 
 def _check_remap(values: list[str]) -> str | None:
+    """Each entry old:=new."""
     for v in values:
         old, sep, new = v.partition(':=')
         if not sep or not old or not new:
@@ -44,6 +45,7 @@ def _check_remap(values: list[str]) -> str | None:
 
 
 def _check_bag(value: str) -> str | None:
+    """Not empty."""
     return None if value else 'must name a bag directory or .mcap file'
 
 

@@ -1,10 +1,14 @@
 # mypy: allow-untyped-calls
-"""Topic names, frames, time modes and QoS profiles of the package's graph (one place).
+"""Topic names, frames, QoS profiles and the topic table of the package's graph (one place).
 
-QoS (chosen by measurement, see ``bench/bench_ros.py``): see the comments at each profile.
+QoS (chosen by measurement, see ``bench/bench_ros.py``): see the comments at each profile. :data:`TOPICS` is
+the table of every topic as plain data (type, who publishes and subscribes with which profile, content and
+units); ``docs/topics.md`` is generated from it (``python -m dual_space_controller.tools.reference_docs``).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,3 +62,100 @@ LATCHED_QOS = STATUS_QOS
 #: Live visualization (path markers): reliable, keep-last 1, volatile (only the newest path matters).
 VIS_QOS = LATEST_QOS
 
+#: rclpy's time source (a node with ``use_sim_time``) subscribes ``/clock`` best effort, keep-last 1.
+TIME_SOURCE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+#: The replay node's ``/clock`` publisher (``--clock``): rclpy's default profile, keep-last 10.
+REPLAY_CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
+
+#: The profiles of this module by name (as :class:`Endpoint` names them).
+QOS_PROFILES: dict[str, QoSProfile] = {
+    'LOOP_QOS': LOOP_QOS, 'DIAGNOSTICS_QOS': DIAGNOSTICS_QOS, 'LATEST_QOS': LATEST_QOS, 'CLOCK_QOS': CLOCK_QOS,
+    'STATUS_QOS': STATUS_QOS, 'LATCHED_QOS': LATCHED_QOS, 'VIS_QOS': VIS_QOS, 'TIME_SOURCE_QOS': TIME_SOURCE_QOS,
+    'REPLAY_CLOCK_QOS': REPLAY_CLOCK_QOS,
+}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The topic table (plain data)
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """One node's publisher or subscription of a topic: the node, the QoS profile's name, when it exists."""
+
+    node: str
+    qos: str           #: a key of :data:`QOS_PROFILES`
+    when: str = ''     #: '' (always) or the condition, e.g. 'realtime', 'lockstep'
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One topic of the graph: name, message type, endpoints, and what a message holds (with units)."""
+
+    name: str
+    type: str                          #: pkg/msg/Type
+    publishers: tuple[Endpoint, ...]
+    subscribers: tuple[Endpoint, ...]
+    content: str
+
+
+def _status(node: str, what: str) -> TopicSpec:
+    return TopicSpec(
+        f'/{node}/status', 'diagnostic_msgs/msg/DiagnosticArray', (Endpoint(node, 'STATUS_QOS'),), (),
+        f'one DiagnosticStatus: level OK / WARN / ERROR, a message saying what is wrong, and {what} as key-values; '
+        'every status_period s and at once when the level or the message changes (remap to /diagnostics for '
+        'the ROS diagnostics tools)')
+
+
+#: Every topic of the graph. The ``recorder`` subscribes to the topics it is given (or every topic it
+#: discovers), with the reliability/durability its publishers offer; ``replay`` publishes a bag's topics with
+#: the QoS they were recorded with; neither is listed per topic.
+TOPICS: tuple[TopicSpec, ...] = (
+    TopicSpec(TOPIC_COMMANDS, 'std_msgs/msg/Float64MultiArray', (Endpoint('controller', 'LOOP_QOS'),),
+              (Endpoint('scara_plant', 'LOOP_QOS', 'lockstep'), Endpoint('scara_plant', 'LATEST_QOS', 'realtime')),
+              'torque per joint in joint_names order, N m (the convention of ros2_control\'s '
+              'JointGroupEffortController, so the controller can drive a real ros2_control arm)'),
+    TopicSpec(TOPIC_JOINT_STATES, 'sensor_msgs/msg/JointState', (Endpoint('scara_plant', 'LOOP_QOS'),),
+              (Endpoint('controller', 'LOOP_QOS', 'lockstep'), Endpoint('controller', 'LATEST_QOS', 'realtime')),
+              'stamp = plant time; name = joint_names; position rad, velocity rad/s, effort = the applied '
+              '(saturated) torque N m'),
+    TopicSpec(TOPIC_MARKER, 'geometry_msgs/msg/PointStamped', (Endpoint('scara_plant', 'LOOP_QOS'),),
+              (Endpoint('psd_camera', 'LOOP_QOS'),),
+              f'ground-truth position of the marker (the URDF frame end_effector_frame) in {FRAME_BASE}, m; '
+              'stamp = plant time'),
+    TopicSpec(TOPIC_IMAGE_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('psd_camera', 'LOOP_QOS'),),
+              (Endpoint('controller', 'LOOP_QOS'),),
+              f'stamp = capture time, frame {FRAME_IMAGE}; poses[i].position = (x_h, x_v, 0) V of feature point i; '
+              'NaN = not visible (explicit, never silence)'),
+    TopicSpec(TOPIC_CONTROLLER_STATE, 'sensor_msgs/msg/JointState', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
+              (Endpoint('scara_plant', 'LOOP_QOS', 'realtime.measure_latency'),),
+              'a named vector: name[i] = field, position[i] = value (phase, region errors, x, x_d, image error, '
+              'V_hat, theta_hat, s, tau, input counters, ...; layout in controller_node.StateVector); stamp = '
+              'the step\'s joint-state stamp; realtime: every state_publish_every-th step'),
+    TopicSpec(TOPIC_DESIRED_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
+              (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V'),
+    TopicSpec(TOPIC_CLOCK, 'rosgraph_msgs/msg/Clock',
+              (Endpoint('scara_plant', 'CLOCK_QOS', 'lockstep'), Endpoint('replay', 'REPLAY_CLOCK_QOS', '--clock')),
+              (Endpoint('controller', 'TIME_SOURCE_QOS', 'lockstep (use_sim_time)'),
+               Endpoint('psd_camera', 'TIME_SOURCE_QOS', 'lockstep (use_sim_time)')),
+              'lockstep: k * control_period as integer nanoseconds, published before step k; replay: the bag '
+              'time of the playback position'),
+    _status('scara_plant', 'the commands received, rejected (by reason) and saturated, and the watchdog\'s '
+            'trips and recoveries'),
+    _status('psd_camera', 'the marker messages received and rejected (by reason) and the frames published and '
+            'dropped'),
+    _status('controller', 'the inputs received and rejected (by reason), stale joint states and withheld '
+            'commands'),
+    TopicSpec(TOPIC_MARKERS, 'visualization_msgs/msg/MarkerArray',
+              (Endpoint('controller', 'LATCHED_QOS', 'markers.period > 0'),), (),
+              f'published once: in {FRAME_BASE} (m) the camera\'s field of view on the plane, the Cartesian region '
+              f'and the desired path (through the controller\'s camera calibration); in {FRAME_IMAGE} (V drawn as m) '
+              'the image region and the desired image path'),
+    TopicSpec(TOPIC_PATH_MARKERS, 'visualization_msgs/msg/MarkerArray',
+              (Endpoint('controller', 'VIS_QOS', 'markers.period > 0'),), (),
+              'every markers.period s while subscribed: the end effector\'s path (controller\'s kinematics, '
+              f'{FRAME_BASE}), the measured image path and the current x and x_d ({FRAME_IMAGE}), the last '
+              'markers.path_points points'),
+)
