@@ -146,3 +146,19 @@ def test_recover_bag_then_report_rerun_and_replay_state_the_recovery(damaged: tu
     r = _run('dual_space_controller.bag.replay_node', [str(rec), '--rate', '100', '--topics', '/clock'], env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert 'Traceback' not in r.stderr
+
+
+def test_report_of_a_killed_recording_warns_that_it_is_incomplete(tmp_path: Path, ros_domain: int) -> None:
+    """A recorder SIGKILLed mid-run leaves no summary and no metadata.yaml (here: the reference file cut at
+    60 %): report reads it up to its last complete chunk and says so on stderr, the console line and summary.md."""
+    d = tmp_path / 'killed'
+    d.mkdir()
+    data = (REFERENCE / 'line-reference_0.mcap').read_bytes()
+    (d / 'killed_0.mcap').write_bytes(data[:int(len(data) * 0.6)])
+    r = _run('dual_space_controller.tools.report', [str(d), '--no-plots', '--out', str(tmp_path / 'report')],
+             ros_env(ros_domain))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f'report: warning: {d}: incomplete bag: killed_0.mcap: recovered ' in r.stderr, r.stderr[-3000:]
+    assert 'WARNING: not the complete recording (incomplete bag: killed_0.mcap: recovered ' in r.stdout, r.stdout
+    summary = (tmp_path / 'report' / 'summary.md').read_text()
+    assert '**Warning: this bag is not the complete recording**' in summary and 'scan stopped' in summary
