@@ -37,7 +37,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 
 from dual_space_controller.bag.errors import BagFormatError, DamagedBagError, MessageDefinitionError
 from dual_space_controller.bag.msgdefs import normalize_type_name
@@ -243,8 +243,12 @@ class _McapFile:
         self.recovery = Recovery(self.path, len(messages), chunks, pos, self.size, reason)
 
     # -- chunks of complete files ------------------------------------------------------------------------
-    def _read_chunk(self, number: int) -> list[Message]:
-        """The messages of chunk ``number`` (file order); raises DamagedBagError (and records it) if damaged."""
+    def _read_chunk(self, number: int, *, check_only: bool = False) -> list[Message]:
+        """The messages of chunk ``number`` (file order); raises DamagedBagError (and records it) if damaged.
+
+        ``check_only``: decompress and check the CRC only (the records are parsed only if the writer stored no
+        CRC); returns [].
+        """
         ci = self._chunk_indexes[number]
         known = self.damaged.get(ci.chunk_start_offset)
         if known is not None:
@@ -261,6 +265,9 @@ class _McapFile:
             if len(body) < length:
                 raise ValueError(f'the file ends inside the chunk ({len(body)} of {length} bytes)')
             chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+            if check_only and chunk.uncompressed_crc:
+                get_chunk_data_stream(chunk, validate_crc=True)
+                return []
             return [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
         except Exception as e:  # mcap, zstd, struct and CRC errors alike: the chunk is damaged
             damage = DamagedChunk(self.path, number, len(self._chunk_indexes), ci.chunk_start_offset,
@@ -273,7 +280,7 @@ class _McapFile:
         """Read (decompress, CRC-check) every chunk once; the damaged ones, in file order."""
         for number in range(len(self._chunk_indexes)):
             try:
-                self._read_chunk(number)
+                self._read_chunk(number, check_only=True)
             except DamagedBagError:
                 pass
         return sorted(self.damaged.values(), key=lambda d: d.start)
