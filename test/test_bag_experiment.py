@@ -4,7 +4,7 @@ and the bag replayed with /clock into a controller node in sim time.
 One 3 s lockstep run of the line scenario (past t_r ~ 2.2 s, so all three phases occur) is recorded once for
 the module: plant, camera and controller run as processes with the scenario's parameter files
 (:func:`~dual_space_controller.tools.experiment.run_experiment`), a ``recorder`` process records every package topic
-(:func:`~dual_space_controller.tools.bag_tools.recorder_spec`), and the experiment's in-process collector keeps what
+(:func:`~dual_space_controller.tools.experiment.recorder_spec`), and the experiment's in-process collector keeps what
 the nodes published, which is the reference for counts and payloads. Launch-free; every ROS process on
 loopback with a domain of its own.
 """
@@ -49,9 +49,10 @@ from dual_space_controller.ros import messages as ros_messages
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import bag_tools
 from dual_space_controller.tools import report as report_mod
-from dual_space_controller.tools.experiment import ExperimentResult, build_table, run_experiment
+from dual_space_controller.tools.experiment import ExperimentResult, recorder_spec, run_experiment
 from dual_space_controller.tools.metrics import compute_metrics
 from dual_space_controller.tools.offline import RunResult, run_offline
+from dual_space_controller.tools.run_table import build_table
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.ros
@@ -99,7 +100,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
         mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
-        res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[bag_tools.recorder_spec(bag)])
+        res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[recorder_spec(bag)])
     assert res.status == 0, (res.errors, (run_dir / 'recorder.log').read_text())
     assert res.children == {'recorder': 0, 'scara_plant': 0, 'psd_camera': 0, 'controller': 0}, res.children
     with BagReader(bag) as reader:    # one publisher per topic: nothing else ran on this domain
@@ -242,25 +243,33 @@ def test_bag_to_run_equals_the_experiment_and_the_offline_loop(recorded: Recorde
     exp = recorded.res.table
     assert exp is not None
     assert list(table) == list(exp)
-    for c in exp:     # the experiment's own build_table on the same messages, read from the bag
+    for c in exp:     # the one table builder on the same messages, from the collector and from the bag
         assert np.array_equal(table[c], exp[c], equal_nan=True), c
     off = recorded.offline.table
     for c in off:
         assert np.array_equal(table[c], off[c], equal_nan=True), c
     assert meta['mode'] == 'lockstep' and meta['image_truth'] == 'true projection' and meta['has_true_V']
     assert meta['fov'] == recorded.offline.meta['fov'] and meta['theta_true'] == recorded.offline.meta['theta_true']
-    # the generalised builder (used when some truth is missing) gives the same rows when none is missing
+    # the same builder with part of the truth: without the plant only V (28) and θ_true are lost, without the
+    # true camera the image truth is the measurement; every other column stays bit for bit
     with BagReader(recorded.bag) as reader:
         info = bag_tools.read_run_info(reader)
         rec = bag_tools.recording_from_bag(reader, recorded.scn.controller['joint_names'])
     assert info.meta is not None and info.controller_params is not None
-    general, theta_true = bag_tools.table_from_recording(
-        rec, 'lockstep', controller_params=info.controller_params, plant_params=info.meta['plant_params'],
-        true_camera=info.meta['true_camera'])
-    shared, _ = build_table(rec, recorded.scn, 'lockstep')
-    for c in shared:
-        assert np.array_equal(general[c], shared[c], equal_nan=True), c
+    no_plant, theta_true = build_table(rec, 'lockstep', controller_params=info.controller_params,
+                                       true_camera=info.meta['true_camera'])
+    assert np.isnan(no_plant['V']).all() and np.isnan(theta_true).all()
+    no_camera, theta_true = build_table(rec, 'lockstep', controller_params=info.controller_params,
+                                        plant_params=info.meta['plant_params'])
     assert theta_true.tolist() == meta['theta_true']
+    for c in ('x_h', 'x_v'):
+        assert np.array_equal(no_camera[c], table[c.replace('x_', 'x_meas_')], equal_nan=True), c
+        assert not np.array_equal(no_camera[c], table[c], equal_nan=True), c    # before t_v: not visible
+    for c in table:
+        if c != 'V':
+            assert np.array_equal(no_plant[c], table[c], equal_nan=True), c
+        if c not in ('x_h', 'x_v'):
+            assert np.array_equal(no_camera[c], table[c], equal_nan=True), c
     m = compute_metrics(table, meta)
     assert m['t_v'] == recorded.offline.metrics['t_v'] and m['t_r'] == recorded.offline.metrics['t_r']
 
@@ -280,8 +289,8 @@ def test_table_of_a_run_whose_estimate_comes_from_the_urdf(tmp_path: Path, ros_d
     res = run_experiment(scn, 'lockstep', 0.2, tmp_path / 'run', in_process=True)
     assert res.status == 0, res.errors
     off = run_offline(scn, 0.2)
-    table, theta_true = bag_tools.table_from_recording(res.recording, 'lockstep', controller_params=scn.controller,
-                                                       plant_params=scn.plant, true_camera=off.meta['true_camera'])
+    table, theta_true = build_table(res.recording, 'lockstep', controller_params=scn.controller,
+                                    plant_params=scn.plant, true_camera=off.meta['true_camera'])
     assert list(table) == list(off.table) and 'theta_hat7' in table
     for c in off.table:
         assert np.allclose(table[c], off.table[c], rtol=PLANAR3_TOL, atol=PLANAR3_TOL, equal_nan=True), c

@@ -25,7 +25,7 @@ from dual_space_controller.bag import BagReader, BagWriter
 from dual_space_controller.bag.qos import load_qos
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import bag_tools, rerun
-from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.experiment import recorder_spec, run_experiment
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.ros
@@ -58,7 +58,7 @@ def _record(tmp: Path, scenario: str, mode: str) -> Bag:
         mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
-        res = run_experiment(scn, mode, DURATION, tmp, extra=[bag_tools.recorder_spec(tmp / 'bag')], priority=0)
+        res = run_experiment(scn, mode, DURATION, tmp, extra=[recorder_spec(tmp / 'bag')], priority=0)
     assert res.status == 0, res.errors
     assert res.meta is not None
     with BagReader(tmp / 'bag') as reader:    # one publisher per topic: nothing else ran on this domain

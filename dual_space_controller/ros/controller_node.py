@@ -54,41 +54,8 @@ Modes (parameter ``mode``)
 Start-up: the joint-state subscription is created only when the command topic has ``wait_for_subscribers``
 matched subscriptions (and the state topic ``wait_for_state_subscribers``), so no command is lost.
 
-Index table of ``/controller/controller_state`` (m feature points, n joints, p = 2 task coordinates,
-n_theta dynamic parameters; ``[i]`` = element i of a vector; booleans are 0/1; "never" is NaN):
-
-==========================  ==========================================================================
-name                        value
-==========================  ==========================================================================
-phase                       0 reaching, 1 transition, 2 tracking (``core.controller.Phase``)
-in_image_region             feature inside the image region (f_h < 0 for every point)
-in_cartesian_region         Δε_r = 0 (inside the Cartesian region)
-running                     the trajectory clock (22) advances after this step
-visible                     every feature point measured
-t                           control time of the step (s)
-clock_tau                   trajectory clock τ before the step (s)
-t_r, t_v                    first time in the Cartesian region / in the image region (s)
-image_error                 ||x - x_d|| (V); NaN when not visible
-V_hat, P_c, P_r             1/2 s^T M(θ_hat) s + P_c + P_r; image and Cartesian potentials (13), (19)
-rejected_joint_states       joint states rejected so far (every reason)
-input_age                   realtime: system time at the command's publication minus the joint state's
-                            stamp (s); lockstep: 0
-rejected_images             image messages rejected so far (every reason)
-stale_joint_states          joint states too old to act on (no command) so far
-withheld_commands           steps without a torque command so far (every reason)
-last_withheld_reason        why the last command was withheld: 0 never, 1 stale joint state, 2 step error,
-                            3 non-finite torque or estimate (:data:`WITHHELD_REASONS`)
-x[0..2m-1]                  measured image points used (x_h, x_v per point, V)
-x_d[0..2m-1]                desired image points (V);  x_d_dot[...] their rate (V/s)
-dxi_h[..], dxi_l[..]        image region errors (16)-(17)
-f_h[0..m-1]                 high-order region function per point
-deps_r[0..p-1]              Cartesian region error (21)
-r[0..p-1]                   end effector position from the controller's kinematics (m)
-s[0..n-1], q_dot_r[..]      sliding vector (23) (rad/s) and reference joint rate
-tau[0..n-1], tau_raw[..]    commanded torque after / before the optional limit (N m)
-theta_hat[0..n_theta-1]     the estimate used in this step (before the update (25))
-theta_dot[..]               its rate (25)
-==========================  ==========================================================================
+The layout of ``/controller/controller_state`` (its index table) and its codec:
+:mod:`~dual_space_controller.core.state_vector` (the node encodes with it, every reader decodes with it).
 
 Parameters: :data:`~dual_space_controller.core.config.CONTROLLER_PARAMS` plus
 :data:`~dual_space_controller.ros.tables.CONTROLLER_NODE_PARAMS`.
@@ -101,7 +68,6 @@ Run: ``controller --ros-args --params-file config/controller.yaml -p mode:=realt
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
@@ -125,8 +91,9 @@ from dual_space_controller.core.config import (
     ControllerConfig,
     build_config,
 )
-from dual_space_controller.core.controller import ControllerState, DualSpaceController, StepOutput
+from dual_space_controller.core.controller import DualSpaceController, StepOutput
 from dual_space_controller.core.errors import ConfigError, DscError
+from dual_space_controller.core.state_vector import WITHHELD_REASONS, StateLayout
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.markers import path_markers, static_markers
 from dual_space_controller.ros.messages import (
@@ -171,67 +138,8 @@ NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data,
 QUEUE_ALARM = 10 * LOOP_DEPTH
 
 
-#: The fields of the vector that come from the node, not from :class:`StepOutput` (in this order).
-NODE_FIELDS = ('t', 'clock_tau', 't_r', 't_v', 'in_cartesian_region', 'rejected_joint_states', 'input_age',
-               'rejected_images', 'stale_joint_states', 'withheld_commands', 'last_withheld_reason')
-
-#: Why a step published no torque command: the code in ``last_withheld_reason`` (0: never happened).
-WITHHELD_REASONS = {'stale_joint_state': 1, 'step_error': 2, 'non_finite_output': 3}
-
 #: Control time between two points of the path markers (s).
 PATH_SAMPLE_PERIOD = 0.01
-
-
-class StateVector:
-    """The layout of ``/controller/controller_state``: fixed at the first step (see the module's index table).
-
-    After :data:`NODE_FIELDS`, ``x[...]`` (the measurement given to the step) and ``theta_hat[...]`` (the
-    estimate used), every field of :class:`StepOutput` in its order: scalars by name (booleans 0/1, the phase
-    as its number), 1-D arrays as ``name[i]``; 2-D arrays (Y_d) are left out; an optional array that is None
-    is NaN. New fields of the core appear without a change here.
-    """
-
-    def __init__(self, x: np.ndarray, theta_hat: np.ndarray, out: StepOutput) -> None:
-        self.names: list[str] = list(NODE_FIELDS)
-        self.names += [f'x[{i}]' for i in range(x.shape[0])] + [f'theta_hat[{i}]' for i in range(theta_hat.shape[0])]
-        self.fields: list[tuple[str, int]] = []       # (name, 0 for a scalar / size of a vector)
-        for f in dataclasses.fields(out):
-            v = getattr(out, f.name)
-            if v is None:
-                size = x.shape[0]          # the optional arrays are measurement-like (x_used)
-            elif isinstance(v, np.ndarray | list | tuple):
-                a = np.asarray(v)
-                if a.ndim != 1:
-                    continue
-                size = a.shape[0]
-            else:
-                size = 0
-            self.fields.append((f.name, size))
-            self.names += [f.name] if size == 0 else [f'{f.name}[{i}]' for i in range(size)]
-
-    def values(self, t: float, x: np.ndarray, state: ControllerState, new_state: ControllerState,
-               out: StepOutput, counters: Sequence[float], input_age: float) -> list[float]:
-        """Values in the order of :attr:`names` (``state``: before the step, ``new_state``: after).
-
-        ``counters``: rejected_joint_states, rejected_images, stale_joint_states, withheld_commands,
-        last_withheld_reason.
-        """
-        nan = math.nan
-        clk = new_state.clock
-        vals = [t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
-                nan if new_state.t_v is None else new_state.t_v, float(not np.asarray(out.deps_r).any()),
-                float(counters[0]), input_age, *(float(c) for c in counters[1:])]
-        vals += x.tolist()
-        vals += state.theta_hat.tolist()
-        for name, size in self.fields:
-            v = getattr(out, name)
-            if size == 0:
-                vals.append(float(v))
-            elif v is None:
-                vals += [nan] * size
-            else:
-                vals += np.asarray(v, dtype=np.float64).tolist()
-        return vals
 
 
 class ControllerNode(Node):
@@ -252,7 +160,7 @@ class ControllerNode(Node):
         self.dt_ns = period_ns(cfg.dt)
         self.order = JointOrder(cfg.values['joint_names'])
         self.state = self.core.initial_state()
-        self.layout: StateVector | None = None          # fixed at the first step
+        self.layout: StateLayout | None = None          # fixed at the first step
         self._nan_x = np.full(2 * cfg.m, math.nan)
         # input checks (ROS-only parameters, read-only)
         self._max_v = float(v['input_limits.joint_velocity'])
@@ -463,11 +371,11 @@ class ControllerNode(Node):
             if self.state_pub.get_subscription_count():
                 age = 0.0 if self.lockstep else (time.time_ns() - stamp) * 1e-9
                 if self.layout is None or self._state_writer is None:
-                    self.layout = StateVector(x, state.theta_hat, out)
+                    self.layout = StateLayout.from_step(x, state.theta_hat, out)
                     self._state_writer = NamedVectorWriter(self.layout.names)
                 counters = (self.rejected_joint_states, self.rejected_images, self.withheld['stale_joint_state'],
-                            sum(self.withheld.values()), self.last_withheld)
-                self.state_pub.publish(self._state_writer.fill(stamp, self.layout.values(
+                            sum(self.withheld.values()), self.last_withheld)      # state_vector.COUNTERS
+                self.state_pub.publish(self._state_writer.fill(stamp, self.layout.encode(
                     t, x, state, new_state, out, counters, age)))
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))

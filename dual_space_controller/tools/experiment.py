@@ -35,10 +35,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import itertools
 import json
-import math
 import os
 import signal
 import subprocess
@@ -53,6 +50,12 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS, bag_to_run, write_run_meta
+from dual_space_controller.tools.metrics import compute_metrics
+from dual_space_controller.tools.progress import Progress
+from dual_space_controller.tools.recording import Recording
+from dual_space_controller.tools.report import write_report
+from dual_space_controller.tools.run_table import scenario_table
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 #: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
@@ -180,61 +183,23 @@ def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str]) -> Child
     return Child(spec, proc, log)
 
 
+def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PACKAGE_TOPICS,
+                  discovery_period: float = 0.05, max_chunk_duration: float = 0.5,
+                  name: str = 'recorder') -> ChildSpec:
+    """The ``recorder`` process of a run (a bag of ``topics``): a child for ``run_experiment(extra=...)``.
+
+    ``subscribes=True``: the nodes count it in ``wait_for_subscribers``, so it receives the first messages.
+    ``discovery_period`` (s) is short so the recorder subscribes to every topic as soon as it has a publisher.
+    """
+    argv = [sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args',
+            '-p', f'output:={Path(bag_dir)}', '-p', f'topics:=[{",".join(topics)}]',
+            '-p', f'discovery_period:={float(discovery_period)!r}',
+            '-p', f'max_chunk_duration:={float(max_chunk_duration)!r}']
+    return ChildSpec(name, argv, subscribes=True)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Collector and the time series
-
-
-class Recording:
-    """What the collector received, per topic, in arrival order (stamps in ns); decoded by :meth:`decode`."""
-
-    def __init__(self) -> None:
-        self.raw: dict[str, list[bytes]] = {}
-        self.joint_states: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []   # q, v, effort
-        self.markers: dict[int, np.ndarray] = {}
-        self.images: list[tuple[int, np.ndarray]] = []
-        self.states: list[tuple[int, np.ndarray]] = []
-        self.state_names: list[str] | None = None
-        self.commands: list[np.ndarray] = []
-
-    def count(self) -> int:
-        """Messages received so far (all topics)."""
-        return sum(len(v) for v in self.raw.values())
-
-    def decode(self, joint_names: Sequence[str] = ()) -> None:
-        """Deserialize the stored messages into the per-topic lists (joint states in ``joint_names`` order)."""
-        from geometry_msgs.msg import PointStamped, PoseArray
-        from rclpy.serialization import deserialize_message
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64MultiArray
-
-        from dual_space_controller.ros import messages as ros_messages
-        from dual_space_controller.ros import topics as ros_topics
-        order = ros_messages.JointOrder(joint_names) if joint_names else None
-        raw = self.raw
-        self.joint_states = []
-        for b in raw.get(ros_topics.TOPIC_JOINT_STATES, []):
-            msg = deserialize_message(b, JointState)
-            n = len(msg.name)
-            idx = order.index(msg.name) if order is not None else list(range(n))
-            if idx is None:
-                continue
-            eff = np.array(msg.effort)[idx] if len(msg.effort) == n else np.full(len(idx), math.nan)
-            self.joint_states.append((ros_messages.stamp_ns(msg.header.stamp), np.array(msg.position)[idx],
-                                      np.array(msg.velocity)[idx], eff))
-        self.markers = {}
-        for b in raw.get(ros_topics.TOPIC_MARKER, []):
-            pm = deserialize_message(b, PointStamped)
-            self.markers[ros_messages.stamp_ns(pm.header.stamp)] = ros_messages.point_values(pm)
-        self.images = [(ros_messages.stamp_ns(m.header.stamp), ros_messages.image_values(m)) for m in
-                       (deserialize_message(b, PoseArray) for b in raw.get(ros_topics.TOPIC_IMAGE_POINTS, []))]
-        self.states = []
-        for b in raw.get(ros_topics.TOPIC_CONTROLLER_STATE, []):
-            sm = deserialize_message(b, JointState)
-            if self.state_names is None:
-                self.state_names = list(sm.name)
-            self.states.append((ros_messages.stamp_ns(sm.header.stamp), np.array(sm.position)))
-        self.commands = [np.array(deserialize_message(b, Float64MultiArray).data)
-                         for b in raw.get(ros_topics.TOPIC_COMMANDS, [])]
 
 
 #: What the collector subscribes to: every loop topic (lockstep), the three the time series needs (realtime:
@@ -275,107 +240,6 @@ def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP
                 self.subs.append(self.create_subscription(typ, topic, store.append, COLLECTOR_QOS, raw=True))
 
     return Collector()
-
-
-def _field_slices(names: Sequence[str]) -> dict[str, slice | int]:
-    """``name`` -> index for scalars, ``name`` -> slice for ``name[i]`` vectors."""
-    out: dict[str, slice | int] = {}
-    starts: dict[str, list[int]] = {}
-    for i, n in enumerate(names):
-        if n.endswith(']') and '[' in n:
-            starts.setdefault(n[:n.index('[')], []).append(i)
-        else:
-            out[n] = i
-    for base, idx in starts.items():
-        out[base] = slice(idx[0], idx[-1] + 1)
-    return out
-
-
-def _step_output(f: Mapping[str, slice | int], vec: np.ndarray) -> Any:
-    """A ``StepOutput`` (:mod:`~dual_space_controller.core.controller`) from one controller_state vector (``f``).
-
-    Every field of StepOutput that the vector carries is taken from it (booleans from 0/1, the phase from its
-    number); a field it does not carry keeps its default, or is empty if it has none (Y_d, which is not
-    published).
-    """
-    from dual_space_controller.core.controller import Phase, StepOutput
-
-    kw: dict[str, Any] = {}
-    for fld in dataclasses.fields(StepOutput):
-        idx = f.get(fld.name)
-        if idx is None:
-            if fld.default is dataclasses.MISSING and fld.default_factory is dataclasses.MISSING:
-                kw[fld.name] = np.zeros((0, 0)) if fld.name == 'Y_d' else np.zeros(0)
-            continue
-        if isinstance(idx, slice):
-            kw[fld.name] = np.asarray(vec[idx], dtype=np.float64)
-        elif fld.name == 'phase':
-            kw[fld.name] = Phase(int(vec[idx]))
-        elif str(fld.type).startswith('bool'):
-            kw[fld.name] = bool(vec[idx] > 0.5)
-        else:
-            kw[fld.name] = float(vec[idx])
-    return StepOutput(**kw)
-
-
-def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The time series (``timeseries_columns``) and meta from a recording; rows where every input is known.
-
-    Row k: controller_state k (its stamp = joint state k's), joint state k (q, q_dot), marker k (r, and the
-    true image point from the scenario's camera), the effort of joint state k + 1 (the torque applied over
-    [t_k, t_k+1)), and V of (28) from the plant model, as :func:`~dual_space_controller.tools.offline.run_offline`.
-    """
-    import pinocchio as pin
-
-    from dual_space_controller.core.config import build_config
-    from dual_space_controller.core.controller import DualSpaceController, lyapunov
-    from dual_space_controller.ros.messages import period_ns
-    from dual_space_controller.tools.metrics import run_meta
-    from dual_space_controller.tools.offline import row_from_step, timeseries_columns
-    from sim_plant.camera import PsdCamera
-    from sim_plant.plant import ScaraPlant
-
-    if rec.state_names is None or not rec.states:
-        raise DscError('the controller published no controller_state: nothing to report')
-    plant = ScaraPlant.from_params(scn.plant)
-    true_cams = PsdCamera.from_params(scn.camera).cameras
-    ctrl = DualSpaceController(build_config(scn.controller))
-    cfg = ctrl.cfg
-    try:
-        theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
-    except ValueError:
-        theta_true = np.full(ctrl.n_theta, np.nan)
-    data = plant.model.createData()
-    dt, dt_ns = cfg.dt, period_ns(cfg.dt)
-    f = _field_slices(rec.state_names)
-    js = {s: (q, v, e) for s, q, v, e in rec.joint_states}
-    js_stamps = sorted(js)
-    next_stamp = dict(itertools.pairwise(js_stamps))
-    t0 = js_stamps[0] if js_stamps else 0
-    cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
-    rows: list[list[float]] = []
-    for stamp, vec in rec.states:
-        nxt = next_stamp.get(stamp)
-        if stamp not in js or nxt is None or stamp not in rec.markers:
-            continue
-        q, v, _ = js[stamp]
-        effort = js[nxt][2]
-        r_true = rec.markers[stamp]
-
-        def g(name: str, vec: np.ndarray = vec) -> np.ndarray:
-            return np.asarray(vec[f[name]], dtype=np.float64)
-
-        out = _step_output(f, vec)
-        theta_hat = g('theta_hat')
-        kinetic = pin.computeKineticEnergy(plant.model, data, q, out.s)
-        V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - theta_true, cfg.L_d)
-        t = round(stamp / dt_ns) * dt if mode == 'lockstep' else (stamp - t0) * 1e-9
-        rows.append(row_from_step(t, q, v, true_cams.project(r_true), g('x'), r_true, effort, theta_hat, out, V))
-    if not rows:
-        raise DscError('no complete control step was recorded')
-    arr = np.array(rows, dtype=np.float64)
-    table = {c: arr[:, j] for j, c in enumerate(cols)}
-    return table, run_meta(scn, theta_true)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -493,10 +357,8 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     rec.decode(list(scn.controller['joint_names']))
     table = metrics = meta = None
     if not errors:
-        from dual_space_controller.tools.metrics import compute_metrics
-
         try:
-            table, meta = build_table(rec, scn, mode)
+            table, meta = scenario_table(rec, scn, mode)
             metrics = compute_metrics(table, meta)
         except DscError as e:
             errors.append(str(e))
@@ -580,8 +442,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``experiment`` executable."""
     args = build_parser().parse_args(argv)
-    from dual_space_controller.tools.report import write_report
-
     try:
         for f in args.params_file:
             if not Path(f).is_file():
@@ -601,8 +461,6 @@ def main(argv: list[str] | None = None) -> int:
            Path('bags') / f'{scn.name}-{args.mode}-{time.strftime("%Y%m%d-%H%M%S")}').resolve()
     extra: list[ChildSpec] = []
     if record:
-        from dual_space_controller.tools.bag_tools import recorder_spec
-
         if bag.exists() and any(bag.iterdir()):
             print(f'experiment: error: bag directory {bag} exists and is not empty', file=sys.stderr)
             return 1
@@ -644,12 +502,10 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     The collector's table is kept as a cross-check: ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder
     got every message the collector got) over the columns both have.
     """
-    from dual_space_controller.tools.bag_tools import bag_to_run, write_run_meta
-    from dual_space_controller.tools.metrics import compute_metrics
-
     assert res.meta is not None and res.metrics is not None and res.table is not None  # checked by the caller
     write_run_meta(bag, res.meta, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)
-    table, meta = bag_to_run(bag)
+    with Progress(f'experiment: report from {bag}') as progress:
+        table, meta = bag_to_run(bag, progress=progress)
     metrics = compute_metrics(table, meta)
     for key in ('mode', 'in_process', 'wall_time_s', 'steps_per_second', 'plant_loop'):
         if key in res.metrics:

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from dual_space_controller.core.params import ParamSpec, ParamTable, write_param_file
+from dual_space_controller.core.state_vector import StateLayout
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 # ---------------------------------------------------------------------------------------------------------
@@ -240,11 +241,11 @@ def _lockstep(res: CaseResult, scenario: str, duration: float, run_dir: Path,
               f'peak {_torque_text(peak.tolist())}, limit {limit.tolist()}')
     res.figures['peak torque'] = _torque_text(peak.tolist())
     rec = exp.recording
-    if rec.state_names:
+    layout = rec.layout
+    if layout is not None and rec.states:
         last = rec.states[-1][1]
-        idx = {n: i for i, n in enumerate(rec.state_names)}
-        rejected = int(last[idx['rejected_joint_states']] + last[idx['rejected_images']])
-        withheld = int(last[idx['withheld_commands']])
+        rejected = int(layout.get(last, 'rejected_joint_states') + layout.get(last, 'rejected_images'))
+        withheld = int(layout.get(last, 'withheld_commands'))
         res.check('no input rejected and no command withheld (the graph itself sends nothing bad)',
                   rejected == 0 and withheld == 0, f'{rejected} rejected, {withheld} withheld')
         res.figures['messages rejected'] = str(rejected)
@@ -439,7 +440,7 @@ class Graph:
         self.markers: dict[int, np.ndarray] = {}
         self.states: list[tuple[int, np.ndarray]] = []
         self.state_names: list[str] = []
-        self.field: dict[str, int] = {}
+        self.layout: StateLayout | None = None     #: the codec of the controller states (from the first one)
         self.ctx = Context()
         rclpy.init(args=['faults'], context=self.ctx)
         try:
@@ -539,9 +540,9 @@ class Graph:
         st = raw.get(ros_topics.TOPIC_CONTROLLER_STATE, [])
         for b in st[self._decoded['st']:]:
             s = deserialize_message(b, JointState)
-            if not self.state_names:
+            if self.layout is None:
                 self.state_names = list(s.name)
-                self.field = {n: i for i, n in enumerate(self.state_names)}
+                self.layout = StateLayout(self.state_names)
             self.states.append((ros_messages.stamp_ns(s.header.stamp), np.array(s.position)))
         self._decoded['st'] = len(st)
         if states_only:
@@ -564,9 +565,9 @@ class Graph:
 
     def value(self, name: str, k: int = -1) -> float:
         """Field ``name`` of the k-th controller_state received (NaN if none yet)."""
-        if not self.states:
+        if not self.states or self.layout is None:
             return math.nan
-        return float(self.states[k][1][self.field[name]])
+        return float(self.layout.get(self.states[k][1], name))
 
     def plant_time(self) -> float:
         """Seconds since the controller's first step (by the controller_state stamps); -1 before it."""
@@ -620,8 +621,9 @@ class Graph:
     # -- analysis -------------------------------------------------------------------------------------------
     def series(self, name: str) -> np.ndarray:
         """Field ``name`` of every controller_state received."""
-        i = self.field[name]
-        return np.array([v[i] for _, v in self.states])
+        if self.layout is None:
+            return np.zeros(0)
+        return self.layout.series([v for _, v in self.states], name)
 
     def state_stamps(self) -> np.ndarray:
         """Stamps (ns, system time) of the controller_state messages."""
@@ -632,8 +634,10 @@ class Graph:
         from sim_plant.camera import PsdCamera
 
         cams = PsdCamera.from_params(self.scn.camera).cameras
-        i_h, i_v = self.field['x_d[0]'], self.field['x_d[1]']
         out = np.full(len(self.states), math.nan)
+        if self.layout is None:
+            return out
+        i_h, i_v = self.layout.position('x_d[0]'), self.layout.position('x_d[1]')
         for j, (stamp, vec) in enumerate(self.states):
             r = self.markers.get(stamp)
             if r is not None:

@@ -5,10 +5,11 @@
         [--check]
 
 ``/controller/controller_state`` is a named vector (a JointState: ``name[i]`` = field, ``position[i]`` =
-value; see the index table in :mod:`dual_space_controller.ros.controller_node`). Foxglove's plot paths address
+value; see the index table in :mod:`dual_space_controller.core.state_vector`). Foxglove's plot paths address
 it by index (``/controller/controller_state.position[12]``), so the indices must match the node's layout:
-this module builds the names with the node's own :class:`~dual_space_controller.ros.controller_node.StateVector`
-from one control step of the scenario's controller, and writes the layout from them
+this module builds the names with the node's own codec
+(:meth:`~dual_space_controller.core.state_vector.StateLayout.from_step`) from one control step of the
+scenario's controller, and writes the layout from them
 (``test/test_ros_visualization.py`` checks that the committed file equals the generated one, and that the names
 equal those of a running node). The layout is for the scenario's world (default: the SCARA, one feature
 point, three dynamic parameters); regenerate it with ``--scenario planar3`` for the 3-joint arm.
@@ -32,7 +33,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from dual_space_controller.core.config import build_config
+from dual_space_controller.core.controller import DualSpaceController
+from dual_space_controller.core.state_vector import StateLayout
 from dual_space_controller.ros import topics as ros_topics
+from dual_space_controller.tools.scenario import load_scenario
 
 #: The committed layout.
 LAYOUT_FILE = Path(__file__).resolve().parents[2] / 'config' / 'foxglove_layout.json'
@@ -40,13 +47,6 @@ LAYOUT_FILE = Path(__file__).resolve().parents[2] / 'config' / 'foxglove_layout.
 
 def state_names(scenario: str = 'line') -> list[str]:
     """The names of ``/controller/controller_state`` for the scenario's controller (the node's own layout)."""
-    import numpy as np
-
-    from dual_space_controller.core.config import build_config
-    from dual_space_controller.core.controller import DualSpaceController
-    from dual_space_controller.ros.controller_node import StateVector
-    from dual_space_controller.tools.scenario import load_scenario
-
     scn = load_scenario(scenario)
     ctrl = DualSpaceController(build_config(scn.controller))
     cfg = ctrl.cfg
@@ -54,15 +54,15 @@ def state_names(scenario: str = 'line') -> list[str]:
     q = np.asarray(scn.plant['initial_position'], dtype=np.float64)
     x = np.full(2 * cfg.m, math.nan)
     _tau, _new, out = ctrl.step(state, 0.0, q, np.zeros(cfg.n), x, None)
-    return StateVector(x, state.theta_hat, out).names
+    return list(StateLayout.from_step(x, state.theta_hat, out).names)
 
 
 def _plot(title: str, names: Sequence[str], fields: Sequence[str],
           extra: Sequence[tuple[str, str]] = ()) -> dict[str, Any]:
     """A Plot panel of controller_state fields (by index) and extra (path, label) series."""
-    index = {n: i for i, n in enumerate(names)}
-    paths = [{'value': f'{ros_topics.TOPIC_CONTROLLER_STATE}.position[{index[f]}]', 'label': f, 'enabled': True,
-              'timestampMethod': 'headerStamp'} for f in fields]
+    layout = StateLayout(names)
+    paths = [{'value': f'{ros_topics.TOPIC_CONTROLLER_STATE}.position[{layout.position(f)}]', 'label': f,
+              'enabled': True, 'timestampMethod': 'headerStamp'} for f in fields]
     paths += [{'value': v, 'label': label, 'enabled': True, 'timestampMethod': 'headerStamp'} for v, label in extra]
     return {'foxglovePanelTitle': title, 'title': title, 'paths': paths, 'showXAxisLabels': True,
             'showYAxisLabels': True, 'showLegend': True, 'legendDisplay': 'floating', 'showPlotValuesInLegend': True,
@@ -92,8 +92,10 @@ def _stack(ids: Sequence[str], direction: str) -> Any:
 def layout(names: Sequence[str], *, region_center: Sequence[float] = (0.42, 0.18),
            image_center: Sequence[float] = (-0.57, 0.69)) -> dict[str, Any]:
     """The Foxglove layout (``configById`` / ``layout`` tree) for a controller_state of these ``names``."""
+    state = StateLayout(names)
+
     def vec(base: str) -> list[str]:
-        return [n for n in names if n.startswith(base + '[')]
+        return [f'{base}[{i}]' for i in range(state.size(base))]
 
     n_joints = len(vec('tau'))
     panels: dict[str, dict[str, Any]] = {
@@ -131,8 +133,6 @@ def layout(names: Sequence[str], *, region_center: Sequence[float] = (0.42, 0.18
 
 def layout_text(scenario: str = 'line') -> str:
     """The layout file's text for a scenario (sorted keys: the file is reproducible)."""
-    from dual_space_controller.tools.scenario import load_scenario
-
     scn = load_scenario(scenario)
     c = scn.controller
     image_center = [0.5 * (c['image_region.x_hL'][0] + c['image_region.x_hR'][0]),

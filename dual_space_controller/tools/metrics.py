@@ -96,12 +96,10 @@ def compute_metrics(table: Mapping[str, Array], meta: Mapping[str, Any]) -> dict
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
-def run_meta(scn: Any, theta_true: Array) -> dict[str, Any]:
-    """What a report needs besides the time series: regions, field of view, true camera, θ_true."""
-    c, cam = scn.controller, scn.camera
+def controller_meta(controller: Mapping[str, Any]) -> dict[str, Any]:
+    """The controller's part of :func:`run_meta` (from its flat parameters alone: no world, no files)."""
+    c = controller
     return {
-        'scenario': scn.name,
-        'files': [str(f) for f in scn.files],
         'controller_type': c['controller_type'],
         'trajectory': c['trajectory.type'],
         'dt': c['control_period'],
@@ -109,9 +107,23 @@ def run_meta(scn: Any, theta_true: Array) -> dict[str, Any]:
         'image_region': {k: list(c[f'image_region.{k}']) for k in ('x_hL', 'x_hR', 'x_vB', 'x_vT')},
         'cartesian_region': {'center': list(c['cartesian_region.center']),
                              'half_width': list(c['cartesian_region.half_width'])},
+        'theta_hat0': list(c['adaptation.theta_hat0']),
+    }
+
+
+def world_meta(camera: Mapping[str, Any]) -> dict[str, Any]:
+    """The simulated world's part of :func:`run_meta`: field of view and true camera (the camera's parameters)."""
+    cam = camera
+    return {
         'fov': {k: list(cam[f'fov.{k}']) for k in ('h_min', 'h_max', 'v_min', 'v_max')},
         'true_camera': {k: list(cam[k]) for k in ('model', 'beta', 'phi', 'r_o', 'x_o', 'focal',
                                                    'principal_point', 'position', 'rpy', 'marker_height')},
-        'theta_true': [float(x) for x in theta_true],
-        'theta_hat0': list(c['adaptation.theta_hat0']),
     }
+
+
+def run_meta(scn: Any, theta_true: Array) -> dict[str, Any]:
+    """What a report needs besides the time series: regions, field of view, true camera, θ_true."""
+    c = controller_meta(scn.controller)
+    theta_hat0 = c.pop('theta_hat0')
+    return {'scenario': scn.name, 'files': [str(f) for f in scn.files], **c, **world_meta(scn.camera),
+            'theta_true': [float(x) for x in theta_true], 'theta_hat0': theta_hat0}

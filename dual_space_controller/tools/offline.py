@@ -23,25 +23,10 @@ from dual_space_controller.core.config import build_config
 from dual_space_controller.core.controller import DualSpaceController, StepOutput, lyapunov
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.tools.metrics import compute_metrics, run_meta
+from dual_space_controller.tools.run_table import row_from_step, timeseries_columns, true_theta
 from dual_space_controller.tools.scenario import Scenario
 
 Array = NDArray[np.float64]
-
-
-def timeseries_columns(n: int, m: int, n_theta: int) -> list[str]:
-    """Column names of the time series (one row per control step)."""
-    cols = ['t']
-    cols += [f'q{j + 1}' for j in range(n)] + [f'dq{j + 1}' for j in range(n)]
-    for i in range(m):
-        sfx = '' if i == 0 else f'_{i + 1}'
-        cols += [f'x_h{sfx}', f'x_v{sfx}', f'x_meas_h{sfx}', f'x_meas_v{sfx}', f'x_dh{sfx}', f'x_dv{sfx}']
-    cols += ['r_x', 'r_y', 'r_hat_x', 'r_hat_y']
-    cols += [f'tau{j + 1}' for j in range(n)] + [f'effort{j + 1}' for j in range(n)]
-    cols += [f's{j + 1}' for j in range(n)]
-    cols += [f'theta_hat{j + 1}' for j in range(n_theta)]
-    cols += ['deps_r_x', 'deps_r_y', 'V', 'V_hat', 'P_c', 'P_r', 'phase', 'in_image', 'in_cartesian',
-             'running', 'visible', 'image_error', 'theta_held', 'damping']
-    return cols
 
 
 @dataclass
@@ -51,22 +36,6 @@ class RunResult:
     table: dict[str, Array]
     metrics: dict[str, Any]
     meta: dict[str, Any]
-
-
-def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array, r_true: Array,
-                  effort: Array, theta_hat: Array, out: StepOutput, V: float) -> list[float]:
-    """One time-series row in the order of :func:`timeseries_columns` (shared by the offline loop and ROS)."""
-    row = [t, *q.tolist(), *q_dot.tolist()]
-    xt, xm, xd = x_true.tolist(), x_meas.tolist(), out.x_d.tolist()
-    for i in range(0, len(xd), 2):
-        row += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
-    row += [*r_true.tolist()[:2], *out.r.tolist()[:2], *out.tau.tolist(), *effort.tolist(), *out.s.tolist(),
-            *theta_hat.tolist()]
-    eps = out.deps_r.tolist()
-    row += [eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase), float(out.in_image_region),
-            float(not out.deps_r.any()), float(out.running), float(out.visible), out.image_error,
-            float(out.theta_held), out.damping]
-    return row
 
 
 def run_offline(scn: Scenario, duration: float | None = None,
@@ -92,10 +61,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
     if plant.n != cfg.n:
         raise ConfigError('joint_names', scn.controller['joint_names'],
                           f'the plant has {plant.n} joints, the controller {cfg.n}')
-    try:
-        theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
-    except ValueError:
-        theta_true = np.full(ctrl.n_theta, np.nan)
+    theta_true = true_theta(ctrl.reg, plant)
     steps = round(T / dt) + 1
     cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
     data = np.empty((steps, len(cols)))

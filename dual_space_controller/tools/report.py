@@ -7,9 +7,11 @@ bag all produce those, so one report serves them all.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -17,7 +19,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.tools.metrics import feature_count, image_error_norm
+from dual_space_controller.core.camera_model import camera_from_params
+from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.metrics import compute_metrics, feature_count, image_error_norm
+from dual_space_controller.tools.progress import Progress
 
 Array = NDArray[np.float64]
 
@@ -65,7 +70,6 @@ def _true_camera(meta: Mapping[str, Any]) -> Any:
     cam = meta.get('true_camera')
     if not cam:
         return None
-    from dual_space_controller.core.camera_model import camera_from_params
     try:
         return camera_from_params(dict(cam), '')
     except Exception:
@@ -341,9 +345,6 @@ def main(argv: list[str] | None = None) -> int:
     ``meta.json`` and ``summary.md`` (and, for a bag with ``--csv``, ``timeseries.csv``) into DIR (default:
     :func:`default_out`). Exit status 0, or 1 with the reason on stderr.
     """
-    import argparse
-    import sys
-
     ap = argparse.ArgumentParser(prog='report', description=(__doc__ or '').splitlines()[0])
     ap.add_argument('source', help='a bag (directory or .mcap file) or a run directory with timeseries.csv and '
                     'meta.json')
@@ -355,9 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     args = ap.parse_args(argv)
     src = Path(args.source)
-    from dual_space_controller.core.errors import DscError
+    # the bag tools import rclpy (message deserialization): here, so that the offline report path stays without it
     from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
-    from dual_space_controller.tools.metrics import compute_metrics
 
     from_bag = not (src.is_dir() and (src / 'timeseries.csv').is_file())
     try:
@@ -365,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
             table = read_timeseries_csv(src / 'timeseries.csv')
             meta = json.loads((src / 'meta.json').read_text()) if (src / 'meta.json').exists() else {}
         elif is_bag(src):
-            table, meta = bag_to_run(src, mode=args.mode)
+            with Progress(f'report: {src}') as progress:
+                table, meta = bag_to_run(src, mode=args.mode, progress=progress)
         else:
             print(f'report: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
                   'file) nor a run directory with timeseries.csv', file=sys.stderr)
@@ -391,6 +392,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    import sys
-
     sys.exit(main())
