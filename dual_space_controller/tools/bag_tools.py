@@ -64,8 +64,8 @@ from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.ros.tables import MODES
 from dual_space_controller.tools.metrics import controller_meta, world_meta
 from dual_space_controller.tools.progress import Progress
-from dual_space_controller.tools.recording import RECORDING_TOPICS, Recording
-from dual_space_controller.tools.run_table import RunTableError, build_table
+from dual_space_controller.tools.recording import DECODE_UNITS, RECORDING_TOPICS, Recording
+from dual_space_controller.tools.run_table import TABLE_UNITS, RunTableError, build_table
 from sim_plant.params import CAMERA_PARAMS, PLANT_PARAMS
 
 Array = NDArray[np.float64]
@@ -222,8 +222,8 @@ def recording_from_bag(reader: BagReader, joint_names: Sequence[str] = (),
 
     Messages are taken per topic in log-time order (the order the recorder received them, which for each
     topic is the order it was published: the loop topics are reliable and ordered). Joint states are
-    mapped to ``joint_names`` (empty: the names of each message, in its order). ``progress`` counts two
-    units per message (read, decoded).
+    mapped to ``joint_names`` (empty: the names of each message, in its order). ``progress`` counts
+    ``1 + DECODE_UNITS`` units per message (read, decoded).
     """
     rec = Recording()
     wanted = set(topics)
@@ -237,12 +237,14 @@ def recording_from_bag(reader: BagReader, joint_names: Sequence[str] = (),
     return rec
 
 
-def publishers_per_topic(reader: BagReader, topics: Iterable[str]) -> dict[str, int]:
+def publishers_per_topic(reader: BagReader, topics: Iterable[str], progress: Progress | None = None
+                         ) -> dict[str, int]:
     """How many publishers each topic had, from the publication sequence numbers the recorder stored.
 
     Each publisher numbers its messages 1, 2, ...; when a number occurs k times on a topic, k publishers
     wrote to it (e.g. another process on the same ROS_DOMAIN_ID). 0 where the bag has no sequence numbers
-    (the writer stored none). Complete files only (a recovered file is not scanned here: 0).
+    (the writer stored none). Complete files only (a recovered file is not scanned here: 0). ``progress``
+    counts one unit per message scanned.
     """
     wanted = list(topics)
     counts: dict[str, Counter[int]] = {t: Counter() for t in wanted}
@@ -251,6 +253,8 @@ def publishers_per_topic(reader: BagReader, topics: Iterable[str]) -> dict[str, 
     for path in reader.files:
         with open(path, 'rb') as f:
             for _, channel, message in make_reader(f).iter_messages(topics=wanted):
+                if progress is not None:
+                    progress.advance()
                 if message.sequence:
                     counts[channel.topic][message.sequence] += 1
     return {t: (max(c.values()) if c else 0) for t, c in counts.items()}
@@ -303,13 +307,13 @@ def bag_to_run(bag: str | os.PathLike[str], *, mode: str | None = None, progress
         info = read_run_info(reader)
         params = info.controller_params
         joint_names = list(params['joint_names']) if params else _first_joint_names(reader)
-        if progress is not None:
-            progress.set_total(2 * sum(counts.get(t, 0) for t in RECORDING_TOPICS)
-                               + counts[ros_topics.TOPIC_CONTROLLER_STATE])
+        if progress is not None:    # read, decoded, scanned; tabulated (TABLE_UNITS per controller state)
+            progress.set_total((2 + DECODE_UNITS) * sum(counts.get(t, 0) for t in RECORDING_TOPICS)
+                               + TABLE_UNITS * counts[ros_topics.TOPIC_CONTROLLER_STATE])
         rec = recording_from_bag(reader, joint_names, progress=progress)
         notes = list(info.notes) + ([f'incomplete bag: {r}' for r in reader.recovery] if not reader.complete
                                     else [])
-        crowded = {t: k for t, k in publishers_per_topic(reader, RECORDING_TOPICS).items() if k > 1}
+        crowded = {t: k for t, k in publishers_per_topic(reader, RECORDING_TOPICS, progress).items() if k > 1}
         if crowded:
             notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID '
                          'was recorded too; the table mixes them')

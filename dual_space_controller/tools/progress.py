@@ -7,9 +7,10 @@
 
 On a TTY the line is redrawn in place at most every ``interval`` s (``label  42% (8400/20000) 3.1 s``) and
 finished with a newline; otherwise (a log file, a pipe, CI) one line is written each time another ``step`` %
-is done (``label: 40% (8000/20000, 3.1 s)``), so logs stay line-oriented. Nothing at all is written for work
-that ends within ``delay`` s (short runs and tests stay quiet). :meth:`Progress.advance` costs one integer
-comparison until the next line is due, so it can be called per message.
+is done (``label: 40% (8000/20000, 3.1 s)``) and one at the end (``label: done (...)``, written by
+:meth:`Progress.close`, or ``stopped`` when the work ended early), so logs stay line-oriented. Nothing at all
+is written for work that ends within ``delay`` s (short runs and tests stay quiet). :meth:`Progress.advance`
+costs one integer comparison until the next line is due, so it can be called per message.
 """
 
 from __future__ import annotations
@@ -83,6 +84,9 @@ class Progress:
                 self._last_draw = now
         else:
             pct = self._pct()
+            if pct >= 100.0:           # the end is close()'s line
+                self._next = sys.maxsize
+                return
             if pct >= self._next_pct:
                 self._write(f'{self.label}: {pct:.0f}% ({self.done}/{self.total}, {elapsed:.1f} s)\n')
                 while self._next_pct <= pct:

@@ -32,6 +32,10 @@ RECORDING_TOPICS = (ros_topics.TOPIC_JOINT_STATES, ros_topics.TOPIC_MARKER, ros_
                     ros_topics.TOPIC_CONTROLLER_STATE, ros_topics.TOPIC_COMMANDS)
 
 
+#: Progress units per message decoded (reading one from a bag: 1).
+DECODE_UNITS = 2
+
+
 class Recording:
     """What was received, per topic, in arrival order (stamps in ns); decoded by :meth:`decode`."""
 
@@ -59,9 +63,14 @@ class Recording:
     def decode(self, joint_names: Sequence[str] = (), progress: Progress | None = None) -> None:
         """Deserialize the stored messages into the per-topic lists (joint states in ``joint_names`` order).
 
-        ``progress``: counts one unit per message (total: :meth:`count`).
+        ``progress``: counts :data:`DECODE_UNITS` per message (deserializing costs about twice reading it).
         """
-        tick = progress.advance if progress is not None else (lambda k=1: None)
+        units = DECODE_UNITS
+
+        def tick() -> None:
+            if progress is not None:
+                progress.advance(units)
+
         order = ros_messages.JointOrder(joint_names) if joint_names else None
         raw = self.raw
         self.joint_states = []

@@ -356,21 +356,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     args = ap.parse_args(argv)
     src = Path(args.source)
-    # the bag tools import rclpy (message deserialization): here, so that the offline report path stays without it
-    from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
-
     from_bag = not (src.is_dir() and (src / 'timeseries.csv').is_file())
     try:
         if not from_bag:
             table = read_timeseries_csv(src / 'timeseries.csv')
             meta = json.loads((src / 'meta.json').read_text()) if (src / 'meta.json').exists() else {}
-        elif is_bag(src):
+        else:
+            # the bag tools deserialize messages with rclpy: imported here, so a run directory's report
+            # (and every offline tool that imports this module) stays without rclpy
+            from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
+
+            if not is_bag(src):
+                print(f'report: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a '
+                      '.mcap file) nor a run directory with timeseries.csv', file=sys.stderr)
+                return 1
             with Progress(f'report: {src}') as progress:
                 table, meta = bag_to_run(src, mode=args.mode, progress=progress)
-        else:
-            print(f'report: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
-                  'file) nor a run directory with timeseries.csv', file=sys.stderr)
-            return 1
         metrics = compute_metrics(table, meta)
     except (OSError, ValueError, StopIteration, DscError) as e:
         print(f'report: cannot read {src}: {e}', file=sys.stderr)

@@ -62,6 +62,7 @@ from dual_space_controller.ros.tables import MODES
 from dual_space_controller.ros.topics import TOPIC_CONTROLLER_STATE, TOPIC_JOINT_STATES
 from dual_space_controller.tools.bag_tools import PARAMS_KEY, bag_name, read_run_info
 from dual_space_controller.tools.progress import Progress
+from dual_space_controller.tools.recording import DECODE_UNITS
 from dual_space_controller.tools.rerun_inputs import (
     NEEDED_TOPICS,
     InputLimits,
@@ -250,8 +251,8 @@ def rerun_bag(bag: str | Path, params_files: Sequence[str | Path] = (), *, mode:
         recorded_mode = (info.meta or {}).get('mode')
         if progress is not None:
             counts = {t: i.message_count for t, i in reader.topics().items()}
-            progress.set_total(sum(counts.get(t, 0) for t in NEEDED_TOPICS) + counts.get(TOPIC_JOINT_STATES, 0)
-                               + 2 * counts.get(TOPIC_CONTROLLER_STATE, 0))
+            read = sum(counts.get(t, 0) for t in (*NEEDED_TOPICS, TOPIC_CONTROLLER_STATE))
+            progress.set_total((2 + DECODE_UNITS) * read + counts.get(TOPIC_JOINT_STATES, 0))   # + a step each
         inputs = load_inputs(reader, params, mode, recorded_mode, limits, progress=progress)
     taus, withheld = run_core(inputs.steps, params, progress=progress)
     cmp = compare(inputs, taus, withheld)

@@ -49,7 +49,7 @@ from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.ros.tables import CONTROLLER_NODE_PARAMS, MODES
 from dual_space_controller.tools.bag_tools import BagRunError, infer_mode, publishers_per_topic, recording_from_bag
 from dual_space_controller.tools.progress import Progress
-from dual_space_controller.tools.recording import Recording
+from dual_space_controller.tools.recording import DECODE_UNITS, Recording
 
 Array = NDArray[np.float64]
 
@@ -116,10 +116,15 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
 
     ``params``: the controller's parameters (joint names, m, control period); ``limits``: the node's input
     checks (default: its defaults). ``mode`` overrides ``recorded_mode`` (from the meta), which overrides the
-    mode inferred from the messages. ``progress`` counts one unit per message read (two per controller
-    state: read, decoded). Raises BagRunError if a needed topic is missing or empty.
+    mode inferred from the messages. ``progress`` counts ``1 + DECODE_UNITS`` per message (read, decoded)
+    and one per message of the publishers' scan. Raises BagRunError if a needed topic is missing or empty.
     """
-    tick = progress.advance if progress is not None else (lambda k=1: None)
+    units = 1 + DECODE_UNITS
+
+    def tick() -> None:
+        if progress is not None:
+            progress.advance(units)
+
     counts = {t: i.message_count for t, i in reader.topics().items()}
     missing = [t for t in NEEDED_TOPICS if not counts.get(t)]
     if missing:
@@ -182,7 +187,7 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
     rec = recording_from_bag(reader, params['joint_names'], topics=(ros_topics.TOPIC_CONTROLLER_STATE,),
                              progress=progress)
     crowded = {t: k for t, k in
-               publishers_per_topic(reader, (*NEEDED_TOPICS, ros_topics.TOPIC_CONTROLLER_STATE)).items()
+               publishers_per_topic(reader, (*NEEDED_TOPICS, ros_topics.TOPIC_CONTROLLER_STATE), progress).items()
                if k > 1}
     if crowded:
         notes.append(f'several publishers per topic {crowded}: another graph on the same ROS_DOMAIN_ID was '

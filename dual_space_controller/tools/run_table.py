@@ -55,6 +55,10 @@ if TYPE_CHECKING:       # typing only: recording imports rclpy, the offline loop
 Array = NDArray[np.float64]
 
 
+#: Progress units per controller state tabulated by :func:`build_table` (decoding a message: 2, reading it: 1).
+TABLE_UNITS = 3
+
+
 class RunTableError(DscError, ValueError):
     """A recording cannot be turned into a run table (no controller state, no complete control step)."""
 
@@ -145,7 +149,7 @@ def build_table(rec: Recording, mode: str, *, controller_params: Mapping[str, An
 
     ``controller_params``, ``plant_params``: validated flat parameters; ``true_camera``: the simulator's camera
     parameters (those of :func:`~dual_space_controller.core.camera_model.camera_from_params`); see the module
-    docstring for what each missing piece does. ``progress`` counts one unit per controller state.
+    docstring for what each missing piece does. ``progress`` counts :data:`TABLE_UNITS` per controller state.
     Raises RunTableError when nothing can be tabulated.
     """
     from dual_space_controller.ros.messages import period_ns  # rclpy stays off the offline loop's import path
@@ -184,7 +188,7 @@ def build_table(rec: Recording, mode: str, *, controller_params: Mapping[str, An
     rows: list[list[float]] = []
     for stamp, vec in rec.states:
         if progress is not None:
-            progress.advance()
+            progress.advance(TABLE_UNITS)
         nxt = next_stamp.get(stamp)
         if stamp not in js or nxt is None or (have_markers and stamp not in rec.markers):
             continue

@@ -15,6 +15,9 @@ import time
 from pathlib import Path
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.report import write_report
+from dual_space_controller.tools.scenario import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,10 +36,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``simulate`` executable."""
     args = build_parser().parse_args(argv)
-    from dual_space_controller.tools.offline import run_offline
-    from dual_space_controller.tools.report import write_report
-    from dual_space_controller.tools.scenario import load_scenario
-
     try:
         for f in args.params_file:
             if not Path(f).is_file():
