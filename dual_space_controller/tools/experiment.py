@@ -26,8 +26,13 @@ the scenario's plant parameters and θ_true, as the offline loop does. ``metrics
 loop statistics (key ``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime).
 Default DIR: ``out/<scenario>-<mode>``.
 
-Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. a recorder); they
-are started first and, when ``subscribes`` is set, counted in the nodes' ``wait_for_subscribers``.
+The time series is :func:`~dual_space_controller.tools.run_table.scenario_table` of the collector's
+:class:`~dual_space_controller.tools.recording.Recording` (the same builder reads a bag); with a recording,
+the report comes from the bag (:func:`report_from_bag`) and the collector's table is its cross-check.
+
+Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. the recorder of
+:func:`recorder_spec`); they are started first and, when ``subscribes`` is set, counted in the nodes'
+``wait_for_subscribers``.
 Exit status 0 on success, 1 on any error, 2 on bad usage.
 """
 

@@ -207,7 +207,7 @@ def write_commands_csv(path: Path, steps: Sequence[RecordedStep], recorded: Arra
 
 def plot_torques(path: Path, steps: Sequence[RecordedStep], recorded: Array, rerun: Array, title: str) -> Path:
     """Recorded (solid) vs re-run (dashed) torque per joint, and their difference."""
-    import matplotlib
+    import matplotlib  # only when a plot is drawn, with the Agg backend chosen before pyplot loads
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

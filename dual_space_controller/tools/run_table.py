@@ -46,11 +46,11 @@ from dual_space_controller.core.regressor import Regressor
 from dual_space_controller.core.state_vector import StateLayoutError
 from dual_space_controller.tools.metrics import run_meta
 from dual_space_controller.tools.progress import Progress
+from dual_space_controller.tools.scenario import Scenario
 from sim_plant.plant import ScaraPlant
 
 if TYPE_CHECKING:       # typing only: recording imports rclpy, the offline loop (which imports this) must not
     from dual_space_controller.tools.recording import Recording
-    from dual_space_controller.tools.scenario import Scenario
 
 Array = NDArray[np.float64]
 
