@@ -7,9 +7,11 @@ bag all produce those, so one report serves them all.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dual_space_controller.bag.errors import DamagedBagError
-from dual_space_controller.tools.metrics import feature_count, image_error_norm
+from dual_space_controller.core.camera_model import camera_from_params
+from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.metrics import compute_metrics, feature_count, image_error_norm
+from dual_space_controller.tools.progress import Progress
 
 Array = NDArray[np.float64]
 
@@ -66,7 +71,6 @@ def _true_camera(meta: Mapping[str, Any]) -> Any:
     cam = meta.get('true_camera')
     if not cam:
         return None
-    from dual_space_controller.core.camera_model import camera_from_params
     try:
         return camera_from_params(dict(cam), '')
     except Exception:
@@ -352,9 +356,6 @@ def main(argv: list[str] | None = None) -> int:
     console line and at the top of summary.md (exit status 0). A bag with a damaged chunk is refused (exit 1,
     the chunk named, and how to recover the rest).
     """
-    import argparse
-    import sys
-
     ap = argparse.ArgumentParser(prog='report', description=(__doc__ or '').splitlines()[0])
     ap.add_argument('source', help='a bag (directory or .mcap file) or a run directory with timeseries.csv and '
                     'meta.json')
@@ -366,21 +367,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     args = ap.parse_args(argv)
     src = Path(args.source)
-    from dual_space_controller.core.errors import DscError
-    from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
-    from dual_space_controller.tools.metrics import compute_metrics
-
     from_bag = not (src.is_dir() and (src / 'timeseries.csv').is_file())
     try:
         if not from_bag:
             table = read_timeseries_csv(src / 'timeseries.csv')
             meta = json.loads((src / 'meta.json').read_text()) if (src / 'meta.json').exists() else {}
-        elif is_bag(src):
-            table, meta = bag_to_run(src, mode=args.mode)
         else:
-            print(f'report: error: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a .mcap '
-                  'file) nor a run directory with timeseries.csv', file=sys.stderr)
-            return 1
+            # the bag tools deserialize messages with rclpy: imported here, so a run directory's report
+            # (and every offline tool that imports this module) stays without rclpy
+            from dual_space_controller.tools.bag_tools import bag_to_run, is_bag
+
+            if not is_bag(src):
+                print(f'report: error: {src} is neither a bag (a directory with metadata.yaml or .mcap files, or a '
+                      '.mcap file) nor a run directory with timeseries.csv', file=sys.stderr)
+                return 1
+            with Progress(f'report: {src}') as progress:
+                table, meta = bag_to_run(src, mode=args.mode, progress=progress)
         metrics = compute_metrics(table, meta)
     except (OSError, ValueError, StopIteration, DscError) as e:
         hint = f' ({DamagedBagError.HINT.replace("BAG", str(src))})' if isinstance(e, DamagedBagError) else ''
@@ -408,6 +410,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    import sys
-
     sys.exit(main())
