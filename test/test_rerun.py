@@ -25,7 +25,7 @@ from dual_space_controller.bag import BagReader, BagWriter
 from dual_space_controller.bag.qos import load_qos
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import bag_tools, rerun
-from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.experiment import recorder_spec, run_experiment
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.ros
@@ -58,7 +58,7 @@ def _record(tmp: Path, scenario: str, mode: str) -> Bag:
         mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
-        res = run_experiment(scn, mode, DURATION, tmp, extra=[bag_tools.recorder_spec(tmp / 'bag')], priority=0)
+        res = run_experiment(scn, mode, DURATION, tmp, extra=[recorder_spec(tmp / 'bag')], priority=0)
     assert res.status == 0, res.errors
     assert res.meta is not None
     with BagReader(tmp / 'bag') as reader:    # one publisher per topic: nothing else ran on this domain
@@ -118,7 +118,8 @@ def test_rerun_reproduces_a_lockstep_recording_exactly(lockstep_bag: Bag, ros_do
     assert res['reproduced'] and res['commanded_only_in_rerun'] == res['commanded_only_in_recording'] == 0
     assert res['rejected_inputs'] == {} and res['withheld_in_rerun'] == {}
     assert 'largest |tau_rerun - tau_recorded| = 0.0 N m' in proc.stdout
-    assert res['notes'] == [] and set(res['files']) == {'result'}     # nothing else to show when equal
+    assert res['notes'] == [] and res['recovery'] == []
+    assert set(res['files']) == {'result', 'summary'}     # no CSV and no plot when equal
 
 
 def test_rerun_with_retuned_K_v_gives_the_other_controllers_commands(lockstep_bag: Bag, tmp_path: Path,

@@ -268,7 +268,7 @@ def test_plant_and_camera_parameters_are_validated_at_run_time(ros_domain, no_le
     rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
     nodes: list[Node] = []
     try:
-        with pytest.raises(ConfigError, match="'torque_limit'.*URDF effort limits"):
+        with pytest.raises(ConfigError, match=r"'torque_limit'.*URDF effort limits"):
             PlantNode(context=ctx, parameter_overrides=[Parameter('torque_limit', value=[1e9, 1e9])])
         plant = PlantNode(context=ctx, parameter_overrides=[
             *no_peers('scara_plant'), Parameter('mode', value='lockstep')])
