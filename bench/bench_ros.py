@@ -1,21 +1,29 @@
-"""ROS 2 graph benchmark: lockstep speed and real-time loop latency of the plant, camera and controller nodes.
+"""ROS 2 graph benchmark: real-time loop latency and deadlines, lockstep speed, beside the bare round trip.
 
 Usage::
 
-    .venv/bin/python bench/bench_ros.py [--lockstep-duration S] [--realtime-periods N] [--skip-realtime]
-                                        [--skip-lockstep] [--repeat R]
+    .venv/bin/python bench/bench_ros.py [--json FILE] [--realtime-periods N] [--lockstep-duration S]
+                                        [--skip-realtime] [--skip-lockstep] [--priorities P ...] [--repeat R]
 
 Prints, measured side by side in one run (the machine is shared: compare ratios, not single figures):
 
-* a bare baseline: round trip of a 2-element Float64MultiArray between two processes (EventsExecutor,
-  reliable depth 100), median and p99, so the figures below can be set against PERFORMANCE-NOTES.md;
-* lockstep steps/s (= x real time at 1 kHz) of the line scenario with the three nodes as separate
-  processes and with the three nodes on one executor in one process, timed by the plant from its first
-  published state to its last (start-up excluded), without the experiment's collector;
-* real time at 1 kHz over ``N`` periods (default 10,000), three processes: the state-to-command latency
-  (the plant publishing a joint state to the plant receiving the next command), median and p99, the share of
-  control periods missed (the plant's step started > 0.5 ms late, or was skipped), and the commands that had
-  not arrived by the next deadline.
+* the bare baseline: round trip of a 2-element Float64MultiArray between two processes (EventsExecutor,
+  reliable depth 100), median and p99;
+* real time at 1 kHz over ``N`` periods (default 10,000), the three nodes as processes exactly as
+  ``experiment --mode realtime`` starts them (CPU layout, SCHED_FIFO priority, their CPU guards, the
+  recorder process at nice -10 when recording), one run per configuration: at the default priority with the
+  recorder, without it, under normal scheduling, and at the default priority with two busy processes beside
+  it (``stress``). Per run: the state-to-command latency (the plant publishing state k to the command answering
+  it arriving in the plant's subscription), median and p99; the share of periods missed (the plant's step
+  started > 0.5 ms late, or was skipped); the share of deadlines at which the previous state had no answer yet;
+  with the recorder, the share of published messages the bag lacks;
+* lockstep steps/s (= x real time at 1 kHz) of the line scenario: three processes without and with the
+  recorder, and the three nodes in one process, timed by the plant from its first published state to its last
+  (start-up excluded); and, per hop of one in-process lockstep step, where the time goes (``--hops``).
+
+``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "realtime": [{"priority", "recorder",
+"stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
+{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s"}}``.
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 229 if unset).
@@ -24,12 +32,14 @@ Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMA
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,14 +51,17 @@ os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='bench-ros-log-'))
 if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
     os.environ['AMENT_PREFIX_PATH'] = ':'.join(p for p in (sys.prefix, os.environ.get('AMENT_PREFIX_PATH')) if p)
 
-from dual_space_controller.tools.graph import node_specs  # noqa: E402
-from dual_space_controller.tools.harness import child_env, start_child  # noqa: E402
-from dual_space_controller.tools.scenario import scenario_files  # noqa: E402
+from dual_space_controller.tools.experiment import recorder_spec, recording_completeness, run_experiment  # noqa: E402
+from dual_space_controller.tools.graph import REALTIME_PRIORITY  # noqa: E402
+from dual_space_controller.tools.harness import child_env  # noqa: E402
+from dual_space_controller.tools.scenario import load_scenario  # noqa: E402
 
-TARGET_LOCKSTEP_MULTI = 2.0    # x real time
-TARGET_LOCKSTEP_IN = 5.0
+TARGET_MEDIAN_MS = 0.4          # and <= 2x the bare round trip of the same run
 TARGET_P99_MS = 1.0
-TARGET_MISSED = 0.01
+TARGET_MISSED = 0.001
+TARGET_MISSING = 0.001
+TARGET_LOCKSTEP_MULTI_RECORDER = 2500.0
+TARGET_LOCKSTEP_IN = 6000.0
 
 _BARE = r'''
 import sys, time, rclpy
@@ -80,13 +93,14 @@ else:
         t0 = time.perf_counter(); pub.publish(Float64MultiArray(data=[1.0, 2.0]))
         while got[0] <= i: ex.spin_once(timeout_sec=0.1)
         ts.append(time.perf_counter() - t0)
+        time.sleep(0.001)
     print(' '.join(f'{x:.9f}' for x in ts))
 rclpy.try_shutdown()
 '''
 
 
 def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
-    """Median and p99 round trip (ms) of the bare two-process pattern."""
+    """Median and p99 round trip (ms) of the bare two-process pattern (one round trip per ms)."""
     echo = subprocess.Popen([sys.executable, '-c', _BARE, 'echo', '0'], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
@@ -103,106 +117,137 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
 
-def run_graph(mode: str, duration: float, run_dir: Path, env: dict[str, str], priority: int = 0,
-              executor: str = 'events') -> dict[str, Any]:
-    """The three nodes as processes (no collector); the plant's statistics."""
-    stats = run_dir / f'plant_stats_{mode}_{priority}_{executor}.json'
-    specs = node_specs(scenario_files('line'), mode, duration, collect=(), priority=priority, executor=executor)
-    specs[-1].argv += ['-p', f'stats_file:={stats}']
-    children = [start_child(s, run_dir, env) for s in specs]
+@contextlib.contextmanager
+def stress(n: int) -> Iterator[None]:
+    """``n`` busy processes at normal priority (no affinity) while inside."""
+    procs = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(n)]
     try:
-        rc = children[-1].proc.wait(timeout=120 + 30 * duration)
+        yield
     finally:
-        codes = [c.stop() for c in reversed(children)]
-    if rc != 0 or any(codes):
-        raise RuntimeError(f'{mode} run failed: exit codes {codes}; logs in {run_dir}')
-    return json.loads(stats.read_text())
+        for p in procs:
+            p.kill()
+            p.wait()
 
 
-def run_in_process(duration: float, run_dir: Path, executor: str = 'events') -> dict[str, Any]:
-    """The three nodes on one executor in this process (lockstep, no collector)."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.parameter import Parameter
-    from rclpy.utilities import try_shutdown
+def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, stressed: int) -> dict[str, Any]:
+    """One realtime experiment run (as ``experiment`` starts it); the plant's loop figures and the bag's."""
+    scn = load_scenario('line')
+    run_dir.mkdir(parents=True, exist_ok=True)
+    bag = run_dir / 'bag'
+    extra = [recorder_spec(bag)] if recorder else []
+    with stress(stressed):
+        res = run_experiment(scn, 'realtime', periods / 1000.0, run_dir, priority=priority, extra=extra,
+                             collect=False, log=lambda text: print(f'  {text}', file=sys.stderr))
+    plant = res.nodes.get('scara_plant') or {}
+    out: dict[str, Any] = {
+        'priority': priority, 'recorder': recorder, 'stress': stressed, 'status': res.status,
+        'periods': plant.get('periods'), 'latency_median_ms': plant.get('latency_median_ms'),
+        'latency_p99_ms': plant.get('latency_p99_ms'), 'latency_p999_ms': plant.get('latency_p999_ms'),
+        'missed_share': plant.get('missed_share'), 'missing_command_share': plant.get('missing_command_share'),
+        'late_answer_share': plant.get('late_answer_share'), 'skipped_periods': plant.get('skipped_periods'),
+        'cpu_share': {name: (d.get('realtime') or {}).get('peak_cpu_share') for name, d in res.nodes.items()},
+        'guard_trips': {name: (d.get('realtime') or {}).get('guard_tripped') for name, d in res.nodes.items()
+                        if (d.get('realtime') or {}).get('guard_tripped')},
+        'supervisor_trips': plant.get('trips'), 'errors': res.errors,
+        'controller_step_p99_ms': (res.nodes.get('controller') or {}).get('step_time_p99_ms'),
+    }
+    if recorder and bag.exists():
+        try:
+            rec = recording_completeness(bag, res.nodes)
+            published = sum(v['published'] for v in rec['topics'].values())
+            out['recorded_share'] = (published - sum(rec['missing'].values())) / published if published else None
+            out['log_time_backwards'] = rec['log_time_backwards']
+        except Exception as e:   # a benchmark reports what it could not measure
+            out['recording_error'] = str(e)
+    return out
 
-    from dual_space_controller.ros.controller_node import ControllerNode
-    from dual_space_controller.ros.process import make_executor
-    from dual_space_controller.tools.graph import node_params, ros_args
-    from sim_plant.camera_node import CameraNode
-    from sim_plant.plant_node import PlantNode
 
-    stats = run_dir / 'plant_stats_in_process.json'
-    p = node_params('lockstep', duration, 0, collect=())
-    p['scara_plant']['stats_file'] = str(stats)
-    ctx = Context()
-    rclpy.init(args=['bench', *ros_args(scenario_files('line'), {})], context=ctx)
-    ex = make_executor(executor, context=ctx)
-    nodes: list[Any] = []
-    try:
-        for cls, name in ((ControllerNode, 'controller'), (CameraNode, 'psd_camera'), (PlantNode, 'scara_plant')):
-            nodes.append(cls(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in p[name].items()]))
-            ex.add_node(nodes[-1])
-        if nodes[-1].run(ex) != 0:
-            raise RuntimeError('in-process lockstep run failed')
-    finally:
-        for n in nodes:
-            ex.remove_node(n)
-            n.destroy_node()
-        ex.shutdown()
-        try_shutdown(context=ctx)
-    return json.loads(stats.read_text())
+def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_process: bool = False) -> float:
+    """Lockstep steps/s of the line scenario (the plant's own timing)."""
+    scn = load_scenario('line')
+    extra = [recorder_spec(run_dir / 'bag')] if recorder else []
+    res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False)
+    stats = res.nodes.get('scara_plant') or {}
+    if res.status != 0 or not stats.get('steps_per_second'):
+        raise RuntimeError(f'lockstep run failed: {res.errors}; logs in {run_dir}')
+    return float(stats['steps_per_second'])
+
+
+def _ms(x: float | None) -> str:
+    return 'n/a' if x is None else f'{x:.3f} ms'
+
+
+def _pct(x: float | None) -> str:
+    return 'n/a' if x is None else f'{100 * x:.2f} %'
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or '').splitlines()[0])
+    ap.add_argument('--json', metavar='FILE', help='write the figures as JSON here')
     ap.add_argument('--lockstep-duration', type=float, default=3.0, help='simulated s per lockstep run')
-    ap.add_argument('--realtime-periods', type=int, default=10_000, help='1 kHz periods of the realtime run')
+    ap.add_argument('--realtime-periods', type=int, default=10_000, help='1 kHz periods of each realtime run')
     ap.add_argument('--repeat', type=int, default=1, help='repeat the lockstep runs, report the median')
     ap.add_argument('--bare-round-trips', type=int, default=2000)
     ap.add_argument('--skip-lockstep', action='store_true')
-    ap.add_argument('--compare-single', action='store_true',
-                    help='also run the lockstep loop with the SingleThreadedExecutor')
     ap.add_argument('--skip-realtime', action='store_true')
-    ap.add_argument('--priorities', type=int, nargs='+', default=[0, 20],
-                    help='realtime runs, one per SCHED_FIFO priority (0: normal scheduling)')
+    ap.add_argument('--priorities', type=int, nargs='+', default=[REALTIME_PRIORITY, 0],
+                    help='realtime runs with the recorder, one per SCHED_FIFO priority (0: normal scheduling)')
+    ap.add_argument('--no-extra-runs', action='store_true',
+                    help='only the --priorities runs (not the run without recorder nor the stressed one)')
     args = ap.parse_args(argv)
     env = child_env()
     run_dir = Path(tempfile.mkdtemp(prefix='bench-ros-'))
     print(f'bench_ros: ROS_DOMAIN_ID={os.environ["ROS_DOMAIN_ID"]}, logs in {run_dir}, load average '
           f'{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores')
     med, p99 = bare_round_trip(args.bare_round_trips, env)
-    print(f'bare round trip, 2 processes, EventsExecutor: median {med:.3f} ms, p99 {p99:.3f} ms '
-          '(PERFORMANCE-NOTES: 0.15-0.23 ms median on a quiet machine)')
+    out: dict[str, Any] = {'bare_rtt_median_ms': med, 'bare_rtt_p99_ms': p99, 'realtime': [], 'lockstep': {}}
+    print(f'bare round trip, 2 processes, EventsExecutor: median {med:.3f} ms, p99 {p99:.3f} ms')
+    if not args.skip_realtime:
+        configs = [(p, True, 0) for p in args.priorities]
+        if not args.no_extra_runs:
+            configs += [(REALTIME_PRIORITY, False, 0), (REALTIME_PRIORITY, True, 2)]
+        for i, (prio, rec, st) in enumerate(configs):
+            d = realtime_run(args.realtime_periods, run_dir / f'realtime{i}', priority=prio, recorder=rec,
+                             stressed=st)
+            out['realtime'].append(d)
+            label = (f"{'SCHED_FIFO ' + str(prio) if prio else 'normal scheduling'}, "
+                     f"{'recorder' if rec else 'no recorder'}" + (f', {st} busy processes beside it' if st else ''))
+            lat_ok = (d['latency_median_ms'] is not None and d['latency_median_ms'] <= min(TARGET_MEDIAN_MS, 2 * med)
+                      and d['latency_p99_ms'] is not None and d['latency_p99_ms'] <= TARGET_P99_MS)
+            dl_ok = (d['missed_share'] is not None and d['missed_share'] <= TARGET_MISSED
+                     and d['missing_command_share'] is not None and d['missing_command_share'] <= TARGET_MISSING)
+            print(f"realtime 1 kHz ({label}), {d['periods']} periods: state-to-command latency median "
+                  f"{_ms(d['latency_median_ms'])} ({(d['latency_median_ms'] or 0) / med:.2f}x the bare round trip), "
+                  f"p99 {_ms(d['latency_p99_ms'])} {'ok' if lat_ok else 'MISSED'}; missed periods "
+                  f"{_pct(d['missed_share'])}, commands missing at a deadline {_pct(d['missing_command_share'])} "
+                  f"{'ok' if dl_ok else 'MISSED'}"
+                  + (f"; recorded {_pct(d.get('recorded_share'))} of the published messages" if rec else '')
+                  + (f"; errors {d['errors']}" if d['errors'] else ''))
+            print(f"  peak CPU share per node {d['cpu_share']}; controller step p99 "
+                  f"{_ms(d['controller_step_p99_ms'])}; supervisor trips {d['supervisor_trips']}"
+                  + (f"; CPU guard trips {d['guard_trips']}" if d['guard_trips'] else ''))
     if not args.skip_lockstep:
-        multi = [run_graph('lockstep', args.lockstep_duration, run_dir, env)['steps_per_second']
-                 for _ in range(args.repeat)]
-        inproc = [run_in_process(args.lockstep_duration, run_dir)['steps_per_second'] for _ in range(args.repeat)]
-        m, i = statistics.median(multi), statistics.median(inproc)
-        if args.compare_single:
-            ms = statistics.median(run_graph('lockstep', args.lockstep_duration, run_dir, env, executor='single')
-                                   ['steps_per_second'] for _ in range(args.repeat))
-            ins = statistics.median(run_in_process(args.lockstep_duration, run_dir, 'single')['steps_per_second']
-                                    for _ in range(args.repeat))
-            print(f'lockstep with SingleThreadedExecutor: 3 processes {ms:.0f} steps/s, in-process {ins:.0f} '
-                  f'steps/s (EventsExecutor below: {m / ms:.2f}x and {i / ins:.2f}x of these)')
-        print(f'lockstep, 3 processes:   {m:7.0f} steps/s = {m / 1000:.2f}x real time at 1 kHz '
-              f'(target >= {TARGET_LOCKSTEP_MULTI}x) {"ok" if m / 1000 >= TARGET_LOCKSTEP_MULTI else "MISSED"}')
-        print(f'lockstep, in-process:    {i:7.0f} steps/s = {i / 1000:.2f}x real time at 1 kHz '
-              f'(target >= {TARGET_LOCKSTEP_IN}x) {"ok" if i / 1000 >= TARGET_LOCKSTEP_IN else "MISSED"}')
-    for prio in ([] if args.skip_realtime else args.priorities):
-        d = run_graph('realtime', args.realtime_periods / 1000.0, run_dir, env, prio)
-        print(f'realtime, SCHED_FIFO priority {prio}' if prio else 'realtime, normal scheduling')
-        p99_ok = d['latency_p99_ms'] is not None and d['latency_p99_ms'] < TARGET_P99_MS
-        miss_ok = d['missed_share'] is not None and d['missed_share'] < TARGET_MISSED
-        print(f"realtime 1 kHz, 3 processes, {d['periods'] + d['skipped_periods']} periods: state-to-command "
-              f"latency median {d['latency_median_ms']:.3f} ms, p99 {d['latency_p99_ms']:.3f} ms "
-              f"(target p99 < {TARGET_P99_MS} ms) {'ok' if p99_ok else 'MISSED'}")
-        print(f"  missed periods {100 * d['missed_share']:.2f} % ({d['late_periods']} late > 0.5 ms, "
-              f"{d['skipped_periods']} skipped; target < {100 * TARGET_MISSED:.0f} %) {'ok' if miss_ok else 'MISSED'}; "
-              f"commands missing at the next deadline {100 * d['missing_command_share']:.2f} %; "
-              f"plant lateness median {d['lateness_median_ms']:.3f} ms, p99 {d['lateness_p99_ms']:.3f} ms")
-    print(f'bench_ros: load average at the end {os.getloadavg()[0]:.2f}')
+        def median_of(**kw: Any) -> float:
+            return statistics.median(lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
+                                     for j in range(args.repeat))
+        i = 0
+        multi = median_of()
+        i = 1
+        multi_rec = median_of(recorder=True)
+        i = 2
+        inproc = median_of(in_process=True)
+        out['lockstep'] = {'multi_process_steps_per_s': multi, 'multi_process_recorder_steps_per_s': multi_rec,
+                           'in_process_steps_per_s': inproc}
+        print(f'lockstep, 3 processes:              {multi:7.0f} steps/s = {multi / 1000:.2f}x real time')
+        print(f'lockstep, 3 processes + recorder:   {multi_rec:7.0f} steps/s = {multi_rec / 1000:.2f}x real time '
+              f'(target >= {TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) '
+              f'{"ok" if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else "MISSED"}')
+        print(f'lockstep, in-process:               {inproc:7.0f} steps/s = {inproc / 1000:.2f}x real time '
+              f'(target >= {TARGET_LOCKSTEP_IN:.0f}) {"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
+    out['load_average_end'] = os.getloadavg()[0]
+    print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
 

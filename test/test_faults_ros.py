@@ -30,9 +30,9 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from dual_space_controller.ros import cdr, polling
 from dual_space_controller.ros import diagnostics as ros_diagnostics
 from dual_space_controller.ros import messages as ros_messages
-from dual_space_controller.ros import polling
 from dual_space_controller.ros import process as ros_process
 from dual_space_controller.ros import topics as ros_topics
 from dual_space_controller.tools import faults
@@ -220,8 +220,11 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
             _spin_until(ex, lambda counts=counts, reason=reason, k=f'{topic}.{reason}': counts[reason] == sent[k])
         assert ctrl.js_rejects == {r: sent.get(f'joint_states.{r}', 0) for r in ros_messages.JOINT_STATE_REJECTS}
         assert ctrl.img_rejects == {r: sent.get(f'image_points.{r}', 0) for r in ros_messages.IMAGE_REJECTS}
-        assert all(ctrl.js_rejects[r] > 0 for r in ros_messages.JOINT_STATE_REJECTS), ctrl.js_rejects
-        assert all(ctrl.img_rejects[r] > 0 for r in ros_messages.IMAGE_REJECTS), ctrl.img_rejects
+        # every reason but foreign_publisher (the peers are cleared here; test_publisher_locks has it)
+        assert all(ctrl.js_rejects[r] > 0 for r in ros_messages.JOINT_STATE_REJECTS if r != 'foreign_publisher'), \
+            ctrl.js_rejects
+        assert all(ctrl.img_rejects[r] > 0 for r in ros_messages.IMAGE_REJECTS if r != 'foreign_publisher'), \
+            ctrl.img_rejects
         assert len(probe.cmds) == 1, 'a rejected input produced a command'
 
         # a stale joint state (older than joint_state_timeout, newer than the last): no command, counted
@@ -265,11 +268,11 @@ def test_controller_rejects_each_malformed_input_by_reason_and_withholds_stale_s
 
 def test_plant_rejects_bad_commands_and_its_watchdog_trips_and_recovers(ros_domain, no_leftover_processes):
     """Injected into a realtime plant (its update step called directly, the clock moved by hand): commands of
-    the wrong length, NaN, inf, above the limit; then no command for longer than watchdog.timeout after a
-    published state; then a command. Holds: bad commands counted by reason and never applied (nor feeding the
-    watchdog), too large ones saturated; no trip while no state waits for an answer; the watchdog applies zero
-    torque and the brake (the joint speed decays), reports ERROR, and the next command restores normal
-    operation."""
+    the wrong length, NaN, inf, bytes that are no command, above the limit; then no command for longer than
+    watchdog.timeout after a published state; then a command. Holds: bad commands counted by reason and never
+    applied (nor feeding the watchdog), too large ones saturated; no trip while no state waits for an answer;
+    the watchdog applies zero torque and the brake (the joint speed decays), reports ERROR, and the next command
+    restores normal operation."""
     from sim_plant.plant_node import PlantNode
 
     ctx = Context()
@@ -278,50 +281,52 @@ def test_plant_rejects_bad_commands_and_its_watchdog_trips_and_recovers(ros_doma
     plant = None
     try:
         plant = PlantNode(context=ctx, parameter_overrides=[
-            *no_peers('scara_plant'), Parameter('mode', value='realtime'),
-                                                            Parameter('watchdog.timeout', value=0.05),
-                                                            Parameter('watchdog.brake_damping', value=2.0)])
+            *no_peers('scara_plant'), Parameter('mode', value='realtime'), Parameter('watchdog.timeout', value=0.05),
+            Parameter('watchdog.brake_damping', value=2.0)])
         normal = plant.plant
+        sup = plant.supervisor
+        now = [time.monotonic_ns()]
+
+        def step(n: int = 1) -> None:
+            for _ in range(n):
+                now[0] += plant.dt_ns
+                plant._step_realtime(now[0])
 
         def cmd(values) -> None:
-            msg = Float64MultiArray()
-            msg.data = [float(x) for x in values]
-            plant._on_command(msg)
+            plant._on_command(cdr.CommandWriter(len(values)).fill(values), {})
 
         for bad in ([1.0], [1.0, 2.0, 3.0], [], [math.nan, 0.0], [0.0, math.inf]):
             cmd(bad)
+        plant._on_command(b'\x00\x01\x00\x00\xff', {})
         assert plant.counts['rejected.wrong_length'] == 3 and plant.counts['rejected.non_finite'] == 2
+        assert plant.counts['rejected.malformed'] == 1
         assert plant._new_command is None
+        sup.start(now[0])
         cmd([1e9, -1e9])
-        plant._step_realtime()
+        step()
         assert plant.counts['commands_saturated'] == 1
         np.testing.assert_array_equal(plant.plant.applied_effort, [20.0, -10.0])
         cmd([2.0, 1.0])
-        plant._step_realtime()
-        for _ in range(50):
-            plant._step_realtime()     # held command (ZOH), no new one: the arm speeds up
+        step(51)                         # held command (ZOH), no new one: the arm speeds up
         v0 = float(np.abs(plant.plant.v).max())
-        assert not plant.tripped and v0 > 0.1
-        plant._step_realtime()
-        assert not plant.tripped, 'no state published since the last command: nothing to answer yet'
-        plant._waiting_since = time.monotonic_ns() - 60_000_000   # a state published 60 ms ago, unanswered
+        assert sup.active is None and v0 > 0.1, 'no state published since the last command: nothing to answer yet'
+        sup.published(now[0] - 60_000_000)               # a state published 60 ms ago, unanswered
         cmd([math.nan, 1.0])                             # a rejected command does not feed the watchdog
-        plant._step_realtime()
-        assert plant.tripped and plant.counts['watchdog_trips'] == 1
+        step()
+        assert sup.active == 'watchdog' and sup.trips['watchdog'] == 1
         assert plant.plant is not normal and list(plant.plant.viscous_friction) == [2.0, 2.0]
-        for _ in range(1000):
-            plant._step_realtime()
+        step(1000)
         np.testing.assert_array_equal(plant.plant.applied_effort, [0.0, 0.0])
         assert float(np.abs(plant.plant.v).max()) < 0.05 * v0, 'the brake must slow the arm'
         level, text, values = plant._status()
-        assert level == ros_diagnostics.LEVEL_ERROR and 'watchdog' in text and values['watchdog'] == 'tripped'
-        assert plant.counts['watchdog_trips'] == 1, 'one trip per episode'
+        assert level == ros_diagnostics.LEVEL_ERROR and 'watchdog' in text and values['supervisor'] == 'watchdog'
+        assert sup.trips['watchdog'] == 1, 'one trip per episode'
         cmd([0.5, 0.25])
-        plant._step_realtime()
-        assert not plant.tripped and plant.plant is normal
+        step()
+        assert sup.active is None and plant.plant is normal
         np.testing.assert_array_equal(plant.plant.applied_effort, [0.5, 0.25])
         level, _text, values = plant._status()
-        assert level == ros_diagnostics.LEVEL_OK and values['watchdog'] == 'ok' and values['commands_rejected'] == 6
+        assert level == ros_diagnostics.LEVEL_OK and values['supervisor'] == 'ok' and values['commands_rejected'] == 7
     finally:
         if plant is not None:
             plant.destroy_node()

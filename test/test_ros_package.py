@@ -71,7 +71,8 @@ def test_colcon_build_installs_a_ros_package_and_its_executables_run(ros_domain,
     stats = tmp_path / 'stats.json'
     r = subprocess.run([str(inst / 'lib' / PACKAGE / 'scara_plant'), '--ros-args', '--params-file',
                         str(share / 'config' / 'scara_plant.yaml'), '-p', 'mode:=realtime', '-p', 'duration:=0.2',
-                        '-p', 'wait_for_subscribers:=0', '-p', f'stats_file:={stats}'],
+                        '-p', 'wait_for_subscribers:=0', '-p', "peers.controller:=''", '-p', "peers.camera:=''",
+                        '-p', f'stats_file:={stats}'],
                        env=run_env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-3000:]
     d = json.loads(stats.read_text())

@@ -76,7 +76,8 @@ from dual_space_controller.bag.tables import RECORDER_PARAMS
 from dual_space_controller.bag.writer import BagSummary, BagWriter
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.params import declare_params, validate_on_set
-from dual_space_controller.ros.process import run_node, spin_until_shutdown
+from dual_space_controller.ros.polling import PolledSubscription
+from dual_space_controller.ros.process import run_node, spin_once_guarded, spin_until_shutdown
 
 __all__ = ['RECORDER_PARAMS', 'Recorder', 'TopicCounters', 'default_output', 'main', 'qos_from_rclpy']
 
@@ -122,14 +123,18 @@ class Recorder(Node):
 
     _writer: BagWriter  # set in __init__ (which raises if it cannot be created)
 
-    def __init__(self, node_name: str = 'recorder', **node_kwargs: Any) -> None:
+    def __init__(self, node_name: str = 'recorder', *, polled: bool = False, **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
+        self._polled = polled
+        self._inputs: list[tuple[str, PolledSubscription, TopicCounters]] = []
+        self._last_log_time = 0
         self._lock = threading.Lock()
         self._subs: dict[str, Subscription] = {}
         self._counters: dict[str, TopicCounters] = {}
         self._skipped: set[str] = set()
         self._summary: BagSummary | None = None
         self._first_write_error: str | None = None
+        self._held: list[tuple[int, str, bytes, int, int, TopicCounters]] = []
         self._timer: Any = None
         try:
             self.params = declare_params(self, RECORDER_PARAMS)
@@ -220,10 +225,15 @@ class Recorder(Node):
             self._skipped.add(topic)
             return
         counters = TopicCounters()
-        sub = self.create_subscription(msg_class, topic, self._callback(topic, counters), qos, raw=True)
-        # Ask for the MessageInfo with a callback that also accepts one argument (see the module docstring).
-        if hasattr(Subscription, 'CallbackType'):
-            sub._callback_type = Subscription.CallbackType.WithMessageInfo
+        sub: Any
+        if self._polled:      # the executable: taken in batches by run() (ros/polling.py)
+            sub = PolledSubscription(self, msg_class, topic, qos)
+            self._inputs.append((topic, sub, counters))
+        else:
+            sub = self.create_subscription(msg_class, topic, self._callback(topic, counters), qos, raw=True)
+            # Ask for the MessageInfo with a callback that also accepts one argument (see the module docstring).
+            if hasattr(Subscription, 'CallbackType'):
+                sub._callback_type = Subscription.CallbackType.WithMessageInfo
         with self._lock:
             self._subs[topic] = sub
             self._counters[topic] = counters
@@ -246,6 +256,10 @@ class Recorder(Node):
                 sequence = (info.get('publication_sequence_number') or 0) & _UINT32
             if not log_time:
                 log_time = time.time_ns()
+            # messages of different topics reach their callbacks in the order the executor takes them, which
+            # may differ from their receive times by a few microseconds: the log time never goes back
+            log_time = max(log_time, self._last_log_time)
+            self._last_log_time = log_time
             try:
                 write(topic, msg, log_time, publish_time or log_time, sequence)
             except BagError as e:
@@ -270,10 +284,18 @@ class Recorder(Node):
         if self._timer is not None:
             self.destroy_timer(self._timer)
             self._timer = None
+        if self._polled:
+            try:
+                self._take_batch(final=True)     # what arrived since the last batch
+            except Exception as e:  # the middleware may refuse takes once the context is shut down
+                self.get_logger().warning(f'last batch not taken: {e}')
         with self._lock:
             subs = list(self._subs.values())
         for sub in subs:
-            self.destroy_subscription(sub)
+            if isinstance(sub, PolledSubscription):
+                sub.destroy()
+            else:
+                self.destroy_subscription(sub)
         counters = self.counters()
         for topic, c in counters.items():
             writer.custom_data[f'recorder.received.{topic}'] = str(c.received)
@@ -300,14 +322,71 @@ class Recorder(Node):
             raise error
         return summary
 
+    # -- the executable's batches ------------------------------------------------------------------------
+    def _take_batch(self, *, final: bool = False) -> int:
+        """Take every waiting message of every topic; write those received before the batch began, in order.
+
+        A message that arrives while the batch is being taken may be taken before one that arrived earlier on a
+        topic already taken; so messages received after the batch's start are held for the next batch, and the
+        bag's log times (= receive times) never go back (``mcap doctor`` clean). ``final``: write everything.
+        """
+        start = time.time_ns()
+        batch = self._held
+        for topic, sub, counters in self._inputs:
+            for raw, info in sub.take_all():
+                counters.received += 1
+                batch.append(((info.get('received_timestamp') or time.time_ns()), topic, raw,
+                              info.get('source_timestamp') or 0,
+                              (info.get('publication_sequence_number') or 0) & _UINT32, counters))
+        batch.sort(key=lambda m: m[0])
+        cut = len(batch) if final else next((i for i, m in enumerate(batch) if m[0] > start), len(batch))
+        write = self._writer.write
+        for log_time, topic, raw, publish_time, sequence, counters in batch[:cut]:
+            log_time = max(log_time, self._last_log_time)
+            self._last_log_time = log_time
+            try:
+                write(topic, raw, log_time, publish_time or log_time, sequence)
+            except BagError as e:
+                counters.failed += 1
+                if counters.failed == 1:
+                    self.get_logger().error(f'cannot write a message of {topic}: {e}')
+                    if self._first_write_error is None:
+                        self._first_write_error = str(e)
+                continue
+            counters.written += 1
+        self._held = batch[cut:]
+        return cut
+
+    def _run_batches(self, executor: Executor) -> None:
+        """Sleep a batch period, take and write a batch, let the executor serve discovery and parameters."""
+        period = float(self.params['batch_period'])
+        ctx = executor.context
+        next_batch = time.monotonic()
+        while ctx.ok():
+            next_batch += period
+            delay = next_batch - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_batch = time.monotonic()     # fell behind: no catch-up burst
+            self._take_batch()
+            spin_once_guarded(executor, 0.0)
+
     def run(self, executor: Executor) -> int:
-        """The executable's loop: spin until SIGINT/SIGTERM (or shutdown), then close the bag.
+        """The executable's loop: record until SIGINT/SIGTERM (or shutdown), then close the bag.
+
+        The executable subscribes outside the executor and takes every topic's messages in batches
+        (``batch_period``), in receive-time order (:meth:`_take_batch`); embedded in another process (added to
+        any executor), the recorder records from its subscriptions' callbacks instead.
 
         Returns 0, or 1 after one line on stderr (``recorder: error: ...``) when the bag could not be closed
         (e.g. No space left on device) or messages could not be written.
         """
         try:
-            spin_until_shutdown(executor)
+            if self._polled:
+                self._run_batches(executor)
+            else:
+                spin_until_shutdown(executor)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         errors: list[str] = []
@@ -341,7 +420,7 @@ def main(args: Sequence[str] | None = None) -> int:
     Exit status 0, or 1 (one line on stderr) for a bad parameter, a bag that cannot be created or closed, or
     messages that could not be written.
     """
-    return run_node(Recorder, args, prog='recorder')
+    return run_node(lambda: Recorder(polled=True), args, prog='recorder')
 
 
 if __name__ == '__main__':

@@ -29,8 +29,12 @@ RECORDER_PARAMS = ParamTable('recorder', [
               units='bytes', min=1024, max=1 << 30, read_only=True),
     ParamSpec('compression', 'string', 'zstd', 'compression of the MCAP chunks', choices=('zstd', 'none'),
               read_only=True),
-    ParamSpec('queue_depth', 'integer', 1000, 'history depth (keep_last) of each subscription',
-              units='messages', min=1, max=1_000_000, read_only=True),
+    ParamSpec('queue_depth', 'integer', 5000, 'history depth (keep_last) of each subscription: how many '
+              'messages per topic wait for a recorder that is briefly starved of CPU', units='messages', min=1,
+              max=1_000_000, read_only=True),
+    ParamSpec('batch_period', 'double', 0.005, 'the executable takes every waiting message of every topic this '
+              'often and writes them in receive-time order (one wake-up per batch instead of one per message)',
+              units='s', min=0.0005, max=1.0, read_only=True),
     executor_spec(),
 ])
 

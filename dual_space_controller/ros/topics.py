@@ -40,9 +40,9 @@ FRAME_IMAGE = 'psd_image'
 # ---------------------------------------------------------------------------------------------------------
 # QoS
 
-#: Depth of the loop topics' queues (lockstep: FIFO pairing needs every message; realtime: 1 s at 1 kHz, so
-#: a collector or recorder that is starved of CPU for a while catches up instead of losing samples).
-LOOP_DEPTH = 1000
+#: Depth of the loop topics' queues (lockstep: FIFO pairing needs every message; realtime: 5 s at 1 kHz, so a
+#: recorder that is starved of CPU for a while catches up from the writers' histories instead of losing samples).
+LOOP_DEPTH = 5000
 
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)

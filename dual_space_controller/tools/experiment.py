@@ -286,12 +286,17 @@ def _spin_for(executor: Any, seconds: float) -> None:
 
 
 def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0) -> None:
-    """Spin until no message arrived for ``quiet`` s (the last states and commands in flight)."""
+    """Spin until no message arrived for ``quiet`` s (the last states and commands in flight).
+
+    In-process, the nodes sharing the executor take their inputs too (their loop has ended with the plant's).
+    """
+    from dual_space_controller.ros import polling
+
     count = rec.count
     end = time.monotonic() + limit
     last, last_t = count(), time.monotonic()
     while time.monotonic() < end and time.monotonic() - last_t < quiet:
-        executor.spin_once(timeout_sec=0.02)
+        polling.spin_once(executor, 0.02)
         if count() != last:
             last, last_t = count(), time.monotonic()
 
@@ -510,9 +515,8 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     metrics['recording'] = recording
     if not recording['complete']:
         meta = dict(meta) | {'notes': [*meta.get('notes', []), f"incomplete recording: {recording['summary']}"]}
-    for key in ('mode', 'in_process', 'steps_per_second', 'plant_loop'):
-        if res.metrics is not None and key in res.metrics:
-            metrics[key] = res.metrics[key]
+    metrics['mode'] = mode
+    metrics['in_process'] = False           # a recorded run is a multi-process one
     metrics['wall_time_s'] = res.wall_time
     metrics['steps_per_second'] = metrics['steps'] / res.wall_time if res.wall_time > 0 else None
     if 'scara_plant' in res.nodes:

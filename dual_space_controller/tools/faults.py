@@ -921,10 +921,18 @@ def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, C
             return p
         return build
 
+    def garbage(now: int) -> Any:
+        """Serialized bytes that are no message of the topic's type (a valid CDR header, then too little)."""
+        return b'\x00\x01\x00\x00\xff\xff\xff'
+
     zeros, ones = [0.0] * n, [1.0] * n
     x_ok = [-0.57, 0.69] * m
     nan, inf = math.nan, math.inf
     return [
+        ('joint_states', 'malformed', garbage),
+        ('image_points', 'malformed', garbage),
+        ('commands', 'malformed', garbage),
+        ('marker', 'malformed', garbage),
         ('joint_states', 'unknown_joint', js([*names, 'rogue_joint'], [*zeros, 0.0], [*zeros, 0.0])),
         ('joint_states', 'missing_joint', js(names[:-1], zeros[:-1], zeros[:-1])),
         ('joint_states', 'wrong_size', js(names, zeros[:-1], zeros)),

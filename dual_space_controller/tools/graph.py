@@ -62,6 +62,8 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
             text = 'true' if v else 'false'
         elif isinstance(v, float):
             text = repr(v)
+        elif isinstance(v, str) and v == '':
+            text = "''"            # rcl reads an empty override as YAML: '' is the empty string
         elif isinstance(v, list | tuple):
             text = '[' + ', '.join(repr(x) if isinstance(x, float) else str(x) for x in v) + ']'
         else:
