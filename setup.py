@@ -25,7 +25,8 @@ ENTRY_POINTS = {
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools', 'sim_plant'],
+    packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools',
+              f'{PACKAGE}.tools.study', 'sim_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

@@ -1,18 +1,30 @@
-"""Baselines in their favourable cases, the comparison table on a small grid, and a tuning sweep."""
+"""Baselines in their favourable cases, the comparison table on a small grid, and a tuning sweep (on the embedded
+local Dask cluster; the external cluster and the TPE search are in test_study_dask.py)."""
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 
 import numpy as np
 import pytest
 
 from dual_space_controller.core.config import build_config
+from dual_space_controller.core.errors import DscError
 from dual_space_controller.core.params import read_param_file
 from dual_space_controller.tools.offline import run_offline
 from dual_space_controller.tools.scenario import load_scenario
-from dual_space_controller.tools.study import compare_main, inside_start, parse_values, sweep_main, sweep_points
+from dual_space_controller.tools.study import (
+    Progress,
+    compare_main,
+    inside_start,
+    parse_dim,
+    parse_set,
+    parse_values,
+    sweep_main,
+    sweep_points,
+)
 
 RMS_TARGET = 1e-4   # V, as in test_experiments
 
@@ -97,3 +109,58 @@ def test_sweep_3x3_grid_writes_a_loadable_best_parameter_file(tmp_path):
 def test_sweep_with_unknown_parameter_fails_cleanly(tmp_path, capsys):
     assert sweep_main(['--set', 'gains.nope=1,2', '--out', str(tmp_path / 's')]) == 1
     assert 'gains.nope' in capsys.readouterr().err
+
+
+def test_parse_intervals_and_random_points_in_them():
+    d = parse_dim('gains.k_p', '10:150')
+    assert d.continuous and (d.lo, d.hi, d.log) == (10.0, 150.0, False)
+    assert parse_dim('gains.k_p', '1:1000:log').log
+    assert parse_dim('gains.k_p', '0:1:3').step == pytest.approx(0.5)
+    space = parse_set(['gains.k_p=10:150', 'gains.alpha_x=0.1,0.2'])
+    pts = sweep_points(space, 20, 1)
+    assert all(10 <= p['gains.k_p'] <= 150 and p['gains.alpha_x'] in (0.1, 0.2) for p in pts)
+    assert len({p['gains.k_p'] for p in pts}) == 20
+    with pytest.raises(DscError, match=r'gains\.k_p'):
+        sweep_points(space, None, 0)          # the grid needs n
+
+
+@pytest.mark.parametrize('spec, says', [
+    ('gains.k_p=-1,50', "'gains.k_p'"),            # breaks the parameter's rule
+    ('gains.k_p=a:b', 'gains.k_p'),
+    ('gains.k_p=0:1:log', 'gains.k_p'),
+    ('gains.k_p=10:150', 'gains.k_p'),               # an interval on the grid
+    ('gains.nope=1,2', 'gains.nope'),
+    ('gains.k_p', 'NAME=VALUES'),
+])
+def test_a_bad_set_names_the_parameter_before_any_run(spec, says, tmp_path, capsys):
+    assert sweep_main(['--set', spec, '--out', str(tmp_path / 's')]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err, err
+    assert not (tmp_path / 's' / 'sweep.csv').exists()
+
+
+def test_progress_is_one_rewritten_line_on_a_terminal_and_line_per_run_elsewhere():
+    def describe(row):
+        return f"run {row['run']}"
+
+    tty = io.StringIO()
+    p = Progress(describe, tty, tty=True)
+    p.start(3)
+    p.tick(2, 2)
+    p.finished({'run': 0})
+    p.event('worker tcp://127.0.0.1:1 left with run 1 in flight: the scheduler runs it again')
+    p.finished({'run': 1})
+    p.finished({'run': 2})
+    p.close()
+    text = tty.getvalue()
+    assert text.count('\n') == 2            # the event's line and the final newline
+    assert '\r[3/3] 100% | 2 running on 2 workers' in text and text.endswith('last: run 2\x1b[K\n')
+    plain = io.StringIO()
+    p = Progress(describe, plain, tty=False)
+    p.start(2)
+    p.tick(1, 1)
+    p.finished({'run': 0})
+    p.event('worker joined')
+    p.finished({'run': 1})
+    p.close()
+    assert plain.getvalue().splitlines() == ['[1/2] run 0', 'worker joined', '[2/2] run 1']
