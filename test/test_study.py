@@ -152,9 +152,10 @@ def test_progress_is_one_rewritten_line_on_a_terminal_and_line_per_run_elsewhere
     p.finished({'run': 1})
     p.finished({'run': 2})
     p.close()
-    text = tty.getvalue()
+    p.event('3 runs on 2 workers')        # after the batch: a plain line, no status line again
+    text = tty.getvalue().removesuffix('3 runs on 2 workers\n')
     assert text.count('\n') == 2            # the event's line and the final newline
-    assert '\r[3/3] 100% | 2 running on 2 workers' in text and text.endswith('last: run 2\x1b[K\n')
+    assert '\r[3/3] 100% | 2 in flight on 2 workers' in text and text.endswith('last: run 2\x1b[K\n')
     plain = io.StringIO()
     p = Progress(describe, plain, tty=False)
     p.start(2)

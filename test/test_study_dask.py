@@ -27,19 +27,24 @@ import pytest
 from conftest import REPO
 
 from dual_space_controller.core.params import read_param_file
-from dual_space_controller.tools.study import probe_scheduler, sweep_main
+from dual_space_controller.tools.study import compare_main, probe_scheduler, sweep_main
+from dual_space_controller.tools.study.cluster import dask_environment
 
 DASK = Path(sys.executable).parent / 'dask'
 #: 3 x 2 = 6 runs of 1.5 s each (about 1 s of CPU per run on this machine)
 SWEEP = ['--set', 'gains.k_p=30,80,120', '--set', 'gains.alpha_x=0.1,0.3', '--duration', '1.5',
          '--constraint', 'tau_peak_max<20']
 N_RUNS = 6
-#: seconds within which an unreachable scheduler or storage must be reported (the timeout is 2 s)
+#: seconds within which an unreachable scheduler or storage must be reported in this process, its imports
+#: done (the timeout is 2 s; distributed's own connect timeout would be 30 s, a silent peer would never end)
 FAST = 10.0
+#: the same for a new process: Python's start-up and imports come on top (several seconds on a loaded machine)
+FAST_PROCESS = 30.0
 
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
+    env.update(dask_environment())     # as the README advises for workers
     env['PYTHONPATH'] = os.pathsep.join([str(REPO), *[p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]])
     env['PYTHONUNBUFFERED'] = '1'
     return env
@@ -54,13 +59,13 @@ class DaskCluster:
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
     workers: list[subprocess.Popen[bytes]] = field(default_factory=list)
 
-    def start_worker(self, name: str) -> subprocess.Popen[bytes]:
+    def start_worker(self, name: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
         d = self.root / name
         d.mkdir()
         p = subprocess.Popen([str(DASK), 'worker', self.address, '--name', name, '--host', '127.0.0.1',
                               '--nthreads', '1', '--nworkers', '1', '--no-dashboard', '--dashboard-address',
                               '127.0.0.1:0', '--local-directory', str(d), '--death-timeout', '60'],
-                             env=_env(), cwd=d, stdout=open(d / 'log', 'wb'), stderr=subprocess.STDOUT,
+                             env=env or _env(), cwd=d, stdout=open(d / 'log', 'wb'), stderr=subprocess.STDOUT,
                              start_new_session=True)
         self.procs.append(p)
         self.workers.append(p)
@@ -173,7 +178,7 @@ def test_sweep_on_a_dask_cluster_writes_the_same_csv_as_the_local_run(local_swee
                           str(tmp_path / 'bad'), '--scheduler', workers[0], '--connect-timeout', '2'], env=_env(),
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and 'not a Dask scheduler' in bad.stderr and workers[0] in bad.stderr, bad.stderr
-    assert time.monotonic() - t0 < FAST
+    assert time.monotonic() - t0 < FAST_PROCESS
 
 
 def test_a_worker_killed_mid_sweep_loses_no_result(local_sweep, cluster, tmp_path, no_leftover_processes):
@@ -254,6 +259,31 @@ def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_tri
     assert best == pytest.approx(study.best_trial.params)
 
 
+def test_a_worker_without_this_package_is_a_clear_error_before_any_run(cluster, tmp_path, no_leftover_processes):
+    """A third worker whose ``dual_space_controller`` is some other module (first on its PYTHONPATH)."""
+    cluster.ensure_workers(2)
+    fake = tmp_path / 'elsewhere'
+    fake.mkdir()
+    (fake / 'dual_space_controller.py').write_text('# not this package\n')
+    env = _env()
+    env['PYTHONPATH'] = str(fake)
+    stranger = cluster.start_worker('stranger', env)
+    try:
+        workers = set(cluster.wait_for_workers(3)['workers'])    # type: ignore[arg-type]
+        r = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.study.sweep', *SWEEP, '--out',
+                            str(tmp_path / 's'), '--scheduler', cluster.address], env=_env(), cwd=REPO,
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        cluster.kill(stranger)
+        stranger.wait(timeout=10)
+    err = r.stderr.strip()
+    print(err)
+    assert r.returncode == 1 and len(err.splitlines()) == 1
+    assert '1 of 3 Dask workers' in err and 'install dual_space_controller on every worker' in err
+    assert any(w in err for w in workers) and "'dual_space_controller' is not a package" in err
+    assert not (tmp_path / 's' / 'sweep.csv').exists()
+
+
 def _silent_listener() -> tuple[socket.socket, int]:
     s = socket.socket()
     s.bind(('127.0.0.1', 0))
@@ -269,9 +299,16 @@ def _free_port() -> int:
     return port
 
 
-@pytest.mark.parametrize('kind', ['refused', 'silent', 'malformed'])
+@pytest.mark.parametrize('kind', ['refused', 'silent', 'malformed', 'compare'])
 def test_an_unreachable_scheduler_is_a_one_line_error_within_seconds(kind, tmp_path, capsys):
+    import distributed.comm  # noqa: F401  (imports before the clock starts: the bound is for connecting)
+
+    import dual_space_controller.core.config  # noqa: F401
     listener = None
+    main, args = sweep_main, SWEEP
+    if kind == 'compare':
+        main, args = compare_main, ['--grid', 'small']
+        kind = 'refused'
     if kind == 'silent':
         listener, port = _silent_listener()
         addr = f'tcp://127.0.0.1:{port}'
@@ -281,7 +318,7 @@ def test_an_unreachable_scheduler_is_a_one_line_error_within_seconds(kind, tmp_p
         addr = 'tcp://127.0.0.1:notaport'
     try:
         t0 = time.monotonic()
-        rc = sweep_main([*SWEEP, '--out', str(tmp_path / 's'), '--scheduler', addr, '--connect-timeout', '2'])
+        rc = main([*args, '--out', str(tmp_path / 's'), '--scheduler', addr, '--connect-timeout', '2'])
         elapsed = time.monotonic() - t0
     finally:
         if listener is not None:
@@ -289,7 +326,7 @@ def test_an_unreachable_scheduler_is_a_one_line_error_within_seconds(kind, tmp_p
     err = capsys.readouterr().err.strip()
     print(f'{kind}: {elapsed:.1f} s: {err}')
     assert rc == 1 and elapsed < FAST
-    assert len(err.splitlines()) == 1 and err.startswith('sweep: error:') and addr in err
+    assert len(err.splitlines()) == 1 and err.startswith(f'{main.__name__[:-5]}: error:') and addr in err
 
 
 @pytest.mark.parametrize('url, says', [
@@ -298,6 +335,8 @@ def test_an_unreachable_scheduler_is_a_one_line_error_within_seconds(kind, tmp_p
     ('not a url', 'not a database URL'),
 ])
 def test_a_bad_storage_url_is_a_one_line_error_before_any_run(url, says, tmp_path, capsys):
+    import optuna  # noqa: F401  (imported before the clock starts)
+
     t0 = time.monotonic()
     rc = sweep_main(['--search', 'tpe', '--trials', '3', *SWEEP, '--out', str(tmp_path / 's'), '--storage', url,
                      '--connect-timeout', '2'])

@@ -37,6 +37,16 @@ Future = Any
 DEFAULT_CONNECT_TIMEOUT = 5.0
 #: seconds between two looks at the cluster's workers while runs are pending
 POLL_INTERVAL = 1.0
+#: Dask settings of the embedded cluster (its workers get them) and of this client. Dask's defaults sample the
+#: event loop every 20 ms, profile the task thread every 10 ms and poll memory every 100 ms: with them an idle
+#: worker took 0.9 s of CPU per 20 s here (0.1 s with these), and the busy ones share the GIL with it. The
+#: same settings suit external workers (README: DASK_DISTRIBUTED__... environment variables).
+DASK_CONFIG: dict[str, Any] = {
+    'distributed.worker.profile.enabled': False,
+    'distributed.admin.tick.interval': '1s',
+    'distributed.admin.system-monitor.interval': '5s',
+    'distributed.worker.memory.monitor-interval': '1s',
+}
 
 
 def _distributed(module: str = 'distributed') -> Any:
@@ -44,6 +54,11 @@ def _distributed(module: str = 'distributed') -> Any:
     import importlib
 
     return importlib.import_module(module)
+
+
+def dask_environment() -> dict[str, str]:
+    """:data:`DASK_CONFIG` as the environment variables that ``dask worker`` and ``dask scheduler`` read."""
+    return {'DASK_' + k.upper().replace('.', '__').replace('-', '_'): str(v) for k, v in DASK_CONFIG.items()}
 
 
 class StudyError(DscError):
@@ -88,12 +103,21 @@ def open_client(scheduler: str | None = None, processes: int | None = None,
     dd = _distributed()
     if not connect_timeout > 0:
         raise StudyError(f'--connect-timeout {connect_timeout}: must be > 0 (s)')
+    with _distributed('dask').config.set(DASK_CONFIG):
+        yield from _open_client(dd, scheduler, processes, connect_timeout)
+
+
+def _open_client(dd: Any, scheduler: str | None, processes: int | None,
+                 connect_timeout: float) -> Iterator[Client]:
     cluster = None
     if scheduler is not None:
         if processes is not None:
             raise StudyError('--processes sizes the embedded local cluster; with --scheduler the workers of that '
                              'cluster run the jobs')
-        probe_scheduler(scheduler, connect_timeout)
+        ident = probe_scheduler(scheduler, connect_timeout)
+        if not ident.get('workers'):
+            print(f'{scheduler} has no workers yet: the runs wait for some to join (dask worker {scheduler})',
+                  file=sys.stderr, flush=True)
         # set as default: distributed.wait() finds its client there
         client = dd.Client(scheduler, timeout=connect_timeout, set_as_default=True)
     else:
@@ -102,8 +126,8 @@ def open_client(scheduler: str | None = None, processes: int | None = None,
             raise StudyError(f'--processes {n}: must be >= 1')
         # loopback only, no dashboard (its HTTP port is a free one on 127.0.0.1), one thread per process
         cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host='127.0.0.1',
-                               dashboard_address='127.0.0.1:0', worker_dashboard_address='127.0.0.1:0',
-                               silence_logs=logging.ERROR)
+                                  dashboard_address='127.0.0.1:0', worker_dashboard_address='127.0.0.1:0',
+                                  silence_logs=logging.ERROR)
         client = dd.Client(cluster, set_as_default=True)
     try:
         check_workers(client, scheduler or 'the local cluster')
@@ -118,11 +142,13 @@ def check_workers(client: Client, where: str) -> None:
     """Every worker connected now can import this package (workers that join later are not checked)."""
     if not client.nthreads():
         return
-    try:
-        client.run(worker_probe)
-    except Exception as e:
-        raise StudyError(f'the Dask workers of {where} cannot run offline jobs ({type(e).__name__}: {e}); '
-                         'install dual_space_controller on every worker') from None
+    answers = client.run(worker_probe, on_error='return')
+    bad = {w: a for w, a in answers.items() if isinstance(a, BaseException)}
+    if bad:
+        w, e = sorted(bad.items())[0]
+        why = str(e.args[0] if isinstance(e.args[0] if e.args else None, BaseException) else e).splitlines()[0]
+        raise StudyError(f'{len(bad)} of {len(answers)} Dask workers of {where} cannot import this package '
+                         f'({w}: {why}); install dual_space_controller on every worker')
 
 
 def add_cluster_options(ap: argparse.ArgumentParser) -> None:
@@ -161,10 +187,11 @@ class Progress:
         self._t0 = time.monotonic()
         self._drawn = 0.0
         self._dirty = False
+        self._active = False
 
     def start(self, total: int) -> None:
         """A batch of ``total`` runs begins."""
-        self.total, self.done, self._t0 = total, 0, time.monotonic()
+        self.total, self.done, self._t0, self._active = total, 0, time.monotonic(), True
 
     def finished(self, row: Mapping[str, Any]) -> None:
         """One run finished (or was given up)."""
@@ -180,13 +207,13 @@ class Progress:
         if self.tty and self._dirty:
             self.stream.write('\r\x1b[K')
         self._line(text)
-        if self.tty and self.total:
+        if self.tty and self._active:
             self._draw(force=True)
 
     def tick(self, running: int, workers: int) -> None:
-        """The cluster's state (runs assigned to workers, workers connected); redrawn on a terminal."""
+        """The cluster's state (runs held by workers, running or next, and workers connected)."""
         self.running, self.workers = running, workers
-        if self.tty:
+        if self.tty and self._active:
             self._draw()
 
     def close(self) -> None:
@@ -194,14 +221,14 @@ class Progress:
         if self.tty and self._dirty:
             self.stream.write('\n')
             self.stream.flush()
-        self._dirty = False
+        self._dirty = self._active = False
 
     def status(self) -> str:
         """The one-line state: counts, rate and the time still to go."""
         el = time.monotonic() - self._t0
         pct = 100.0 * self.done / self.total if self.total else 100.0
         eta = f'{_clock(el / self.done * (self.total - self.done))}' if self.done else '?'
-        s = (f'{self.prefix}[{self.done}/{self.total}] {pct:3.0f}% | {self.running} running on '
+        s = (f'{self.prefix}[{self.done}/{self.total}] {pct:3.0f}% | {self.running} in flight on '
              f'{self.workers} worker{"s" if self.workers != 1 else ""} | {_clock(el)} elapsed, eta {eta}')
         return s + (f' | last: {self.last}' if self.last else '')
 
