@@ -22,6 +22,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import pytest
 from conftest import REPO
@@ -58,6 +59,12 @@ class DaskCluster:
     root: Path
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
     workers: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    files: list[IO[bytes]] = field(default_factory=list)
+
+    def log(self, path: Path) -> IO[bytes]:
+        f = open(path, 'wb')
+        self.files.append(f)
+        return f
 
     def start_worker(self, name: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
         d = self.root / name
@@ -65,7 +72,7 @@ class DaskCluster:
         p = subprocess.Popen([str(DASK), 'worker', self.address, '--name', name, '--host', '127.0.0.1',
                               '--nthreads', '1', '--nworkers', '1', '--no-dashboard', '--dashboard-address',
                               '127.0.0.1:0', '--local-directory', str(d), '--death-timeout', '60'],
-                             env=env or _env(), cwd=d, stdout=open(d / 'log', 'wb'), stderr=subprocess.STDOUT,
+                             env=env or _env(), cwd=d, stdout=self.log(d / 'log'), stderr=subprocess.STDOUT,
                              start_new_session=True)
         self.procs.append(p)
         self.workers.append(p)
@@ -102,20 +109,23 @@ def dask_cluster(root: Path, n_workers: int = 2) -> Iterator[DaskCluster]:
     """``dask scheduler`` + ``n_workers`` x ``dask worker`` on 127.0.0.1, all gone when the block ends."""
     (root / 'scheduler').mkdir(parents=True)
     sfile = root / 'scheduler' / 'scheduler.json'
+    cluster = DaskCluster(address='', root=root)
     sched = subprocess.Popen([str(DASK), 'scheduler', '--host', '127.0.0.1', '--port', '0', '--no-dashboard',
                               '--dashboard-address', '127.0.0.1:0', '--scheduler-file', str(sfile),
                               '--idle-timeout', '300'], env=_env(), cwd=root / 'scheduler',
-                             stdout=open(root / 'scheduler' / 'log', 'wb'), stderr=subprocess.STDOUT,
+                             stdout=cluster.log(root / 'scheduler' / 'log'), stderr=subprocess.STDOUT,
                              start_new_session=True)
-    cluster = DaskCluster(address='', root=root, procs=[sched])
+    cluster.procs.append(sched)
     try:
         end = time.monotonic() + 60.0
-        while not (sfile.exists() and sfile.stat().st_size):
+        while not cluster.address:
             assert sched.poll() is None, f'dask scheduler exited: {cluster.logs()}'
             assert time.monotonic() < end, 'dask scheduler did not write its address'
             time.sleep(0.1)
-        time.sleep(0.1)
-        cluster.address = json.loads(sfile.read_text())['address']
+            try:
+                cluster.address = json.loads(sfile.read_text())['address']
+            except (OSError, ValueError, KeyError):
+                pass          # not there yet, or half written
         assert cluster.address.startswith('tcp://127.0.0.1:')
         for i in range(n_workers):
             cluster.start_worker(f'w{i}')
@@ -132,6 +142,8 @@ def dask_cluster(root: Path, n_workers: int = 2) -> Iterator[DaskCluster]:
                 p.wait(timeout=10)
         for p in cluster.procs:
             cluster.kill(p)    # a worker process its nanny left behind
+        for f in cluster.files:
+            f.close()
 
 
 @pytest.fixture(scope='module')
@@ -221,7 +233,7 @@ def test_a_worker_killed_mid_sweep_loses_no_result(local_sweep, cluster, tmp_pat
     assert (out / 'sweep.csv').read_text() == (local_sweep / 'sweep.csv').read_text()
 
 
-def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_trials(cluster, tmp_path,
+def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_trials(cluster, tmp_path, capsys,
                                                                                     no_leftover_processes):
     """On the two workers, two trials at a time. Session 1: 4 trials (the random start-up trials). Then a trial
     is left RUNNING in the storage (as by a killed session). Session 2, the same command with --trials 10: the
@@ -257,6 +269,15 @@ def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_tri
     assert rows[1].startswith(f'{study.best_trial.number},')
     best = read_param_file(out / 'best.yaml')['controller']
     assert best == pytest.approx(study.best_trial.params)
+    # the same study with another search space: refused before any cluster starts
+    capsys.readouterr()
+    t0 = time.monotonic()
+    other = [a.replace('gains.alpha_x=0.05:0.5', 'gains.alpha_x=0.1:0.2') for a in args]
+    assert sweep_main([*other, '--trials', '12']) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == ("sweep: error: study 'sweep' was made with a different set; use another --study or --out "
+                   '(or the same options to resume it)') and time.monotonic() - t0 < FAST
+    assert len(optuna.load_study(study_name='sweep', storage=url).trials) == len(trials)
 
 
 def test_a_worker_without_this_package_is_a_clear_error_before_any_run(cluster, tmp_path, no_leftover_processes):

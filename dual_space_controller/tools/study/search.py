@@ -114,26 +114,20 @@ def suggest(trial: optuna.trial.Trial, dims: Mapping[str, Dim]) -> dict[str, Any
     return out
 
 
-def run_tpe(runner: Runner, dims: Mapping[str, Dim], make_job: Callable[[int, dict[str, Any]], Job], *,
-            storage: optuna.storages.BaseStorage, study_name: str, trials: int, parallel: int | None,
-            seed: int, startup: int, metric: str, constraints: Sequence[tuple[str, str, float]],
-            definition: Mapping[str, Any], progress: Progress) -> list[dict[str, Any]]:
-    """Run the study up to ``trials`` finished trials; the rows of all its trials (any session)."""
+def prepare_study(storage: optuna.storages.BaseStorage, study_name: str, definition: Mapping[str, Any], *,
+                  seed: int, startup: int, progress: Progress) -> optuna.Study:
+    """Create or load the study, before any cluster starts.
+
+    Its definition must be the one it was made with; trials an interrupted session left running are failed and
+    their parameters enqueued, to be asked again.
+    """
     import optuna
     from optuna.trial import TrialState
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    if trials < 1:
-        raise StudyError(f'--trials {trials}: must be >= 1')
     if startup < 1:
         raise StudyError(f'--startup {startup}: must be >= 1')
-
-    def constraints_func(t: optuna.trial.FrozenTrial) -> Sequence[float]:
-        c = t.user_attrs.get('constraints')
-        return list(c) if c is not None else [1.0] * len(constraints)
-
-    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup, constant_liar=True,
-                                         constraints_func=constraints_func if constraints else None)
+    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup, constant_liar=True)
     study = optuna.create_study(storage=storage, study_name=study_name, direction='minimize', sampler=sampler,
                                 load_if_exists=True)
     old = study.user_attrs.get(DEFINITION_ATTR)
@@ -143,7 +137,6 @@ def run_tpe(runner: Runner, dims: Mapping[str, Dim], make_job: Callable[[int, di
         diff = ', '.join(k for k in sorted(set(old) | set(definition)) if old.get(k) != definition.get(k))
         raise StudyError(f'study {study_name!r} was made with a different {diff}; use another --study or --out '
                          '(or the same options to resume it)')
-
     interrupted = set(study.user_attrs.get(INTERRUPTED_ATTR, []))
     stale = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     for t in stale:
@@ -154,11 +147,28 @@ def run_tpe(runner: Runner, dims: Mapping[str, Dim], make_job: Callable[[int, di
         study.set_user_attr(INTERRUPTED_ATTR, sorted(interrupted))
         progress.event(f'study {study_name!r}: trial {", ".join(str(t.number) for t in stale)} of an interrupted '
                        'session failed; asked again')
-    finished = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
-                if t.number not in interrupted]
-    needed = max(0, trials - len(finished))
+    return study
+
+
+def finished_trials(study: optuna.Study) -> int:
+    """Trials that count towards ``--trials``: complete or failed, not failed by an interruption."""
+    from optuna.trial import TrialState
+
+    interrupted = set(study.user_attrs.get(INTERRUPTED_ATTR, []))
+    return sum(t.number not in interrupted
+               for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL)))
+
+
+def run_tpe(runner: Runner, study: optuna.Study, dims: Mapping[str, Dim],
+            make_job: Callable[[int, dict[str, Any]], Job], *, trials: int, parallel: int | None, metric: str,
+            constraints: Sequence[tuple[str, str, float]], progress: Progress) -> list[dict[str, Any]]:
+    """Run the study up to ``trials`` finished trials; the rows of all its trials (any session)."""
+    if trials < 1:
+        raise StudyError(f'--trials {trials}: must be >= 1')
+    finished = finished_trials(study)
+    needed = max(0, trials - finished)
     if finished:
-        progress.event(f'resuming study {study_name!r}: {len(finished)} trials finished, {needed} to go')
+        progress.event(f'resuming study {study.study_name!r}: {finished} trials finished, {needed} to go')
     if parallel is None:
         parallel = runner.threads()
         if parallel < 1:
@@ -203,7 +213,7 @@ def _tell(study: optuna.Study, trial: optuna.trial.Trial, row: dict[str, Any], m
     if row.get('error') or value is None or not math.isfinite(float(value)):
         study.tell(trial, state=TrialState.FAIL)
         return
-    if constraints:
-        trial.set_user_attr('constraints', constraint_values(row, constraints))
+    for (k, op, v), c in zip(constraints, constraint_values(row, constraints), strict=True):
+        trial.set_constraint(f'{k}{op}{v:g}', c)     # <= 0: met (the sampler prefers feasible trials)
     trial.set_user_attr('feasible', feasible(row, metric, constraints))
     study.tell(trial, float(value))

@@ -129,10 +129,11 @@ def _sweep(args: argparse.Namespace, out: Path) -> int:
         storage = tpe.open_storage(url, args.connect_timeout)   # before the cluster: a bad URL fails fast
         definition = {'scenario': args.scenario, 'params_files': list(args.params_file), 'set': list(args.set),
                       'metric': args.metric, 'constraints': list(args.constraint), 'duration': args.duration}
+        study = tpe.prepare_study(storage, args.study, definition, seed=args.seed, startup=args.startup,
+                                  progress=progress)
         with open_client(args.scheduler, args.processes, args.connect_timeout) as client:
-            rows = tpe.run_tpe(Runner(client, progress), space, make_job, storage=storage, study_name=args.study,
-                               trials=n or 0, parallel=args.parallel, seed=args.seed, startup=args.startup,
-                               metric=args.metric, constraints=constraints, definition=definition,
+            rows = tpe.run_tpe(Runner(client, progress), study, space, make_job, trials=n or 0,
+                               parallel=args.parallel, metric=args.metric, constraints=constraints,
                                progress=progress)
         where = f'; study {args.study!r} in {tpe.shown_url(url)}'
     else:
