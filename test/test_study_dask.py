@@ -4,7 +4,7 @@ The cluster's processes are started from this environment's ``dask`` executable 
 PYTHONPATH (so the workers import this package), on free ports (``--port 0``, the address read from the
 scheduler file), each in a session of its own, and killed with their children when the test ends, also when
 it fails. ``--death-timeout`` / ``--idle-timeout`` make them exit by themselves if this process dies first.
-Short runs (2 s of simulated time) keep the whole file at about a minute on two cores.
+Short runs (1.5-2 s of simulated time) keep the file at about 80 s on two cores shared with other work.
 """
 
 from __future__ import annotations
@@ -153,6 +153,14 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaskCluster]:
         yield cl
 
 
+@pytest.fixture
+def two_workers(cluster: DaskCluster) -> DaskCluster:
+    """The module's cluster with two live workers (a killed one replaced): list it before
+    ``no_leftover_processes``, so that a replacement is not counted as left behind by the test."""
+    cluster.ensure_workers(2)
+    return cluster
+
+
 @pytest.fixture(scope='module')
 def local_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The reference: SWEEP on the embedded local cluster (two processes)."""
@@ -166,10 +174,10 @@ def _sweep_process(args: list[str]) -> subprocess.Popen[str]:
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_sweep_on_a_dask_cluster_writes_the_same_csv_as_the_local_run(local_sweep, cluster, tmp_path,
+def test_sweep_on_a_dask_cluster_writes_the_same_csv_as_the_local_run(local_sweep, two_workers, tmp_path,
                                                                       no_leftover_processes):
     out = tmp_path / 'remote'
-    cluster.ensure_workers(2)
+    cluster = two_workers
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.study.sweep', *SWEEP, '--out', str(out),
                         '--scheduler', cluster.address], env=_env(), cwd=REPO, capture_output=True, text=True,
@@ -193,11 +201,11 @@ def test_sweep_on_a_dask_cluster_writes_the_same_csv_as_the_local_run(local_swee
     assert time.monotonic() - t0 < FAST_PROCESS
 
 
-def test_a_worker_killed_mid_sweep_loses_no_result(local_sweep, cluster, tmp_path, no_leftover_processes):
+def test_a_worker_killed_mid_sweep_loses_no_result(local_sweep, two_workers, tmp_path, no_leftover_processes):
     """SIGKILL one of the two workers (nanny and worker process) after the first result: the scheduler runs the
     runs it held on the other worker; the CSV equals the local run's, with no error row."""
     out = tmp_path / 'remote'
-    cluster.ensure_workers(2)
+    cluster = two_workers
     victim = next(p for p in cluster.workers if p.poll() is None)
     lines: queue.Queue[str | None] = queue.Queue()
     err: list[str] = []
@@ -233,14 +241,14 @@ def test_a_worker_killed_mid_sweep_loses_no_result(local_sweep, cluster, tmp_pat
     assert (out / 'sweep.csv').read_text() == (local_sweep / 'sweep.csv').read_text()
 
 
-def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_trials(cluster, tmp_path, capsys,
+def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_trials(two_workers, tmp_path, capsys,
                                                                                     no_leftover_processes):
     """On the two workers, two trials at a time. Session 1: 4 trials (the random start-up trials). Then a trial
     is left RUNNING in the storage (as by a killed session). Session 2, the same command with --trials 10: the
     stale trial is failed and its parameters asked again, 5 TPE trials follow; their best beats the start's."""
     import optuna
 
-    cluster.ensure_workers(2)
+    cluster = two_workers
     out = tmp_path / 'tpe'
     args = ['--search', 'tpe', '--set', 'gains.k_p=10:150', '--set', 'gains.alpha_x=0.05:0.5', '--duration', '2',
             '--startup', '4', '--parallel', '2', '--seed', '0', '--out', str(out), '--scheduler', cluster.address]
@@ -280,9 +288,10 @@ def test_tpe_search_resumes_its_study_and_finds_a_better_best_than_its_first_tri
     assert len(optuna.load_study(study_name='sweep', storage=url).trials) == len(trials)
 
 
-def test_a_worker_without_this_package_is_a_clear_error_before_any_run(cluster, tmp_path, no_leftover_processes):
+def test_a_worker_without_this_package_is_a_clear_error_before_any_run(two_workers, tmp_path,
+                                                                       no_leftover_processes):
     """A third worker whose ``dual_space_controller`` is some other module (first on its PYTHONPATH)."""
-    cluster.ensure_workers(2)
+    cluster = two_workers
     fake = tmp_path / 'elsewhere'
     fake.mkdir()
     (fake / 'dual_space_controller.py').write_text('# not this package\n')
