@@ -301,6 +301,9 @@ class Runner:
             row, where = fut.result()
             self.ran_on[where] = self.ran_on.get(where, 0) + 1
             return dict(row)
+        if fut.status == 'cancelled':   # the scheduler forgot it: connection lost, or the scheduler restarted
+            raise StudyError(f'{label_text(job.label)} was cancelled by the Dask cluster (scheduler lost?); the '
+                             'runs finished so far are not written')
         exc = fut.exception()
         if isinstance(exc, _distributed().KilledWorker):
             return error_row(job, 'lost: every worker that ran it died (KilledWorker, after the scheduler\'s '
