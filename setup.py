@@ -18,8 +18,8 @@ ENTRY_POINTS = {
     'recover_bag': 'dual_space_controller.bag.recover:main',
     'report': 'dual_space_controller.tools.report:main',
     'rerun': 'dual_space_controller.tools.rerun:main',
-    'compare': 'dual_space_controller.tools.study:compare_main',
-    'sweep': 'dual_space_controller.tools.study:sweep_main',
+    'compare': 'dual_space_controller.tools.study.compare:compare_main',
+    'sweep': 'dual_space_controller.tools.study.sweep:sweep_main',
     'faults': 'dual_space_controller.tools.faults:main',
 }
 

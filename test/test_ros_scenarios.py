@@ -114,9 +114,9 @@ def test_sweep_best_parameter_file_is_loaded_by_the_controller_node(ros_domain, 
     # the sweep as its own process (its spawn pool's resource tracker lives as long as its parent)
     args = ['--set', 'gains.k_p=30,50,80', '--set', 'gains.alpha_x=0.1:0.3:3', '--duration', '3', '--out', str(out),
             '--processes', '2']
-    r = subprocess.run([sys.executable, '-c', 'import sys; from dual_space_controller.tools.study import sweep_main; '
-                        f'sys.exit(sweep_main({args!r}))'], cwd=REPO, env=ros_env(ros_domain), capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run([sys.executable, '-c', 'import sys; from dual_space_controller.tools.study.sweep import '
+                        f'sweep_main; sys.exit(sweep_main({args!r}))'], cwd=REPO, env=ros_env(ros_domain),
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     print(r.stdout.strip().splitlines()[-1])
     best = read_param_file(out / 'best.yaml')['controller']

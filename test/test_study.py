@@ -15,16 +15,10 @@ from dual_space_controller.core.errors import DscError
 from dual_space_controller.core.params import read_param_file
 from dual_space_controller.tools.offline import run_offline
 from dual_space_controller.tools.scenario import load_scenario
-from dual_space_controller.tools.study import (
-    Progress,
-    compare_main,
-    inside_start,
-    parse_dim,
-    parse_set,
-    parse_values,
-    sweep_main,
-    sweep_points,
-)
+from dual_space_controller.tools.study.cluster import Progress
+from dual_space_controller.tools.study.compare import compare_main, inside_start
+from dual_space_controller.tools.study.space import parse_dim, parse_set, parse_values, sweep_points
+from dual_space_controller.tools.study.sweep import sweep_main
 
 RMS_TARGET = 1e-4   # V, as in test_experiments
 

@@ -28,8 +28,9 @@ import pytest
 from conftest import REPO
 
 from dual_space_controller.core.params import read_param_file
-from dual_space_controller.tools.study import compare_main, probe_scheduler, sweep_main
-from dual_space_controller.tools.study.cluster import dask_environment
+from dual_space_controller.tools.study.cluster import dask_environment, probe_scheduler
+from dual_space_controller.tools.study.compare import compare_main
+from dual_space_controller.tools.study.sweep import sweep_main
 
 DASK = Path(sys.executable).parent / 'dask'
 #: 3 x 2 = 6 runs of 1.5 s each (about 1 s of CPU per run on this machine)

@@ -102,7 +102,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
 
 def _sweep(args: argparse.Namespace, out: Path) -> int:
-    from dual_space_controller.tools.study import search as tpe
+    import dual_space_controller.tools.study.search as tpe  # here: optuna is imported only for --search tpe
 
     search, n = _search(args)
     space = parse_set(args.set)
