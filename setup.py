@@ -18,15 +18,16 @@ ENTRY_POINTS = {
     'recover_bag': 'dual_space_controller.bag.recover:main',
     'report': 'dual_space_controller.tools.report:main',
     'rerun': 'dual_space_controller.tools.rerun:main',
-    'compare': 'dual_space_controller.tools.study:compare_main',
-    'sweep': 'dual_space_controller.tools.study:sweep_main',
+    'compare': 'dual_space_controller.tools.study.compare:compare_main',
+    'sweep': 'dual_space_controller.tools.study.sweep:sweep_main',
     'faults': 'dual_space_controller.tools.faults:main',
 }
 
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools', 'sim_plant'],
+    packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools',
+              f'{PACKAGE}.tools.study', 'sim_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
