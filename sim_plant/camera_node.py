@@ -55,7 +55,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from dual_space_controller.core.errors import ConfigError, MeasurementError
+from dual_space_controller.core.errors import MeasurementError
 from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.params import (
@@ -65,7 +65,7 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import RealtimeSetup, enter_realtime
+from dual_space_controller.ros.realtime import RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
     FRAME_IMAGE,
     INPUT_QOS,
@@ -130,16 +130,7 @@ class CameraNode(Node):
 
     # -- process --------------------------------------------------------------------------------------------
     def _enter_realtime(self) -> None:
-        v = self.values
-        try:
-            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
-                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
-                                     lambda text: self.get_logger().error(text))
-        except ValueError as e:
-            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
-        if self.rt.refused:
-            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
-                                      f'({self.rt.refused}); normal scheduling')
+        self.rt = enter_for_node(self.values, self.get_logger())
 
     def destroy_node(self) -> None:
         """Release the polled subscriptions, then the node."""

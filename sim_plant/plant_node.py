@@ -84,7 +84,7 @@ from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, spin_once_guarded
-from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_realtime
+from dual_space_controller.ros.realtime import LoopStats, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
     FRAME_BASE,
@@ -105,42 +105,6 @@ NODE_TABLE = PLANT_NODE_TABLE   #: every parameter of the node (plain data, see 
 
 #: Reasons a command is rejected, counted as ``rejected.<reason>``.
 COMMAND_REJECTS = ('wrong_length', 'non_finite', 'malformed', 'foreign_publisher')
-
-
-class LoopStats:
-    """Real-time loop statistics in constant memory: lateness, skipped periods, latency (ns histograms)."""
-
-    def __init__(self, late_threshold_ns: int) -> None:
-        self.late_threshold_ns = late_threshold_ns
-        self.periods = 0             #: deadlines handled (steps published)
-        self.skipped = 0             #: periods integrated without publishing (loop more than a period late)
-        self.late = 0                #: periods whose step started later than the threshold
-        self.missing_commands = 0    #: deadlines at which the previous state had no command yet
-        self.late_answers = 0        #: answers (latency probe) that arrived after the next deadline
-        self.lateness = Histogram()
-        self.latency = Histogram()
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (times in ms)."""
-        scheduled = self.periods + self.skipped
-        missed = self.late + self.skipped
-        lat, late = self.latency, self.lateness
-        return {
-            'periods': self.periods, 'skipped_periods': self.skipped, 'late_periods': self.late,
-            'late_threshold_ms': self.late_threshold_ns * 1e-6,
-            'missed_share': missed / scheduled if scheduled else None,
-            'missing_commands': self.missing_commands,
-            'missing_command_share': self.missing_commands / self.periods if self.periods else None,
-            'late_answers': self.late_answers,
-            'late_answer_share': self.late_answers / lat.count if lat.count else None,
-            'latency_samples': lat.count,
-            'latency_median_ms': lat.percentile(50), 'latency_p99_ms': lat.percentile(99),
-            'latency_p999_ms': lat.percentile(99.9),
-            'latency_max_ms': lat.max_ns * 1e-6 if lat.count else None,
-            'latency_over_period_share': lat.share_above(1_000_000),
-            'lateness_median_ms': late.percentile(50), 'lateness_p99_ms': late.percentile(99),
-            'lateness_max_ms': late.max_ns * 1e-6 if late.count else None,
-        }
 
 
 class PlantNode(Node):
@@ -467,19 +431,7 @@ class PlantNode(Node):
         return status
 
     def _enter_realtime(self) -> None:
-        v = self.values
-        try:
-            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
-                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
-                                     lambda text: self.get_logger().error(text))
-        except ValueError as e:
-            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
-        if self.rt.refused:
-            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
-                                      f'({self.rt.refused}); normal scheduling')
-        elif self.rt.priority:
-            self.get_logger().info(f'SCHED_FIFO priority {self.rt.priority} on CPUs {self.rt.cpus}, CPU budget '
-                                   f"{100 * float(v['realtime.cpu_budget']):.0f} %")
+        self.rt = enter_for_node(self.values, self.get_logger())
 
     # -- the loop (driven by ros/polling.run_loop, with the other loop nodes of this process) ------------------
     def next_deadline(self) -> int | None:
@@ -602,4 +554,4 @@ if __name__ == '__main__':
     sys.exit(main())
 
 
-__all__ = ['COMMAND_REJECTS', 'RULES', 'LoopStats', 'PlantNode', 'main']
+__all__ = ['COMMAND_REJECTS', 'RULES', 'PlantNode', 'main']

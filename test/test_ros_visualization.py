@@ -78,7 +78,7 @@ def test_markers_are_published_and_parse(ros_domain, no_leftover_processes):
             img_pub.publish(ros_messages.image_points_msg(k * 1_000_000, np.array([-0.56 + 1e-4 * k, 0.70])))
         _spin_until(ex, lambda: len(states) == STEPS)
         polling.spin_once(ex, 0.2)
-        assert ctrl.path_markers_published == 0, 'path markers published with nobody subscribed'
+        assert ctrl.markers.published == 0, 'path markers published with nobody subscribed'
 
         static: list[MarkerArray] = []
         paths: list[MarkerArray] = []

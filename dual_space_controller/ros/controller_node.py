@@ -76,14 +76,12 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from visualization_msgs.msg import MarkerArray
 
 from dual_space_controller.core.config import (
     CONTROLLER_PARAMS,
@@ -96,14 +94,13 @@ from dual_space_controller.core.errors import ConfigError, DscError
 from dual_space_controller.core.state_vector import WITHHELD_REASONS, StateLayout
 from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
-from dual_space_controller.ros.markers import path_markers, static_markers
+from dual_space_controller.ros.markers import MarkerPublisher
 from dual_space_controller.ros.messages import (
     IMAGE_REJECTS,
     JOINT_STATE_REJECTS,
     JointOrder,
     check_image_points,
     period_ns,
-    time_msg,
 )
 from dual_space_controller.ros.params import (
     declare_params,
@@ -112,13 +109,12 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_realtime
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
 from dual_space_controller.ros.topics import (
     DIAGNOSTICS_QOS,
     FRAME_IMAGE,
     INPUT_QOS,
-    LATCHED_QOS,
     LOOP_DEPTH,
     LOOP_QOS,
     TOPIC_COMMANDS,
@@ -127,9 +123,6 @@ from dual_space_controller.ros.topics import (
     TOPIC_DESIRED_POINTS,
     TOPIC_IMAGE_POINTS,
     TOPIC_JOINT_STATES,
-    TOPIC_MARKERS,
-    TOPIC_PATH_MARKERS,
-    VIS_QOS,
 )
 
 NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data, see there)
@@ -138,8 +131,6 @@ NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data,
 QUEUE_ALARM = 10 * LOOP_DEPTH
 
 
-#: Control time between two points of the path markers (s).
-PATH_SAMPLE_PERIOD = 0.01
 
 
 class ControllerNode(Node):
@@ -207,8 +198,9 @@ class ControllerNode(Node):
         self._faults_at_status = (0, 0)                 # (rejected, withheld) when the status was last published
         self.steps = 0
         self.last_output: StepOutput | None = None
-        # overruns (realtime): periods without a joint state, inputs older than a period, slow steps
-        self.overruns = {'skipped_periods': 0, 'late_inputs': 0}
+        # overruns (realtime): joint states not answered because a newer one was waiting, inputs older than a
+        # period when their command went out
+        self.overruns = {'unanswered_states': 0, 'late_inputs': 0}
         self.step_time = Histogram(10_000_000)          # ns from the joint state's arrival to the command's publish
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
         self._overruns_at_status = 0
@@ -219,7 +211,7 @@ class ControllerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.status = StatusReporter(self, TOPIC_CONTROLLER_STATUS, 'controller: inputs and commands',
                                      'dual_space_controller', self._status, float(v['status_period']))
-        self._setup_markers()
+        self.markers = MarkerPublisher(self, self.core.cfg, float(v['markers.period']), int(v['markers.path_points']))
         if not self.lockstep:
             self._enter_realtime()
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
@@ -232,19 +224,7 @@ class ControllerNode(Node):
 
     # -- start-up -------------------------------------------------------------------------------------------
     def _enter_realtime(self) -> None:
-        v = self.values
-        try:
-            self.rt = enter_realtime(int(v['realtime.priority']), list(v['realtime.cpus']),
-                                     float(v['realtime.cpu_budget']), float(v['realtime.budget_window']),
-                                     lambda text: self.get_logger().error(text))
-        except ValueError as e:
-            raise ConfigError('realtime.cpus', list(v['realtime.cpus']), str(e)) from None
-        if self.rt.refused:
-            self.get_logger().warning(f"realtime.priority = {v['realtime.priority']}: SCHED_FIFO refused "
-                                      f'({self.rt.refused}); normal scheduling')
-        elif self.rt.priority:
-            self.get_logger().info(f'SCHED_FIFO priority {self.rt.priority} on CPUs {self.rt.cpus}, CPU budget '
-                                   f"{100 * float(v['realtime.cpu_budget']):.0f} %")
+        self.rt = enter_for_node(self.values, self.get_logger())
 
     def _check_ready(self) -> None:
         """Start-up gate: take joint states once the named peers (and ``wait_for_nodes``) have subscribed."""
@@ -274,6 +254,11 @@ class ControllerNode(Node):
 
     def on_deadline(self, now: int) -> None:
         """Not used (no deadlines)."""
+
+    def after_inputs(self) -> None:
+        """Realtime: one control step after the loop took every waiting input (on the newest joint state)."""
+        if not self.lockstep and self._js_queue:
+            self._update()
 
     def finished(self) -> bool:
         """A start-up failure, or ``max_wall_time`` reached."""
@@ -385,12 +370,10 @@ class ControllerNode(Node):
             self.status.event(LEVEL_WARN)
             return
         self.joint_states_received += 1
-        last = self._last_js_ns
-        if not self.lockstep and last is not None and stamp - last > self.dt_ns + self.dt_ns // 2:
-            self.overruns['skipped_periods'] += round((stamp - last) / self.dt_ns) - 1
         self._last_js_ns = stamp
         self._js_queue.append((stamp, q.copy(), v.copy(), t_arrival))
-        self._update()
+        if self.lockstep:
+            self._update()       # realtime: after the loop took every waiting input (after_inputs)
 
     def _on_image(self, raw: bytes, info: dict[str, Any]) -> None:
         if not self.img_lock.accept(info.get('publication_sequence_number')):
@@ -444,6 +427,13 @@ class ControllerNode(Node):
                 self.get_logger().error(f'lockstep: {len(self._js_queue)} joint states and {len(self._img_queue)} '
                                         'image messages waiting: one input has stopped')
         else:
+            # one step, on the newest joint state: older ones waiting behind it are periods this controller
+            # could not answer in time (overruns.unanswered_states), not a backlog to work through
+            if len(self._js_queue) > 1:
+                self.overruns['unanswered_states'] += len(self._js_queue) - 1
+                newest = self._js_queue[-1]
+                self._js_queue.clear()
+                self._js_queue.append(newest)
             while self._js_queue:
                 stamp, q, v, t_arrival = self._js_queue.popleft()
                 self._arrival = t_arrival
@@ -514,13 +504,9 @@ class ControllerNode(Node):
             if self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
                 self.published[TOPIC_DESIRED_POINTS] += 1
-        if self._path_every and self.steps % self._path_every == 0:
-            self._ee_path.append(out.r[:2].tolist())
-            self._image_path.append(x[:2].tolist())
+        self.markers.sample(self.steps, stamp, out, x)
         self.state = new_state
         self.last_output = out
-        self._last_stamp = stamp
-        self._last_x = x
         self.steps += 1
 
     # -- status ---------------------------------------------------------------------------------------------
@@ -555,8 +541,8 @@ class ControllerNode(Node):
         elif guard:
             level, text = LEVEL_ERROR, guard
         elif overruns > self._overruns_at_status:
-            level, text = LEVEL_WARN, (f'{overruns - self._overruns_at_status} overruns (periods without a joint '
-                                       'state, inputs older than a period)')
+            level, text = LEVEL_WARN, (f'{overruns - self._overruns_at_status} overruns (joint states not answered, '
+                                       'inputs older than a period)')
         elif rejected > last_rejected:
             level, text = LEVEL_WARN, f'{rejected - last_rejected} input messages rejected'
         else:
@@ -564,36 +550,6 @@ class ControllerNode(Node):
         self._faults_at_status = (rejected, withheld)
         self._overruns_at_status = overruns
         return level, text, values
-
-    # -- markers (RViz / Foxglove) --------------------------------------------------------------------------
-    def _setup_markers(self) -> None:
-        """Static markers once (transient local); a timer for the path markers (see the module docstring)."""
-        period = float(self.values['markers.period'])
-        cfg = self.core.cfg
-        self._path_every = 0 if period <= 0.0 else max(1, round(PATH_SAMPLE_PERIOD / cfg.dt))
-        npts = int(self.values['markers.path_points'])
-        self._ee_path: deque[list[float]] = deque(maxlen=npts)
-        self._image_path: deque[list[float]] = deque(maxlen=npts)
-        self._last_stamp = 0
-        self._last_x = self._nan_x
-        self.markers_pub: Any = None
-        self.path_pub: Any = None
-        self.path_markers_published = 0
-        if period <= 0.0:
-            return
-        self.markers_pub = self.create_publisher(MarkerArray, TOPIC_MARKERS, LATCHED_QOS)
-        self.markers_pub.publish(static_markers(cfg, TimeMsg()))
-        self.path_pub = self.create_publisher(MarkerArray, TOPIC_PATH_MARKERS, VIS_QOS)
-        self._path_timer = self.create_timer(period, self._publish_path, clock=steady_clock())
-
-    def _publish_path(self) -> None:
-        """The path markers, only while someone subscribes and after the first step."""
-        out = self.last_output
-        if out is None or not self.path_pub.get_subscription_count():
-            return
-        self.path_pub.publish(path_markers(time_msg(self._last_stamp), list(self._ee_path), list(self._image_path),
-                                           self._last_x.tolist(), out.x_d.tolist()))
-        self.path_markers_published += 1
 
 
 def main(args: Sequence[str] | None = None) -> int:

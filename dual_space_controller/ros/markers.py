@@ -1,4 +1,4 @@
-"""visualization_msgs markers of a run, for RViz and Foxglove (message construction only, no rclpy).
+"""visualization_msgs markers of a run, for RViz and Foxglove: construction (no rclpy) and the controller's publisher.
 
 Two frames:
 
@@ -14,6 +14,7 @@ Namespaces: ``fov``, ``cartesian_region``, ``desired_path``, ``ee_path`` (base_l
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -97,3 +98,54 @@ def path_markers(stamp: Any, ee_path: Sequence[Sequence[float]], image_path: Seq
     pts = [x[:2]] if x is not None and np.isfinite(x[0]) and np.isfinite(x[1]) else []
     ms.append(_marker('image_point', IMAGE_FRAME, stamp, Marker.SPHERE_LIST, pts, width=0.003))
     return arr
+
+
+#: Control time between two points of the path markers (s).
+PATH_SAMPLE_PERIOD = 0.01
+
+
+class MarkerPublisher:
+    """The controller's markers: the static ones once (transient local), the paths every ``period`` s.
+
+    The paths keep one point per :data:`PATH_SAMPLE_PERIOD` of control time (the last ``path_points``) and
+    are published only while someone subscribes; ``period`` 0: no markers at all.
+    """
+
+    def __init__(self, node: Any, cfg: Any, period: float, path_points: int) -> None:
+        # imported here: the construction functions above stay usable without rclpy (tools, tests)
+        from builtin_interfaces.msg import Time as TimeMsg
+        from visualization_msgs.msg import MarkerArray
+
+        from dual_space_controller.ros.process import steady_clock
+        from dual_space_controller.ros.topics import LATCHED_QOS, TOPIC_MARKERS, TOPIC_PATH_MARKERS, VIS_QOS
+
+        self._every = 0 if period <= 0.0 else max(1, round(PATH_SAMPLE_PERIOD / cfg.dt))
+        self._ee_path: deque[list[float]] = deque(maxlen=path_points)
+        self._image_path: deque[list[float]] = deque(maxlen=path_points)
+        self._last: tuple[int, Any, Any] | None = None     # stamp, output, x of the last step
+        self.static_pub: Any = None
+        self.path_pub: Any = None
+        self.published = 0
+        if period <= 0.0:
+            return
+        self.static_pub = node.create_publisher(MarkerArray, TOPIC_MARKERS, LATCHED_QOS)
+        self.static_pub.publish(static_markers(cfg, TimeMsg()))
+        self.path_pub = node.create_publisher(MarkerArray, TOPIC_PATH_MARKERS, VIS_QOS)
+        self._timer = node.create_timer(period, self._publish_path, clock=steady_clock())
+
+    def sample(self, step: int, stamp: int, out: Any, x: Any) -> None:
+        """After each control step: remember it; every PATH_SAMPLE_PERIOD a path point."""
+        if self._every and step % self._every == 0:
+            self._ee_path.append(out.r[:2].tolist())
+            self._image_path.append(x[:2].tolist())
+        self._last = (stamp, out, x)
+
+    def _publish_path(self) -> None:
+        from dual_space_controller.ros.messages import time_msg
+
+        if self._last is None or not self.path_pub.get_subscription_count():
+            return
+        stamp, out, x = self._last
+        self.path_pub.publish(path_markers(time_msg(stamp), list(self._ee_path), list(self._image_path),
+                                           x.tolist(), out.x_d.tolist()))
+        self.published += 1

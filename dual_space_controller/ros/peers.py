@@ -15,8 +15,9 @@ combines the two:
   ahead, which a single writer never does), only messages that continue the remembered sequence (at most
   :data:`SEQUENCE_WINDOW` ahead; keep-last-1 subscriptions may skip a few) are accepted; the rest are refused and
   counted;
-* when the peer's publisher is replaced (the peer restarted: a new writer counts from 1) and it is again the only
-  publisher, the lock follows it.
+* when the peer's publisher is replaced (the peer restarted: a new writer counts from 1), the lock follows the
+  new writer once the old one has been silent for :data:`RELOCK_SILENCE` (the graph may still list the dead
+  writer for the length of its lease), provided every publisher of the topic is the peer's.
 
 That decides what a message *is*, not who may speak: it is not authentication (anyone on the domain can publish
 anything, and a writer that imitates the sequence could pass). Transport security is SROS2's job (README). The
@@ -35,6 +36,8 @@ from rclpy.node import Node
 SEQUENCE_WINDOW = 1000
 #: Longest interval between two looks at the graph (s); an anomaly in the sequence looks at once.
 GRAPH_PERIOD = 0.2
+#: A locked writer silent this long (s) may be replaced by a new writer of the same peer (a restart).
+RELOCK_SILENCE = 0.25
 
 
 def full_name(name: str, namespace: str) -> str:
@@ -78,6 +81,7 @@ class PublisherLock:
         self._all_gids: list[tuple[int, ...]] = []
         self._gid: tuple[int, ...] | None = None      # the locked writer
         self._last_seq: int | None = None
+        self._last_accepted = 0.0
         self._next_look = 0.0
         self._next_forced = 0.0
 
@@ -107,20 +111,26 @@ class PublisherLock:
         """Whether the message with publication sequence number ``seq`` comes from the locked writer."""
         if not self.peer:
             return True
+        now = time.monotonic()
         self.look()
         last = self._last_seq
         if self._gid is not None and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
-            self._last_seq = seq
+            self._last_seq, self._last_accepted = seq, now
             return True
         self.look(force=True)
         if self._gid is not None and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
-            self._last_seq = seq        # our writer alone, after a gap (a starved subscriber skipped messages)
+            self._last_seq, self._last_accepted = seq, now   # our writer alone, after a gap (skipped messages)
             return True
-        if len(self._peer_gids) == 1 and self._all_gids == self._peer_gids:
-            if self._gid is not None and self._peer_gids[0] != self._gid:
-                self.relocks += 1       # the peer restarted: a new writer
-            self._gid, self._last_seq = self._peer_gids[0], seq
-            return True
+        if self._peer_gids and not self.foreign:
+            # every publisher is the peer's. One: (re)lock to it. Several: a restarted peer whose dead writer the
+            # graph still lists (until its lease ends): follow the new sequence once the locked one has been
+            # silent for RELOCK_SILENCE s (a live second writer of the same name is refused at start-up)
+            if len(self._peer_gids) == 1 or self._gid is None or now - self._last_accepted > RELOCK_SILENCE:
+                if self._gid is not None and (len(self._peer_gids) > 1 or self._peer_gids[0] != self._gid):
+                    self.relocks += 1
+                self._gid = self._peer_gids[0] if len(self._peer_gids) == 1 else (self._gid or self._peer_gids[0])
+                self._last_seq, self._last_accepted = seq, now
+                return True
         self.refused += 1
         return False
 

@@ -139,6 +139,13 @@ def _drain(inputs: Sequence[Input]) -> int:
     return n
 
 
+def _after_inputs(nodes: Sequence[LoopNode]) -> None:
+    for n in nodes:
+        hook = getattr(n, 'after_inputs', None)
+        if hook is not None:
+            hook()
+
+
 def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_000,
              idle: Any = None) -> None:
     """Drive ``nodes`` until the first is finished or the context shuts down (the loop of every node process).
@@ -146,9 +153,11 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     The first node owns the loop; the others (in-process runs: every node of the executor) ride along.
 
     Each pass takes every message waiting on every input (oldest first, input by input, in the order the nodes
-    list them) and hands it to its handler; then acts on a deadline that has come; then blocks: in the wait set
-    of the waking inputs until the next deadline minus ``margin_ns`` (then in a sleep to the deadline itself,
-    and the inputs are taken once more just before acting), or until the executor is due, at most
+    list them) and hands it to its handler, then calls each node's ``after_inputs()`` if it has one (a realtime
+    controller steps there, once, on the newest joint state); then acts on a deadline that has come; then
+    blocks: in the wait set of the waking inputs until the next deadline minus ``margin_ns`` (then in a sleep
+    to the deadline itself, and the inputs are taken once more just before acting), or until the executor is
+    due, at most
     :data:`MAX_WAIT_NS`. The executor (services, timers) is spun without waiting every
     :data:`SERVICE_PERIOD_NS`. Nothing polls: with no input and no deadline the loop sleeps.
     ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
@@ -158,30 +167,34 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     from dual_space_controller.ros.process import spin_once_guarded
     from dual_space_controller.ros.realtime import sleep_until
 
+    monotonic_ns = _time.monotonic_ns
     ctx = executor.context
+    owner = nodes[0]
+    lists: list[int] = []
+    inputs: list[Input] = []
     waitset: WaitSet | None = None
-    wake_key: tuple[int, ...] = ()
     next_service = 0
-    anchor = nodes[0]
     while ctx.ok():
-        inputs = [i for n in nodes for i in n.inputs]
-        key = tuple(id(i.sub) for i in inputs if i.wakes)
-        if key != wake_key:
-            wake_key = key
+        if [id(n.inputs) for n in nodes] != lists:       # a node's inputs changed (a subscription made late)
+            lists = [id(n.inputs) for n in nodes]
+            inputs = [i for n in nodes for i in n.inputs]
             waiting = [i.sub for i in inputs if i.wakes]
-            waitset = WaitSet(anchor, waiting) if waiting else None   # type: ignore[arg-type]
-        took = _drain(inputs)
-        if nodes[0].finished():
+            waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
+        if _drain(inputs):
+            _after_inputs(nodes)
+        if owner.finished() or (idle is not None and idle()):
             return
-        if idle is not None and idle():
-            return
-        now = _time.monotonic_ns()
-        deadlines = [d for d in (n.next_deadline() for n in nodes) if d is not None]
-        due = min(deadlines) if deadlines else None
+        due: int | None = None
+        for n in nodes:
+            d = n.next_deadline()
+            if d is not None and (due is None or d < due):
+                due = d
+        now = monotonic_ns()
         if due is not None and now >= due - margin_ns:
             sleep_until(due)
-            _drain(inputs)
-            now = _time.monotonic_ns()
+            if _drain(inputs):          # what arrived during the last stretch: before acting on the deadline
+                _after_inputs(nodes)
+            now = monotonic_ns()
             for n in nodes:
                 d = n.next_deadline()
                 if d is not None and now >= d:
@@ -190,10 +203,10 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         if now >= next_service:
             next_service = now + SERVICE_PERIOD_NS
             spin_once_guarded(executor, 0.0)
-            continue
-        if took:
-            continue
+            now = monotonic_ns()
         timeout = min(MAX_WAIT_NS, next_service - now, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
+        if timeout <= 0:
+            continue
         if waitset is not None:
             waitset.wait(timeout)
         else:
@@ -214,8 +227,13 @@ def spin_once(executor: Any, timeout_sec: float) -> int:
     """
     from dual_space_controller.ros.process import spin_once_guarded
 
-    inputs = [i for n in loop_nodes(executor) for i in n.inputs]
-    took = _drain(inputs)
+    nodes = loop_nodes(executor)
+    took = _drain([i for n in nodes for i in n.inputs])
+    if took:
+        _after_inputs(nodes)
     spin_once_guarded(executor, timeout_sec)
-    inputs = [i for n in loop_nodes(executor) for i in n.inputs]
-    return took + _drain(inputs)
+    nodes = loop_nodes(executor)
+    more = _drain([i for n in nodes for i in n.inputs])
+    if more:
+        _after_inputs(nodes)
+    return took + more

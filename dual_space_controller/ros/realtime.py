@@ -203,6 +203,28 @@ def enter_realtime(priority: int, cpus: Sequence[int], budget: float, window: fl
     return setup
 
 
+def enter_for_node(values: Any, logger: Any) -> RealtimeSetup:
+    """:func:`enter_realtime` from a node's ``realtime.*`` parameters, logging what was granted or refused.
+
+    Raises ConfigError naming ``realtime.cpus`` for CPUs this machine does not have.
+    """
+    from dual_space_controller.core.errors import ConfigError
+
+    try:
+        rt = enter_realtime(int(values['realtime.priority']), list(values['realtime.cpus']),
+                            float(values['realtime.cpu_budget']), float(values['realtime.budget_window']),
+                            lambda text: logger.error(text))
+    except ValueError as e:
+        raise ConfigError('realtime.cpus', list(values['realtime.cpus']), str(e)) from None
+    if rt.refused:
+        logger.warning(f"realtime.priority = {values['realtime.priority']}: SCHED_FIFO refused ({rt.refused}); "
+                       'normal scheduling')
+    elif rt.priority:
+        logger.info(f"SCHED_FIFO priority {rt.priority} on CPUs {rt.cpus}, CPU budget "
+                    f"{100 * float(values['realtime.cpu_budget']):.0f} %")
+    return rt
+
+
 def sleep_until(deadline_ns: int) -> None:
     """Block (never spin) until ``time.monotonic_ns() >= deadline_ns``."""
     remaining = deadline_ns - time.monotonic_ns()
@@ -251,3 +273,39 @@ class Histogram:
         i = ns // 1000 + 1
         return float((self.bins[i:].sum() + self.overflow) / self.count) if i < self.bins.shape[0] else \
             self.overflow / self.count
+
+
+class LoopStats:
+    """A deadline loop's statistics in constant memory: lateness, skipped periods, latency (ns histograms)."""
+
+    def __init__(self, late_threshold_ns: int) -> None:
+        self.late_threshold_ns = late_threshold_ns
+        self.periods = 0             #: deadlines handled (steps published)
+        self.skipped = 0             #: periods integrated without publishing (loop more than a period late)
+        self.late = 0                #: periods whose step started later than the threshold
+        self.missing_commands = 0    #: deadlines at which the previous state had no command yet
+        self.late_answers = 0        #: answers (latency probe) that arrived after the next deadline
+        self.lateness = Histogram()
+        self.latency = Histogram()
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (times in ms)."""
+        scheduled = self.periods + self.skipped
+        missed = self.late + self.skipped
+        lat, late = self.latency, self.lateness
+        return {
+            'periods': self.periods, 'skipped_periods': self.skipped, 'late_periods': self.late,
+            'late_threshold_ms': self.late_threshold_ns * 1e-6,
+            'missed_share': missed / scheduled if scheduled else None,
+            'missing_commands': self.missing_commands,
+            'missing_command_share': self.missing_commands / self.periods if self.periods else None,
+            'late_answers': self.late_answers,
+            'late_answer_share': self.late_answers / lat.count if lat.count else None,
+            'latency_samples': lat.count,
+            'latency_median_ms': lat.percentile(50), 'latency_p99_ms': lat.percentile(99),
+            'latency_p999_ms': lat.percentile(99.9),
+            'latency_max_ms': lat.max_ns * 1e-6 if lat.count else None,
+            'latency_over_period_share': lat.share_above(1_000_000),
+            'lateness_median_ms': late.percentile(50), 'lateness_p99_ms': late.percentile(99),
+            'lateness_max_ms': late.max_ns * 1e-6 if late.count else None,
+        }

@@ -48,8 +48,7 @@ LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliabi
                       durability=DurabilityPolicy.VOLATILE)
 #: Diagnostics (controller_state, desired image points): the loop profile.
 DIAGNOSTICS_QOS = LOOP_QOS
-#: Realtime mode, the inputs the loop acts on (the controller's joint states, the plant's commands): reliable,
-#: keep-last 1, so a consumer that fell behind acts on the newest sample instead of working through a backlog.
+#: Reliable, keep-last 1: only the newest sample matters (live visualization).
 LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 #: Realtime, the inputs a node's own loop takes (ros/polling.py): reliable, keep-last 100. The loop takes every
@@ -75,7 +74,8 @@ REPLAY_CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabi
 
 #: The profiles of this module by name (as :class:`Endpoint` names them).
 QOS_PROFILES: dict[str, QoSProfile] = {
-    'LOOP_QOS': LOOP_QOS, 'DIAGNOSTICS_QOS': DIAGNOSTICS_QOS, 'LATEST_QOS': LATEST_QOS, 'CLOCK_QOS': CLOCK_QOS,
+    'LOOP_QOS': LOOP_QOS, 'DIAGNOSTICS_QOS': DIAGNOSTICS_QOS, 'LATEST_QOS': LATEST_QOS, 'INPUT_QOS': INPUT_QOS,
+    'CLOCK_QOS': CLOCK_QOS,
     'STATUS_QOS': STATUS_QOS, 'LATCHED_QOS': LATCHED_QOS, 'VIS_QOS': VIS_QOS, 'TIME_SOURCE_QOS': TIME_SOURCE_QOS,
     'REPLAY_CLOCK_QOS': REPLAY_CLOCK_QOS,
 }
@@ -118,25 +118,25 @@ def _status(node: str, what: str) -> TopicSpec:
 #: the QoS they were recorded with; neither is listed per topic.
 TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec(TOPIC_COMMANDS, 'std_msgs/msg/Float64MultiArray', (Endpoint('controller', 'LOOP_QOS'),),
-              (Endpoint('scara_plant', 'LOOP_QOS', 'lockstep'), Endpoint('scara_plant', 'LATEST_QOS', 'realtime')),
+              (Endpoint('scara_plant', 'LOOP_QOS', 'lockstep'), Endpoint('scara_plant', 'INPUT_QOS', 'realtime')),
               'torque per joint in joint_names order, N m (the convention of ros2_control\'s '
               'JointGroupEffortController, so the controller can drive a real ros2_control arm)'),
     TopicSpec(TOPIC_JOINT_STATES, 'sensor_msgs/msg/JointState', (Endpoint('scara_plant', 'LOOP_QOS'),),
-              (Endpoint('controller', 'LOOP_QOS', 'lockstep'), Endpoint('controller', 'LATEST_QOS', 'realtime')),
+              (Endpoint('controller', 'LOOP_QOS', 'lockstep'), Endpoint('controller', 'INPUT_QOS', 'realtime')),
               'stamp = plant time; name = joint_names; position rad, velocity rad/s, effort = the applied '
               '(saturated) torque N m'),
     TopicSpec(TOPIC_MARKER, 'geometry_msgs/msg/PointStamped', (Endpoint('scara_plant', 'LOOP_QOS'),),
-              (Endpoint('psd_camera', 'LOOP_QOS'),),
+              (Endpoint('psd_camera', 'LOOP_QOS', 'lockstep'), Endpoint('psd_camera', 'INPUT_QOS', 'realtime')),
               f'ground-truth position of the marker (the URDF frame end_effector_frame) in {FRAME_BASE}, m; '
               'stamp = plant time'),
     TopicSpec(TOPIC_IMAGE_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('psd_camera', 'LOOP_QOS'),),
-              (Endpoint('controller', 'LOOP_QOS'),),
+              (Endpoint('controller', 'LOOP_QOS', 'lockstep'), Endpoint('controller', 'INPUT_QOS', 'realtime')),
               f'stamp = capture time, frame {FRAME_IMAGE}; poses[i].position = (x_h, x_v, 0) V of feature point i; '
               'NaN = not visible (explicit, never silence)'),
     TopicSpec(TOPIC_CONTROLLER_STATE, 'sensor_msgs/msg/JointState', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
-              (Endpoint('scara_plant', 'LOOP_QOS', 'realtime.measure_latency'),),
+              (Endpoint('scara_plant', 'INPUT_QOS', 'realtime.measure_latency'),),
               'a named vector: name[i] = field, position[i] = value (phase, region errors, x, x_d, image error, '
-              'V_hat, theta_hat, s, tau, input counters, ...; layout in controller_node.StateVector); stamp = '
+              'V_hat, theta_hat, s, tau, input counters, ...; layout in core/state_vector.py); stamp = '
               'the step\'s joint-state stamp; realtime: every state_publish_every-th step'),
     TopicSpec(TOPIC_DESIRED_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
               (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V'),
@@ -146,12 +146,14 @@ TOPICS: tuple[TopicSpec, ...] = (
                Endpoint('psd_camera', 'TIME_SOURCE_QOS', 'lockstep (use_sim_time)')),
               'lockstep: k * control_period as integer nanoseconds, published before step k; replay: the bag '
               'time of the playback position'),
-    _status('scara_plant', 'the commands received, rejected (by reason) and saturated, and the watchdog\'s '
-            'trips and recoveries'),
+    _status('scara_plant', 'the commands received, rejected (by reason, foreign publishers included) and '
+            'saturated, the supervisor\'s state and trips (watchdog, overspeed, saturation, non_finite), the '
+            'published counts and the realtime set-up (priority, CPUs, CPU guard)'),
     _status('psd_camera', 'the marker messages received and rejected (by reason) and the frames published and '
             'dropped'),
-    _status('controller', 'the inputs received and rejected (by reason), stale joint states and withheld '
-            'commands'),
+    _status('controller', 'the inputs received and rejected (by reason), stale joint states, withheld '
+            'commands, overruns (joint states not answered, inputs older than a period), step times and the '
+            'published counts'),
     TopicSpec(TOPIC_MARKERS, 'visualization_msgs/msg/MarkerArray',
               (Endpoint('controller', 'LATCHED_QOS', 'markers.period > 0'),), (),
               f'published once: in {FRAME_BASE} (m) the camera\'s field of view on the plane, the Cartesian region '

@@ -123,17 +123,37 @@ def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP
              'controller_state': (JointState, ros_topics.TOPIC_CONTROLLER_STATE),
              'commands': (Float64MultiArray, ros_topics.TOPIC_COMMANDS)}
 
+    from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs
+
     class Collector(Node):
-        """Stores the serialized messages the nodes publish (decoded after the run)."""
+        """Stores the serialized messages the nodes publish (decoded after the run).
+
+        Its subscriptions are polled (ros/polling.py): taken by whatever loop drives the process's loop nodes
+        (in-process: the plant's; otherwise ``polling.spin_once``), every message, in order.
+        """
 
         def __init__(self) -> None:
             super().__init__('experiment_collector', context=context)
             self.rec = Recording()
-            self.subs = []
+            self.inputs: list[Input] = []
             for key in topics:
                 typ, topic = known[key]
                 store = self.rec.raw.setdefault(topic, [])
-                self.subs.append(self.create_subscription(typ, topic, store.append, COLLECTOR_QOS, raw=True))
+                self.inputs.append(Input(PolledSubscription(self, typ, topic, COLLECTOR_QOS),
+                                         lambda raw, info, store=store: store.append(raw), wakes=False))
+
+        def next_deadline(self) -> int | None:
+            return None
+
+        def on_deadline(self, now: int) -> None:
+            """No deadlines."""
+
+        def finished(self) -> bool:
+            return False
+
+        def destroy_node(self) -> None:
+            destroy_inputs(self.inputs)
+            super().destroy_node()
 
     return Collector()
 
@@ -194,6 +214,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         specs = [*extra, *node_specs(list(scn.files), mode, duration, len(subscribers),
                                      None if collect else (), priority if realtime else 0,
                                      wait_for_nodes=[s.node for s in subscribers if s.node], loop_cpus=loop_cpus,
+                                     other_cpus=other_cpus,
                                      stats_dir=run_dir, max_wall_time=limit + 2 * STOP_TIMEOUT)]
         children: list[Child] = []
         ctx: Any = None
@@ -280,9 +301,11 @@ def _stop_collector(ctx: Any, executor: Any, collector: Any) -> None:
 
 def _spin_for(executor: Any, seconds: float) -> None:
     """Serve messages in a burst of ``seconds`` (the supervision loop looks at the children in between)."""
+    from dual_space_controller.ros import polling
+
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+        polling.spin_once(executor, max(0.0, min(0.01, end - time.monotonic())))
 
 
 def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0) -> None:

@@ -6,11 +6,13 @@ camera and the controller), their per-run parameter overrides (:func:`node_param
 realtime run (:func:`cpu_layout`). The processes themselves are started and stopped by
 :mod:`dual_space_controller.tools.harness`.
 
-CPU layout (realtime, measured in ``bench/bench_ros.py``)
-    On a machine with two or more CPUs, the loop's three nodes run on the last CPU at SCHED_FIFO ``priority``
-    (their own CPU guard caps each at ``realtime.cpu_budget`` of a core), and everything else (the recorder at
-    nice -10, the runner, any other process) on the others; a runaway realtime thread can then take at most one
-    CPU. On one CPU there is no pinning.
+CPU layout and priorities (realtime, measured in ``bench/bench_ros.py``)
+    On a machine with two or more CPUs, the two nodes of the loop's critical path, plant and controller, run on
+    the last CPU at SCHED_FIFO, the plant one priority above the controller (the plant is the hardware: at its
+    deadline it must preempt a controller step still running, or it misses the period); their own CPU guards
+    cap each at ``realtime.cpu_budget`` of a core. The camera (SCHED_FIFO ``priority``), the recorder (nice -10),
+    the runner and every other process run on the other CPUs, so a runaway realtime thread can take at most one
+    CPU and the camera does not compete with the critical path. On one CPU there is no pinning.
 """
 
 from __future__ import annotations
@@ -43,8 +45,14 @@ def time_limit(mode: str, duration: float) -> float:
     return 60.0 + (duration * 1.5 if mode == 'realtime' else duration * 20.0)
 
 
+#: SCHED_FIFO priority of each node relative to the run's ``priority`` (the plant preempts the controller).
+PRIORITY_OFFSET = {'scara_plant': 2, 'controller': 1, 'psd_camera': 0}
+#: The nodes on the loop's CPU (the others run on the other CPUs).
+LOOP_NODES = ('scara_plant', 'controller')
+
+
 def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
-    """(CPUs of the loop's nodes, CPUs of everything else) of a realtime run; ([], []) on one CPU."""
+    """(CPUs of the loop's critical path, CPUs of everything else) of a realtime run; ([], []) on one CPU."""
     n = n_cpus if n_cpus is not None else len(os.sched_getaffinity(0))
     cpus = sorted(os.sched_getaffinity(0)) if n_cpus is None else list(range(n))
     if n < 2:
@@ -74,14 +82,15 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
 
 def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[str] | None = None,
                 priority: int = 0, executor: str = 'events', *, wait_for_nodes: Sequence[str] = (),
-                loop_cpus: Sequence[int] = (), stats_dir: Path | None = None,
+                loop_cpus: Sequence[int] = (), other_cpus: Sequence[int] = (), stats_dir: Path | None = None,
                 max_wall_time: float = 0.0) -> dict[str, dict[str, Any]]:
     """The per-node ``-p`` overrides of a run.
 
     ``wait_for_subscribers`` counts the node's peer, the collector where it takes the topic (``collect``:
     default, the mode's; ``()``: no collector), and ``extra`` subscribers of every loop topic (e.g. a recorder
     process); ``wait_for_nodes`` names such subscribers (``/recorder``), so a stranger's subscription does not
-    count. ``priority``: realtime SCHED_FIFO priority (0: none); ``loop_cpus``: their affinity;
+    count. ``priority``: realtime SCHED_FIFO priority (0: none), plus :data:`PRIORITY_OFFSET` per node;
+    ``loop_cpus``: the affinity of :data:`LOOP_NODES`, ``other_cpus`` that of the camera;
     ``stats_dir``: each node writes ``<node>_stats.json`` there; ``max_wall_time``: each node's own limit.
     """
     c = set(collect if collect is not None else (COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME))
@@ -97,9 +106,10 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
         if wait_for_nodes:
             p['wait_for_nodes'] = list(wait_for_nodes)
         if priority:
-            p['realtime.priority'] = priority
-        if loop_cpus:
-            p['realtime.cpus'] = list(loop_cpus)
+            p['realtime.priority'] = priority + PRIORITY_OFFSET[name]
+        cpus = loop_cpus if name in LOOP_NODES else other_cpus
+        if cpus:
+            p['realtime.cpus'] = list(cpus)
         if executor != 'events':
             p['executor'] = executor
         if stats_dir is not None:

@@ -1,0 +1,98 @@
+"""Publisher locks (ros/peers.py): a node acts on its configured peer's messages only.
+
+The lock decides from the graph (which node owns which publisher) and the messages' publication sequence
+numbers; a fake node stands in for the graph, a fake clock for time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+
+from dual_space_controller.ros import peers
+
+
+@dataclass
+class _Info:
+    node_name: str
+    node_namespace: str
+    endpoint_gid: list[int]
+
+
+class _Graph:
+    """A node whose publishers on the topic are ``pubs``: (node name, gid)."""
+
+    def __init__(self) -> None:
+        self.pubs: list[tuple[str, int]] = []
+
+    def get_publishers_info_by_topic(self, topic: str) -> list[_Info]:
+        return [_Info(name, '/', [gid]) for name, gid in self.pubs]
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> list[float]:
+    now = [100.0]
+    monkeypatch.setattr(peers.time, 'monotonic', lambda: now[0])
+    return now
+
+
+def _advance(clock: list[float], dt: float = 0.011) -> None:
+    clock[0] += dt      # past the forced-look rate limit
+
+
+def test_peer_alone_every_message_is_accepted(clock):
+    g = _Graph()
+    g.pubs = [('controller', 1)]
+    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    assert all(lock.accept(s) for s in range(1, 50))
+    assert lock.accept(500), 'a gap (a starved subscriber skipped messages) of the locked writer alone'
+    assert lock.refused == 0
+
+
+def test_a_foreign_publisher_is_refused_and_ours_go_on(clock):
+    g = _Graph()
+    g.pubs = [('controller', 1)]
+    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    for s in range(1, 101):
+        assert lock.accept(s)
+    g.pubs.append(('rogue', 2))
+    _advance(clock)
+    ours, theirs = 101, 1
+    for _ in range(50):             # interleaved: the rogue's counter is its own
+        assert lock.accept(ours)
+        _advance(clock)
+        assert not lock.accept(theirs)
+        ours, theirs = ours + 1, theirs + 1
+    assert lock.refused == 50 and lock.foreign == ['/rogue']
+    assert not lock.accept(ours + 5000), 'a jump far ahead while contested is not ours'
+
+
+def test_nothing_is_accepted_from_a_stranger_alone(clock):
+    g = _Graph()
+    g.pubs = [('rogue', 2)]
+    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    assert not lock.accept(1) and not lock.accept(2)
+
+
+def test_a_restarted_peer_is_followed_once_the_old_writer_is_silent(clock):
+    g = _Graph()
+    g.pubs = [('controller', 1)]
+    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    for s in range(1, 300):
+        assert lock.accept(s)
+    g.pubs.append(('controller', 7))        # the new process; the graph still lists the killed one
+    _advance(clock, 0.05)
+    assert not lock.accept(1), 'the old writer spoke 50 ms ago: not yet'
+    _advance(clock, peers.RELOCK_SILENCE)
+    assert lock.accept(2) and lock.accept(3) and lock.relocks == 1
+    g.pubs = [('controller', 7)]            # the old writer's lease ended
+    _advance(clock, peers.GRAPH_PERIOD)
+    assert lock.accept(4)
+
+
+def test_no_peer_configured_accepts_anything(clock):
+    g = _Graph()
+    g.pubs = [('a', 1), ('b', 2)]
+    lock = peers.PublisherLock(g, '/cmd', '')
+    assert lock.accept(1) and lock.accept(1) and lock.accept(None)
