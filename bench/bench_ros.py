@@ -51,7 +51,8 @@ os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='bench-ros-log-'))
 if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
     os.environ['AMENT_PREFIX_PATH'] = ':'.join(p for p in (sys.prefix, os.environ.get('AMENT_PREFIX_PATH')) if p)
 
-from dual_space_controller.tools.experiment import recorder_spec, recording_completeness, run_experiment  # noqa: E402
+from dual_space_controller.tools.bag_tools import recording_completeness  # noqa: E402
+from dual_space_controller.tools.experiment import recorder_spec, run_experiment  # noqa: E402
 from dual_space_controller.tools.graph import REALTIME_PRIORITY  # noqa: E402
 from dual_space_controller.tools.harness import child_env  # noqa: E402
 from dual_space_controller.tools.scenario import load_scenario  # noqa: E402

@@ -361,3 +361,59 @@ def is_bag(path: str | os.PathLike[str]) -> bool:
         return p.suffix == '.mcap'
     return p.is_dir() and ((p / 'metadata.yaml').is_file() or any(p.glob('*.mcap')))
 
+
+def recording_completeness(bag: Path, nodes: Mapping[str, Any]) -> dict[str, Any]:
+    """Is every message the nodes published in the bag, in order? (judged by the publishers' own counts).
+
+    ``nodes``: the nodes' stats files (``published``: topic -> count). Returns per-topic published / recorded
+    counts, the joint-state stamp gaps beside the plant's skipped periods, how many messages were written with
+    a log time before an earlier one (``mcap doctor``'s warning), ``complete`` and a one-line ``summary``.
+    """
+    from mcap.reader import make_reader
+
+    from dual_space_controller.bag.reader import BagReader
+    from dual_space_controller.ros import cdr
+    from dual_space_controller.ros.topics import TOPIC_JOINT_STATES
+
+    published: dict[str, int] = {}
+    for stats in nodes.values():
+        for topic, n in (stats.get('published') or {}).items():
+            if n:
+                published[topic] = published.get(topic, 0) + int(n)
+    recorded: dict[str, int] = {}
+    backwards = 0
+    stamps: list[int] = []
+    with BagReader(bag) as reader:
+        files = reader.files
+    for f in files:
+        with open(f, 'rb') as fh:
+            last = -1
+            chan_topic: dict[int, str] = {}
+            for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+                chan_topic[channel.id] = channel.topic
+                recorded[channel.topic] = recorded.get(channel.topic, 0) + 1
+                if message.log_time < last:
+                    backwards += 1
+                last = max(last, message.log_time)
+                if channel.topic == TOPIC_JOINT_STATES:
+                    stamps.append(cdr.read_stamp(message.data))
+    per_topic = {t: {'published': n, 'recorded': recorded.get(t, 0)} for t, n in sorted(published.items())}
+    missing = {t: v['published'] - v['recorded'] for t, v in per_topic.items() if v['recorded'] < v['published']}
+    gaps = 0
+    if len(stamps) > 1:
+        d = np.diff(np.sort(np.array(stamps, dtype=np.int64))).astype(np.float64)
+        step = float(np.median(d))
+        gaps = int(np.sum(np.maximum(np.round(d / step) - 1.0, 0.0))) if step > 0 else 0
+    skipped = int((nodes.get('scara_plant') or {}).get('skipped_periods') or 0)
+    total_pub = sum(published.values())
+    total_missing = sum(missing.values())
+    complete = bool(published) and not missing and backwards == 0 and gaps <= skipped
+    if not published:
+        summary = 'no publisher counts (the nodes wrote no stats files): completeness unknown'
+    else:
+        summary = (f'recorded {total_pub - total_missing} of {total_pub} published messages'
+                   + (f" (missing: {', '.join(f'{t} {n}' for t, n in missing.items())})" if missing else '')
+                   + f'; joint-state stamp gaps {gaps} (plant skipped {skipped} periods)'
+                   + (f'; {backwards} messages out of log-time order' if backwards else ''))
+    return {'complete': complete, 'summary': summary, 'topics': per_topic, 'missing': missing,
+            'stamp_gaps': gaps, 'plant_skipped_periods': skipped, 'log_time_backwards': backwards}
