@@ -188,3 +188,37 @@ def test_reused_rclpy_message_types_still_match():
     msg.effort = array('d', [-0.0, 7.0])
     raw = cdr.JointStateWriter(['joint1', 'joint2']).fill(3_000_000_005, [0.1, 0.2], [math.pi, 1e-300], [-0.0, 7.0])
     assert deserialize_message(raw, JointState) == msg
+
+
+@settings(max_examples=60, deadline=None)
+@given(msgs=st.lists(st.tuples(st.sampled_from([['a', 'b'], ['a', 'b', 'c'], ['joint1', 'joint2']]),
+                               st.sampled_from(['', 'f']), stamps, st.data()), min_size=1, max_size=6))
+def test_cached_joint_state_reader_equals_the_plain_one(msgs):
+    """A stream that changes its names, frame or sizes now and then: the cache never answers for another layout."""
+    reader = cdr.JointStateReader()
+    for nm, frame, stamp, data in msgs:
+        n = len(nm)
+        q, v, e = (data.draw(st.lists(finite_or_not, min_size=n, max_size=n)) for _ in range(3))
+        raw = cdr.JointStateWriter(nm, frame).fill(stamp, q, v, e)
+        for _ in range(2):   # the second time through the cache
+            got, ref = reader.read(raw), cdr.read_joint_state(raw)
+            want = (stamp, frame, tuple(nm))
+            assert (got.stamp, got.frame_id, got.name) == (ref.stamp, ref.frame_id, ref.name) == want
+            assert _same(got.position, q) and _same(got.velocity, v) and _same(got.effort, e)
+    other = JointState(name=['a', 'b'], position=[1.0], velocity=[2.0, 3.0], effort=[4.0])
+    d = reader.read(serialize_message(other))
+    assert _same(d.position, [1.0]) and _same(d.velocity, [2.0, 3.0]) and _same(d.effort, [4.0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(msgs=st.lists(st.tuples(st.integers(1, 3), st.sampled_from(['psd_image', '']), stamps, st.data()),
+                     min_size=1, max_size=6))
+def test_cached_image_points_reader_equals_the_plain_one(msgs):
+    reader = cdr.ImagePointsReader()
+    for m, frame, stamp, data in msgs:
+        vals = data.draw(st.lists(finite_or_not, min_size=2 * m, max_size=2 * m))
+        raw = cdr.ImagePointsWriter(m, frame).fill(stamp, np.array(vals))
+        for _ in range(2):
+            s, f, x = reader.read(raw)
+            assert (s, f) == (stamp, frame) and _same(x, vals)
+    assert reader.read(serialize_message(PoseArray()))[2].shape == (0,)

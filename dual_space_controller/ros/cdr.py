@@ -375,3 +375,80 @@ def read_clock(data: bytes) -> int:
     """rosgraph_msgs/Clock in ns (raises CdrError)."""
     return _Reader(data).stamp()
 
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Readers with a layout cache: a stream of messages from one publisher has the same frame id, names and
+# sizes in every message, so after the first one only the stamp and the numbers are read (a bytes comparison
+# of the fixed part guards the cache: any other message takes the general path).
+
+
+class JointStateReader:
+    """:func:`read_joint_state` for a stream of messages: the layout of the last one is remembered."""
+
+    def __init__(self) -> None:
+        self._len = -1
+        self._fixed = b''
+        self._frame = ''
+        self._names: tuple[str, ...] = ()
+        self._at: tuple[int, int, int, int] = (0, 0, 0, 0)   # end of the fixed part, offsets of the arrays
+        self._n = 0
+
+    def read(self, data: bytes) -> JointStateData:
+        """Decode sensor_msgs/JointState (raises CdrError)."""
+        end, p, v, e = self._at
+        if len(data) == self._len and data[12:end] == self._fixed:
+            n = self._n
+            sec, nsec = _STAMP.unpack_from(data, 4)
+            return JointStateData(int(sec) * 1_000_000_000 + int(nsec), self._frame, self._names,
+                                  np.frombuffer(data, '<f8', n, p), np.frombuffer(data, '<f8', n, v),
+                                  np.frombuffer(data, '<f8', n, e))
+        d = read_joint_state(data)
+        n = len(d.name)
+        if len(d.position) == len(d.velocity) == len(d.effort) == n and n > 0:
+            r = _Reader(data)
+            r.stamp()
+            r.string()
+            for _ in range(r.count(5)):
+                r.string()
+            r.u32()
+            p = _align(r.pos, 8)
+            end = r.pos
+            v = _align(p + 8 * n + 4, 8)
+            e = _align(v + 8 * n + 4, 8)
+            if e + 8 * n == len(data):
+                # the fixed part: frame id, names, and the counts and padding around the arrays
+                self._len, self._n, self._frame, self._names = len(data), n, d.frame_id, d.name
+                self._fixed = data[12:end]
+                self._at = (end, p, v, e)
+        return d
+
+
+class ImagePointsReader:
+    """:func:`read_image_points` for a stream of messages: the layout of the last one is remembered."""
+
+    def __init__(self) -> None:
+        self._len = -1
+        self._fixed = b''
+        self._frame = ''
+        self._poses: struct.Struct | None = None
+        self._at = 0
+
+    def read(self, data: bytes) -> tuple[int, str, Array]:
+        """(stamp ns, frame_id, (x_h, x_v) per pose, (2m,) V) of a geometry_msgs/PoseArray (raises CdrError)."""
+        if len(data) == self._len and self._poses is not None and data[12:self._at] == self._fixed:
+            sec, nsec = _STAMP.unpack_from(data, 4)
+            vals = self._poses.unpack_from(data, self._at)
+            x = [c for i in range(0, len(vals), 7) for c in (vals[i], vals[i + 1])]
+            return int(sec) * 1_000_000_000 + int(nsec), self._frame, np.array(x)
+        out = read_image_points(data)
+        r = _Reader(data)
+        r.stamp()
+        frame = r.string()
+        n = r.u32()
+        at = _align(r.pos, 8) if n else r.pos
+        if n and at + 56 * n == len(data):
+            self._len, self._frame, self._at = len(data), frame, at
+            self._fixed = data[12:at]
+            self._poses = struct.Struct(f'<{7 * n}d')
+        return out

@@ -185,6 +185,10 @@ class ControllerNode(Node):
         self._last_img_ns: int | None = None            # capture stamp of the last accepted frame
         self._t0_ns: int | None = None
         self._arrival = 0                               # monotonic ns when the joint state of the step arrived
+        self._js_reader, self._img_reader = cdr.JointStateReader(), cdr.ImagePointsReader()
+        # realtime: the newest input of each kind the loop took, not yet processed (after_inputs)
+        self._js_pending: tuple[bytes, int] | None = None
+        self._img_pending: bytes | None = None
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
         # counters (status topic; totals also in controller_state)
@@ -256,9 +260,20 @@ class ControllerNode(Node):
         """Not used (no deadlines)."""
 
     def after_inputs(self) -> None:
-        """Realtime: one control step after the loop took every waiting input (on the newest joint state)."""
-        if not self.lockstep and self._js_queue:
-            self._update()
+        """Realtime: the newest image, then one control step on the newest joint state, after each take.
+
+        The older joint states were periods this controller could not answer in time (overruns).
+        """
+        if self.lockstep:
+            return
+        if self._img_pending is not None:
+            raw, self._img_pending = self._img_pending, None
+            self._take_image(raw)
+        if self._js_pending is not None:
+            (raw, t_arrival), self._js_pending = self._js_pending, None
+            self._take_joint_state(raw, t_arrival)
+            if self._js_queue:
+                self._update()
 
     def finished(self) -> bool:
         """A start-up failure, or ``max_wall_time`` reached."""
@@ -348,13 +363,21 @@ class ControllerNode(Node):
         self.status.event(LEVEL_WARN)
 
     def _on_joint_state(self, raw: bytes, info: dict[str, Any]) -> None:
-        t_arrival = time.monotonic_ns()
+        """Lockstep: check and queue it; realtime: keep the newest of what the loop takes (see after_inputs)."""
         if not self.js_lock.accept(info.get('publication_sequence_number')):
             self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
                                      f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
             return
+        if self.lockstep:
+            self._take_joint_state(raw, time.monotonic_ns())
+        else:
+            if self._js_pending is not None:
+                self.overruns['unanswered_states'] += 1     # a newer one came before the loop could answer
+            self._js_pending = (raw, time.monotonic_ns())
+
+    def _take_joint_state(self, raw: bytes, t_arrival: int) -> None:
         try:
-            msg = cdr.read_joint_state(raw)
+            msg = self._js_reader.read(raw)
         except cdr.CdrError as e:
             self._reject_joint_state('malformed', str(e))
             return
@@ -376,14 +399,21 @@ class ControllerNode(Node):
             self._update()       # realtime: after the loop took every waiting input (after_inputs)
 
     def _on_image(self, raw: bytes, info: dict[str, Any]) -> None:
+        """Lockstep: check and queue it (one per step); realtime: keep the newest (see after_inputs)."""
         if not self.img_lock.accept(info.get('publication_sequence_number')):
             self.img_rejects['foreign_publisher'] += 1     # not our camera's: no lockstep slot either
             self.get_logger().warning(f'image points rejected ({self.rejected_images} so far): from another '
                                       f'publisher than {self.img_lock.peer}', throttle_duration_sec=1.0)
             self.status.event(LEVEL_WARN)
             return
+        if self.lockstep:
+            self._take_image(raw)
+        else:
+            self._img_pending = raw
+
+    def _take_image(self, raw: bytes) -> None:
         try:
-            stamp, frame, x = cdr.read_image_points(raw)
+            stamp, frame, x = self._img_reader.read(raw)
             reason, text = check_image_points(x, self.core.cfg.m, self._max_x)
         except cdr.CdrError as e:
             stamp, frame, x = 0, '', self._nan_x
@@ -427,13 +457,6 @@ class ControllerNode(Node):
                 self.get_logger().error(f'lockstep: {len(self._js_queue)} joint states and {len(self._img_queue)} '
                                         'image messages waiting: one input has stopped')
         else:
-            # one step, on the newest joint state: older ones waiting behind it are periods this controller
-            # could not answer in time (overruns.unanswered_states), not a backlog to work through
-            if len(self._js_queue) > 1:
-                self.overruns['unanswered_states'] += len(self._js_queue) - 1
-                newest = self._js_queue[-1]
-                self._js_queue.clear()
-                self._js_queue.append(newest)
             while self._js_queue:
                 stamp, q, v, t_arrival = self._js_queue.popleft()
                 self._arrival = t_arrival

@@ -12,9 +12,8 @@ values out of range) so the nodes can reject and count it by reason (:data:`JOIN
 
 from __future__ import annotations
 
-from array import array
+import math
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time as TimeMsg
@@ -83,18 +82,6 @@ class JointOrder:
             self._names, self._index = key, (None if -1 in idx else idx)
         return self._index
 
-    def extract(self, msg: JointState) -> tuple[Array, Array, str | None]:
-        """(q, v) in the configured order, or an error text when the message cannot be used."""
-        idx = self.index(msg.name)
-        if idx is None:
-            missing = [n for n in self.joint_names if n not in tuple(msg.name)]
-            return _EMPTY, _EMPTY, f'joint state lacks joint(s) {missing} (has {list(msg.name)})'
-        pos = np.frombuffer(msg.position, dtype=np.float64) if len(msg.position) else _EMPTY
-        vel = np.frombuffer(msg.velocity, dtype=np.float64) if len(msg.velocity) else _EMPTY
-        if pos.shape[0] != len(msg.name) or vel.shape[0] != len(msg.name):
-            return _EMPTY, _EMPTY, (f'joint state needs position and velocity for every name '
-                                    f'({len(msg.name)} names, {pos.shape[0]} positions, {vel.shape[0]} velocities)')
-        return pos[idx], vel[idx], None
 
     def check(self, msg: JointState, max_velocity: float = 0.0) -> tuple[Array, Array, str | None, str]:
         """(q, v) in the configured order, or the reason (one of :data:`JOINT_STATE_REJECTS`) and a text.
@@ -113,18 +100,20 @@ class JointOrder:
         if idx is None:
             return _EMPTY, _EMPTY, reason, text
         n = len(key)
-        pos = _float_array(msg.position)
-        vel = _float_array(msg.velocity)
-        if pos.shape[0] != n or vel.shape[0] != n:
-            return _EMPTY, _EMPTY, 'wrong_size', (f'{n} names, {pos.shape[0]} positions, {vel.shape[0]} '
+        pos, vel = msg.position, msg.velocity
+        if len(pos) != n or len(vel) != n:
+            return _EMPTY, _EMPTY, 'wrong_size', (f'{n} names, {len(pos)} positions, {len(vel)} '
                                                   'velocities: need one position and velocity per name')
-        q, v = pos[idx], vel[idx]
-        if not (np.isfinite(q).all() and np.isfinite(v).all()):
-            return _EMPTY, _EMPTY, 'non_finite', f'non-finite position or velocity: q = {q.tolist()}, v = {v.tolist()}'
-        if max_velocity > 0.0 and float(np.abs(v).max()) > max_velocity:
-            return _EMPTY, _EMPTY, 'out_of_range', (f'|velocity| {float(np.abs(v).max()):.6g} rad/s > '
+        # Python floats: for a handful of joints ~10x cheaper than numpy's isfinite/abs/max per message
+        qs = [float(pos[i]) for i in idx]
+        vs = [float(vel[i]) for i in idx]
+        isfinite = math.isfinite
+        if not (all(map(isfinite, qs)) and all(map(isfinite, vs))):
+            return _EMPTY, _EMPTY, 'non_finite', f'non-finite position or velocity: q = {qs}, v = {vs}'
+        if max_velocity > 0.0 and max(map(abs, vs)) > max_velocity:
+            return _EMPTY, _EMPTY, 'out_of_range', (f'|velocity| {max(map(abs, vs)):.6g} rad/s > '
                                                     f'input_limits.joint_velocity = {max_velocity:g}')
-        return q, v, None, ''
+        return np.array(qs), np.array(vs), None, ''
 
     def _classify_names(self, names: tuple[str, ...]) -> tuple[list[int] | None, str | None, str]:
         """Index of the configured joints in ``names``, or a reason and text (see :meth:`check`)."""
@@ -149,14 +138,6 @@ IMAGE_REJECTS = ('foreign_publisher', 'malformed', 'wrong_size', 'non_finite', '
                  'stamp_future')
 
 
-def _float_array(values: Any) -> Array:
-    """float64 view (array('d') from a deserialized message) or copy (a Python list) of a message array."""
-    if not len(values):
-        return _EMPTY
-    try:
-        return np.frombuffer(values, dtype=np.float64)
-    except TypeError:
-        return np.asarray(values, dtype=np.float64)
 
 
 def check_image_points(x: Array, m: int, limit: float = 0.0) -> tuple[str | None, str]:
@@ -169,15 +150,17 @@ def check_image_points(x: Array, m: int, limit: float = 0.0) -> tuple[str | None
     """
     if x.shape != (2 * m,):
         return 'wrong_size', f'need {m} image point(s), got {x.shape[0] / 2:g}'
-    finite = np.isfinite(x)
-    if not finite.all():
-        nan = np.isnan(x).reshape(m, 2)
-        if not (finite.reshape(m, 2).all(axis=1) | nan.all(axis=1)).all():
-            return 'non_finite', f'image point with inf or a single NaN coordinate: {x.tolist()}'
-    if limit > 0.0:
-        big = float(np.max(np.abs(x[finite]), initial=0.0))
-        if big > limit:
-            return 'out_of_range', f'|x| = {big:.6g} V > input_limits.image = {limit:g}'
+    vals = x.tolist()      # Python floats: cheaper than numpy for a few points
+    big = 0.0
+    for i in range(0, len(vals), 2):
+        h, v = vals[i], vals[i + 1]
+        if not (math.isfinite(h) and math.isfinite(v)):
+            if not (math.isnan(h) and math.isnan(v)):
+                return 'non_finite', f'image point with inf or a single NaN coordinate: {vals}'
+            continue
+        big = max(big, abs(h), abs(v))
+    if limit > 0.0 and big > limit:
+        return 'out_of_range', f'|x| = {big:.6g} V > input_limits.image = {limit:g}'
     return None, ''
 
 
@@ -192,9 +175,6 @@ def command_msg(tau: Array) -> Float64MultiArray:
     return msg
 
 
-def command_values(msg: Float64MultiArray) -> Array:
-    """The efforts of a command (N m), float64 (a copy)."""
-    return np.array(msg.data, dtype=np.float64)
 
 
 def point_msg(stamp: int, r: Array, frame: str = FRAME_BASE) -> PointStamped:
@@ -234,105 +214,4 @@ def image_values(msg: PoseArray) -> Array:
         out.append(p.position.x)
         out.append(p.position.y)
     return np.array(out, dtype=np.float64)
-
-
-def named_vector_msg(stamp: int, names: Sequence[str], values: Sequence[float]) -> JointState:
-    """A JointState used as a named vector: ``name[i]`` = field, ``position[i]`` = value.
-
-    ``effort`` is filled with zeros (an empty trailing array trips some CDR readers, DESIGN.md section 5).
-    """
-    msg = JointState()
-    msg.header.stamp = time_msg(stamp)
-    msg.name = list(names)
-    msg.position = list(values)
-    msg.effort = [0.0] * len(names)
-    return msg
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Reused messages: the loop fills one message object per topic instead of building a new one every step
-# (publish serializes synchronously, so the object may be refilled right after ``publish``).
-
-
-class JointStateWriter:
-    """One reused ``sensor_msgs/JointState`` with fixed names (rad, rad/s, N m)."""
-
-    def __init__(self, names: Sequence[str]) -> None:
-        self.msg = JointState()
-        self.msg.name = list(names)
-
-    def fill(self, stamp: int, q: Array, v: Array, effort: Array) -> JointState:
-        """The message with a new stamp (ns) and values."""
-        m = self.msg
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-        m.position = array('d', q.tolist())
-        m.velocity = array('d', v.tolist())
-        m.effort = array('d', effort.tolist())
-        return m
-
-
-class NamedVectorWriter:
-    """One reused named vector (see :func:`named_vector_msg`)."""
-
-    def __init__(self, names: Sequence[str]) -> None:
-        self.msg = named_vector_msg(0, names, [0.0] * len(names))
-
-    def fill(self, stamp: int, values: Sequence[float]) -> JointState:
-        """The message with a new stamp (ns) and values."""
-        m = self.msg
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-        m.position = array('d', values)
-        return m
-
-
-class PointWriter:
-    """One reused ``geometry_msgs/PointStamped`` (m)."""
-
-    def __init__(self, frame: str = FRAME_BASE) -> None:
-        self.msg = point_msg(0, np.zeros(3), frame)
-
-    def fill(self, stamp: int, r: Array) -> PointStamped:
-        """The message with a new stamp (ns) and position (x, y[, z])."""
-        m = self.msg
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-        vals = r.tolist()
-        p = m.point
-        p.x, p.y = vals[0], vals[1]
-        p.z = vals[2] if len(vals) > 2 else 0.0
-        return m
-
-
-class ImagePointsWriter:
-    """One reused ``geometry_msgs/PoseArray`` of m image points (see :func:`image_points_msg`)."""
-
-    def __init__(self, m: int, frame: str = FRAME_IMAGE) -> None:
-        self.frame = frame
-        self.msg = image_points_msg(0, np.zeros(2 * m), frame)
-        self._points = [p.position for p in self.msg.poses]
-
-    def fill(self, stamp: int, values: Array, *, no_frame: bool = False) -> PoseArray:
-        """The message with a new stamp (ns) and (x_h, x_v) per point (V, NaN = not visible).
-
-        ``no_frame``: the camera has no frame yet: an empty frame_id (no capture time; values NaN).
-        """
-        m = self.msg
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-        m.header.frame_id = '' if no_frame else self.frame
-        vals = values.tolist()
-        for i, p in enumerate(self._points):
-            p.x, p.y = vals[2 * i], vals[2 * i + 1]
-        return m
-
-
-class CommandWriter:
-    """One reused effort command (see :func:`command_msg`)."""
-
-    def __init__(self, n: int) -> None:
-        self.msg = command_msg(np.zeros(n))
-
-    def fill(self, tau: Array) -> Float64MultiArray:
-        """The message with new efforts (N m)."""
-        self.msg.data = array('d', tau.tolist())
-        return self.msg
-
 

@@ -131,6 +131,27 @@ def shutting_down(executor: Executor | None) -> bool:
     return executor is not None and not executor.context.ok()
 
 
+#: Environment variable: a directory where each node process writes a cProfile of its loop (``<prog>.prof``).
+PROFILE_ENV = 'DSC_PROFILE_DIR'
+
+
+def _profiler(prog: str) -> Callable[[], None] | None:
+    """Start profiling this process when ``DSC_PROFILE_DIR`` is set; returns the function that stops and dumps."""
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return None
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+
+    def stop() -> None:
+        prof.disable()
+        prof.dump_stats(os.path.join(where, f'{prog}.prof'))
+
+    return stop
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
              executor_kind: str = 'events') -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
@@ -161,6 +182,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         return 1
     node: Node | None = None
     executor: Executor | None = None
+    profile: Callable[[], None] | None = None
     status = 0
     try:
         try:
@@ -182,6 +204,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         executor = make_executor(executor_kind)
         executor.add_node(node)
         runner = getattr(node, 'run', None)
+        profile = _profiler(prog or node.get_name())
         try:
             if callable(runner):
                 status = int(runner(executor))
@@ -199,6 +222,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
     except KeyboardInterrupt:
         pass
     finally:
+        if profile is not None:
+            profile()
         closer = getattr(node, 'close', None)
         if callable(closer):
             closer()

@@ -56,7 +56,7 @@ def realtime_specs() -> list[ParamSpec]:
                   'process may use over realtime.budget_window; above it every thread goes back to normal '
                   'scheduling (logged, on the status topic), so a runaway loop cannot take the machine', min=0.05,
                   max=1.0, read_only=True),
-        ParamSpec('realtime.budget_window', 'double', 0.5, 'window of the CPU budget', 's', min=0.05, max=10.0,
+        ParamSpec('realtime.budget_window', 'double', 1.0, 'window of the CPU budget', 's', min=0.05, max=10.0,
                   read_only=True),
     ]
 

@@ -10,7 +10,7 @@ CPU layout and priorities (realtime, measured in ``bench/bench_ros.py``)
     On a machine with two or more CPUs, the two nodes of the loop's critical path, plant and controller, run on
     the last CPU at SCHED_FIFO, the plant one priority above the controller (the plant is the hardware: at its
     deadline it must preempt a controller step still running, or it misses the period); their own CPU guards
-    cap each at ``realtime.cpu_budget`` of a core. The camera (SCHED_FIFO ``priority``), the recorder (nice -10),
+    cap each at :data:`LOOP_CPU_BUDGET` of that core. The camera (SCHED_FIFO ``priority``), the recorder (nice -10),
     the runner and every other process run on the other CPUs, so a runaway realtime thread can take at most one
     CPU and the camera does not compete with the critical path. On one CPU there is no pinning.
 """
@@ -49,6 +49,9 @@ def time_limit(mode: str, duration: float) -> float:
 PRIORITY_OFFSET = {'scara_plant': 2, 'controller': 1, 'psd_camera': 0}
 #: The nodes on the loop's CPU (the others run on the other CPUs).
 LOOP_NODES = ('scara_plant', 'controller')
+#: CPU budget (share of a core, see ros/realtime.py) of a loop node on its own CPU: the CPU is theirs, the budget
+#: only stops one of them from taking all of it; a node on a shared CPU keeps the parameter's default (0.6).
+LOOP_CPU_BUDGET = 0.9
 
 
 def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
@@ -110,6 +113,8 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
         cpus = loop_cpus if name in LOOP_NODES else other_cpus
         if cpus:
             p['realtime.cpus'] = list(cpus)
+        if loop_cpus and name in LOOP_NODES:
+            p['realtime.cpu_budget'] = LOOP_CPU_BUDGET
         if executor != 'events':
             p['executor'] = executor
         if stats_dir is not None:
