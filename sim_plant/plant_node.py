@@ -103,6 +103,10 @@ from sim_plant.supervisor import RULES, Supervisor, SupervisorConfig
 
 NODE_TABLE = PLANT_NODE_TABLE   #: every parameter of the node (plain data, see there)
 
+#: Skipped periods are integrated in RK4 steps of up to this many control periods (4 ms at 1 kHz: the arm's
+#: fastest time constant under the torque limits is far longer).
+CATCH_UP_STEP = 4
+
 #: Reasons a command is rejected, counted as ``rejected.<reason>``.
 COMMAND_REJECTS = ('wrong_length', 'non_finite', 'malformed', 'foreign_publisher')
 
@@ -302,20 +306,26 @@ class PlantNode(Node):
         new.applied_effort = old.applied_effort
         self.plant = new
 
-    def _advance(self, tau: np.ndarray) -> None:
-        """Apply ``tau`` over one period (ZOH); a non-finite result restores the last finite state."""
+    def _advance(self, tau: np.ndarray, periods: int = 1) -> None:
+        """Apply ``tau`` over ``periods`` periods (ZOH; one RK4 step when more than one).
+
+        A non-finite result restores the last finite position with zero velocity (reported to the supervisor).
+        """
         p = self.plant
         q0, t0 = p.q, p.t          # step() replaces the arrays, it does not write into them
         try:
-            p.step(tau)
+            if periods == 1:
+                p.step(tau)
+            else:
+                p.step(tau, dt=periods * self.dt, substeps=1)
             finite = bool(np.isfinite(p.q).all() and np.isfinite(p.v).all())
         except (MeasurementError, ArithmeticError, ValueError):
             finite = False
         if not finite:
-            p.reset(q0, np.zeros(self.n), t0 + self.dt)
+            p.reset(q0, np.zeros(self.n), t0 + periods * self.dt)
             p.applied_effort = np.zeros(self.n)
             self.supervisor.report_non_finite()
-        self.k += 1
+        self.k += periods
 
     def _supervise(self, now: int) -> bool:
         """Ask the supervisor (see sim_plant.supervisor); swap the braked plant in or out; True: brake."""
@@ -502,8 +512,9 @@ class PlantNode(Node):
             if not self._cmd_since_pub:
                 stats.missing_commands += 1
             behind = int((now - deadline) // dt_ns)   # whole periods the loop is late: integrate them silently
-            for _ in range(behind + 1):
-                self._step_realtime(now)
+            self._step_realtime(now)
+            if behind:
+                self._catch_up(now, behind)
             stats.skipped += behind
             k += behind
             late = now - (self._t0 + k * dt_ns)
@@ -521,6 +532,19 @@ class PlantNode(Node):
         if self._end_k >= 0 and k >= self._end_k:
             self.done = True
         self._rt_k = k + 1
+
+    def _catch_up(self, now: int, periods: int) -> None:
+        """The world did not wait: ``periods`` skipped periods under the held command.
+
+        In RK4 steps of at most :data:`CATCH_UP_STEP` periods, so a late plant does not fall further behind
+        integrating its backlog.
+        """
+        brake = self._supervise(now)
+        tau = self._zero if brake else self._command
+        while periods > 0:
+            n = min(periods, CATCH_UP_STEP)
+            self._advance(tau, n)
+            periods -= n
 
     def _step_realtime(self, now: int) -> None:
         """One period at a deadline: the newest valid command, or the held one, or zero while braking."""

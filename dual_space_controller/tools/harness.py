@@ -187,7 +187,7 @@ def _demote(pid: int) -> int:
     return n
 
 
-def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 1.0) -> list[str]:
+def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) -> list[str]:
     """Demote a child that used more than ``cpu_limit`` of a core over the last ``window`` s (see the module)."""
     out = []
     now = time.monotonic()
@@ -212,7 +212,7 @@ def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 1.0) 
 
 
 def supervise(children: Sequence[Child], main: Child, time_limit: float, interruption: Interruption | None,
-              *, poll: float = 0.05, cpu_limit: float = 0.9, between: Callable[[], None] | None = None) -> list[str]:
+              *, poll: float = 0.05, cpu_limit: float = 0.97, between: Callable[[], None] | None = None) -> list[str]:
     """Wait until ``main`` ends, another child dies, ``time_limit`` s pass or a signal arrives; the problems.
 
     Blocks in sleeps of ``poll`` s (or in ``between()``, e.g. an executor's spin, when the runner also
@@ -225,7 +225,7 @@ def supervise(children: Sequence[Child], main: Child, time_limit: float, interru
             time.sleep(poll)
         else:
             between()
-        errors += watch_cpu(children, cpu_limit)
+        errors += watch_cpu(children, cpu_limit, window=2.0)
         if main.proc.poll() is not None:
             return errors
         if interruption is not None and interruption.signal:
