@@ -47,7 +47,7 @@ import numpy as np
 
 from dual_space_controller.core.params import ParamSpec, ParamTable, write_param_file
 from dual_space_controller.core.state_vector import StateLayout
-from dual_space_controller.ros import realtime
+from dual_space_controller.ros import polling, realtime
 from dual_space_controller.tools import graph, harness
 from dual_space_controller.tools.scenario import Scenario, load_scenario
 
@@ -517,7 +517,7 @@ class Graph:
                 break
             slice_end = time.monotonic() + min(0.05, left)
             while time.monotonic() < slice_end:
-                self.executor.spin_once(timeout_sec=max(0.0, min(0.02, slice_end - time.monotonic())))
+                polling.spin_once(self.executor, max(0.0, min(0.02, slice_end - time.monotonic())))
             self._decode(states_only=True)
 
     def spin_until(self, cond: Callable[[], bool], timeout: float) -> bool:
