@@ -21,13 +21,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
-from dual_space_controller.core.camera_model import StackedCameras, camera_from_params
+from dual_space_controller.core.camera_model import AffineCamera, StackedCameras, camera_from_params
 from dual_space_controller.core.errors import ConfigError, MeasurementError
 
 FloatArray = npt.NDArray[np.float64]
@@ -42,11 +41,15 @@ TIME_EPS = 1e-9
 _NOISE_BATCH = 256  # frames of normal samples drawn per refill of the noise buffer
 
 
-@dataclass(frozen=True)
-class Frame:
+def _frozen(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    a.flags.writeable = False
+    return a
+
+
+class Frame(NamedTuple):
     """One PSD frame: ``values`` (2m,) in V, NaN for points not visible; ``visible`` (m,); ``capture_time`` s.
 
-    The arrays are read-only.
+    Immutable; the arrays are read-only. (A NamedTuple: one is built per frame, at up to the control rate.)
     """
 
     capture_time: float
@@ -89,6 +92,10 @@ class PsdCamera:
         # Per point: (h_min, h_max, v_min, v_max) as floats for the per-frame test.
         self._win: tuple[tuple[float, float, float, float], ...] = tuple(
             (float(a), float(b), float(c), float(d)) for a, b, c, d in w.tolist())
+        # affine cameras have no "behind": the per-point depth test is skipped for them
+        self._needs_depth = tuple(not isinstance(c, AffineCamera) for c in cameras.cameras)
+        # the visibility arrays of a single point, shared (read-only)
+        self._vis1 = {v: _frozen(np.array([v], dtype=np.bool_)) for v in (False, True)}
         if not (math.isfinite(frame_rate) and frame_rate > 0.0):
             raise ValueError(f'frame_rate must be > 0 (Hz), got {frame_rate}')
         self.frame_rate = float(frame_rate)  # Hz
@@ -180,13 +187,16 @@ class PsdCamera:
         vis = [False] * self.m
         for i, (h0, h1, v0, v1) in enumerate(self._win):
             xh, xv = vals[2 * i], vals[2 * i + 1]
-            vis[i] = h0 <= xh <= h1 and v0 <= xv <= v1 and self.cameras.cameras[i].in_front(r)
+            vis[i] = h0 <= xh <= h1 and v0 <= xv <= v1 and (not self._needs_depth[i]
+                                                            or self.cameras.cameras[i].in_front(r))
             if not vis[i]:
                 x[2 * i] = x[2 * i + 1] = math.nan
         if self._noise_std > 0.0:
             # drawn for every frame and point, so the stream does not depend on visibility
             noise = self._draw(2 * self.m)
             x += self._noise_std * noise  # NaN + noise stays NaN
+        if self.m == 1:
+            return x, self._vis1[vis[0]]
         return x, np.array(vis, dtype=np.bool_)
 
     def update(self, t: float, r: FloatArray) -> None:

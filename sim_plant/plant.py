@@ -12,6 +12,12 @@ control period (zero-order hold, as a real torque interface does).
 It is the TRUE model; the controller never sees it (it estimates theta). The static ``model`` and the mutable
 ``data`` are kept apart; ``data`` is created once and reused by every call. Deterministic: the same inputs
 give bit-identical states.
+
+Fast path: for a planar arm of two revolute joints about parallel axes along gravity (the SCARA; decided by
+:func:`dual_space_controller.core.planar.planar_geometry`) the forward dynamics and the marker position are
+evaluated in closed form on Python floats (:class:`~dual_space_controller.core.planar.PlanarInertia`; ABA
+costs ~1.8 us per call, four per RK4 step). ``test_plant.py`` holds it against ``pinocchio.aba`` and
+pinocchio's kinematics to 1e-12 over states of real runs; ``fast=False`` forces the general path.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import pinocchio as pin
 
 from dual_space_controller.core.errors import ConfigError, MeasurementError
 from dual_space_controller.core.params import resolve_config_path
+from dual_space_controller.core.planar import PlanarInertia, PlanarKinematics, planar_geometry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -64,7 +71,7 @@ class ScaraPlant:
                  joint_names: Sequence[str] | None = None, torque_limit: npt.ArrayLike | None = None,
                  viscous_friction: npt.ArrayLike | None = None, initial_position: npt.ArrayLike | None = None,
                  initial_velocity: npt.ArrayLike | None = None, control_period: float = 0.001,
-                 integrator_substeps: int = 1) -> None:
+                 integrator_substeps: int = 1, fast: bool = True) -> None:
         """Wrap a pinocchio ``model``; errors raise ConfigError naming the parameter of ``from_params``."""
         self.model = model
         self.data = model.createData()
@@ -123,6 +130,23 @@ class ScaraPlant:
         self.v: FloatArray = self._v0.copy()  # rad/s
         self.t = 0.0  # s
         self.applied_effort: FloatArray = np.zeros(n)  # N m
+        # closed forms of the planar 2R case (None: the general path)
+        geometry = planar_geometry(model, self._ee_id) if fast else None
+        self._planar: PlanarInertia | None = None
+        self._planar_kin: PlanarKinematics | None = None
+        if geometry is not None:
+            self._planar = PlanarInertia.from_model(model, geometry)
+            self._planar_kin = PlanarKinematics(geometry)
+            t1z = float(model.jointPlacements[1].translation[2])
+            t2z = float(model.jointPlacements[2].translation[2])
+            self._marker_z = float(model.frames[self._ee_id].placement.translation[2]) + (t2z + t1z)
+        self._tau_max_floats: tuple[float, ...] = tuple(tau_max.tolist())
+        self._friction_floats: tuple[float, ...] = tuple(b.tolist())
+
+    @property
+    def fast_path(self) -> bool:
+        """Whether the closed-form planar dynamics are in use."""
+        return self._planar is not None
 
     # ----------------------------------------------------------------------------------------------------
     # construction
@@ -140,7 +164,7 @@ class ScaraPlant:
         return cls(model, **kwargs)
 
     @classmethod
-    def from_params(cls, flat: Mapping[str, Any]) -> ScaraPlant:
+    def from_params(cls, flat: Mapping[str, Any], *, fast: bool = True) -> ScaraPlant:
         """Build from the validated flat parameters of ``sim_plant.params.PLANT_PARAMS``."""
         return cls.from_urdf(resolve_config_path(str(flat['urdf_file'])),
                              end_effector_frame=flat['end_effector_frame'],
@@ -150,7 +174,7 @@ class ScaraPlant:
                              initial_position=flat['initial_position'],
                              initial_velocity=flat['initial_velocity'],
                              control_period=flat['control_period'],
-                             integrator_substeps=flat['integrator_substeps'])
+                             integrator_substeps=flat['integrator_substeps'], fast=fast)
 
     def reset(self, q: npt.ArrayLike | None = None, v: npt.ArrayLike | None = None, t: float = 0.0) -> None:
         """Set the state (default: the initial q and v) and the time; zero the applied effort."""
@@ -170,6 +194,10 @@ class ScaraPlant:
         """Forward dynamics q_ddot = M^-1 (tau - B v - C v - g) by ABA (rad/s^2); ``tau`` is not saturated."""
         if self._has_friction:
             tau = tau - self.viscous_friction * v
+        if self._planar is not None:
+            v1, v2 = v.tolist()
+            t1, t2 = tau.tolist()
+            return np.array(self._planar.acceleration(float(q[1]), v1, v2, t1, t2))
         return np.array(pin.aba(self.model, self.data, q, v, tau), dtype=np.float64)
 
     def step(self, tau: FloatArray, dt: float | None = None, substeps: int | None = None) -> None:
@@ -185,9 +213,6 @@ class ScaraPlant:
         """
         if tau.shape != (self.n,):
             raise MeasurementError(f'tau must have shape ({self.n},), got {tau.shape}')
-        tau_sat = np.minimum(np.maximum(tau, self._neg_tau_max), self.torque_limit)
-        if not np.isfinite(tau_sat).all():  # NaN survives minimum/maximum
-            raise MeasurementError(f'tau must be finite, got {tau.tolist()}')
         if dt is None:
             dt = self.control_period
         elif not (math.isfinite(dt) and dt > 0.0):
@@ -195,6 +220,12 @@ class ScaraPlant:
         ns = self.integrator_substeps if substeps is None else substeps
         if ns < 1:
             raise ValueError(f'substeps must be >= 1, got {ns}')
+        if self._planar is not None:
+            self._step_planar(tau, dt, ns)
+            return
+        tau_sat = np.minimum(np.maximum(tau, self._neg_tau_max), self.torque_limit)
+        if not np.isfinite(tau_sat).all():  # NaN survives minimum/maximum
+            raise MeasurementError(f'tau must be finite, got {tau.tolist()}')
         h = dt / ns
         h2 = 0.5 * h
         h6 = h / 6.0
@@ -216,17 +247,58 @@ class ScaraPlant:
         self.t += dt
         self.applied_effort = tau_sat
 
+    def _step_planar(self, tau: FloatArray, dt: float, ns: int) -> None:
+        """:meth:`step` for the planar 2R arm: the same RK4 stages on floats, closed-form dynamics."""
+        L1, L2 = self._tau_max_floats
+        u1, u2 = tau.tolist()
+        s1, s2 = min(max(u1, -L1), L1), min(max(u2, -L2), L2)
+        if not (math.isfinite(s1) and math.isfinite(s2)):  # NaN survives min/max
+            raise MeasurementError(f'tau must be finite, got {tau.tolist()}')
+        h = dt / ns
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        acc = self._planar.acceleration  # type: ignore[union-attr]
+        b1, b2 = self._friction_floats
+        fr = self._has_friction
+        q1, q2 = self.q.tolist()
+        v1, v2 = self.v.tolist()
+        for _ in range(ns):
+            a11, a12 = acc(q2, v1, v2, s1 - b1 * v1, s2 - b2 * v2) if fr else acc(q2, v1, v2, s1, s2)
+            w21, w22 = v1 + h2 * a11, v2 + h2 * a12
+            p2 = q2 + h2 * v2
+            a21, a22 = acc(p2, w21, w22, s1 - b1 * w21, s2 - b2 * w22) if fr else acc(p2, w21, w22, s1, s2)
+            w31, w32 = v1 + h2 * a21, v2 + h2 * a22
+            p3 = q2 + h2 * w22
+            a31, a32 = acc(p3, w31, w32, s1 - b1 * w31, s2 - b2 * w32) if fr else acc(p3, w31, w32, s1, s2)
+            w41, w42 = v1 + h * a31, v2 + h * a32
+            p4 = q2 + h * w32
+            a41, a42 = acc(p4, w41, w42, s1 - b1 * w41, s2 - b2 * w42) if fr else acc(p4, w41, w42, s1, s2)
+            q1 = q1 + h6 * (v1 + 2.0 * (w21 + w31) + w41)
+            q2 = q2 + h6 * (v2 + 2.0 * (w22 + w32) + w42)
+            v1 = v1 + h6 * (a11 + 2.0 * (a21 + a31) + a41)
+            v2 = v2 + h6 * (a12 + 2.0 * (a22 + a32) + a42)
+        self.q = np.array((q1, q2))
+        self.v = np.array((v1, v2))
+        self.t += dt
+        self.applied_effort = np.array((s1, s2))
+
     # ----------------------------------------------------------------------------------------------------
     # kinematics and ground truth
 
     def marker_position_3d(self) -> FloatArray:
         """Position of the end-effector frame in the base frame at the current q (m), shape (3,)."""
+        if self._planar_kin is not None:
+            q1, q2 = self.q.tolist()
+            return np.array((*self._planar_kin.position_floats(q1, q2), self._marker_z))
         pin.forwardKinematics(self.model, self.data, self.q)
         oMf = pin.updateFramePlacement(self.model, self.data, self._ee_id)
         return np.array(oMf.translation, dtype=np.float64)
 
     def marker_position(self) -> FloatArray:
         """Marker position r = h(q) of eq. (1): the x-y position of the end-effector frame (m), shape (2,)."""
+        if self._planar_kin is not None:
+            q1, q2 = self.q.tolist()
+            return np.array(self._planar_kin.position_floats(q1, q2))
         return self.marker_position_3d()[:2]
 
     def true_inertial_parameters(self) -> FloatArray:

@@ -27,6 +27,8 @@ from dual_space_controller.core.regions import (
     u_rate,
 )
 from dual_space_controller.core.trajectory import TrajectoryClock
+from dual_space_controller.tools.offline import run_offline
+from dual_space_controller.tools.scenario import load_scenario
 
 LOWER = np.array([-0.635, 0.625, -0.64, 0.62])
 UPPER = np.array([-0.505, 0.755, -0.50, 0.76])
@@ -38,13 +40,16 @@ EVAL_RTOL = 1e-12
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.floats(-0.70, 0.80), min_size=4, max_size=4),
-       st.lists(st.floats(-0.3, 0.3), min_size=12, max_size=12))
-def test_image_terms_equal_the_reference_formulas(xs, vs):
-    x = np.array([-0.57, 0.69, -0.57, 0.69]) + (np.array(xs) - 0.05) * 0.1
-    x_d = np.array([-0.55, 0.71, -0.58, 0.68])
-    x_d_dot, x_d_ddot, x_dot = np.array(vs[:4]), np.array(vs[4:8]) * 10, np.array(vs[8:])
-    it = image_terms(x, x_d, x_d_dot, x_d_ddot, x_dot, LOWER, UPPER, 20, 2, 0.002, 0.1)
-    geo = image_geometry(x, x_d, LOWER, UPPER)
+       st.lists(st.floats(-0.3, 0.3), min_size=12, max_size=12), st.sampled_from([1, 2]))
+def test_image_terms_equal_the_reference_formulas(xs, vs, m):
+    """m = 2 runs the general loop, m = 1 its unrolled form."""
+    k = 2 * m
+    x = (np.array([-0.57, 0.69, -0.57, 0.69]) + (np.array(xs) - 0.05) * 0.1)[:k]
+    x_d = np.array([-0.55, 0.71, -0.58, 0.68])[:k]
+    x_d_dot, x_d_ddot, x_dot = np.array(vs[:4])[:k], (np.array(vs[4:8]) * 10)[:k], np.array(vs[8:])[:k]
+    lower, upper = LOWER[:k], UPPER[:k]
+    it = image_terms(x, x_d, x_d_dot, x_d_ddot, x_dot, lower, upper, 20, 2, 0.002, 0.1)
+    geo = image_geometry(x, x_d, lower, upper)
     ref = {}
     for N, a, key in ((20, 0.002, 'h'), (2, 0.1, 'l')):
         f, g = region_function(geo, N)
@@ -65,10 +70,11 @@ def test_image_terms_equal_the_reference_formulas(xs, vs):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-0.3, 0.3), min_size=4, max_size=4))
-def test_cartesian_terms_equal_the_reference_formulas(vals):
-    c, w = np.array([0.42, 0.18]), np.array([0.045, 0.045])
-    r, r_dot = c + np.array(vals[:2]) * 0.5, np.array(vals[2:])
+@given(st.lists(st.floats(-0.3, 0.3), min_size=6, max_size=6), st.sampled_from([2, 3]))
+def test_cartesian_terms_equal_the_reference_formulas(vals, p):
+    """p = 3 runs the general loop, p = 2 its unrolled form."""
+    c, w = np.array([0.42, 0.18, 0.1])[:p], np.array([0.045, 0.045, 0.03])[:p]
+    r, r_dot = c + np.array(vals[:p]) * 0.5, np.array(vals[3:3 + p])
     ct = cartesian_terms(r, r_dot, c, w)
     f, g = cartesian_region(r, c, w)
     np.testing.assert_allclose(ct.deps_r, cartesian_region_error(f, g), rtol=EVAL_RTOL)
@@ -102,7 +108,7 @@ QDD_RTOL = 1e-5
 ])
 def test_q_ddot_r_is_the_time_derivative_of_q_dot_r(where, q0, moving):
     ctrl = _controller(**{'trajectory.type': 'ellipse'})
-    cam = ctrl.cfg.camera
+    cam = ctrl.cfg.cameras
     if q0 is None:
         # find q with the end effector inside the Cartesian region (tracking) or just outside it (transition)
         target = np.array([0.42, 0.18]) + (np.array([0.0, 0.0]) if moving else np.array([0.052, 0.0]))
@@ -142,19 +148,21 @@ def _ik(ctrl, target):
 def test_torque_and_adaptation_follow_24_and_25():
     ctrl = _controller()
     q, q_dot = _ik(ctrl, np.array([0.43, 0.19])), np.array([0.1, -0.2])
-    x = ctrl.cfg.camera.project(ctrl.kin.position(q))
+    x = ctrl.cfg.cameras.project(ctrl.kin.position(q))
     st0 = ctrl.initial_state()
     tau, st1, out = ctrl.step(st0, 0.0, q, q_dot, x)
     cfg = ctrl.cfg
+    g = cfg.gains
     _, J_m, _ = ctrl.kin.update(q, q_dot)
-    J_I = cfg.camera.jacobian(out.r)
+    J_I = cfg.cameras.jacobian(out.r)
     xi = out.dxi_h + out.dxi_l
-    expected = (cfg.k_p * cfg.alpha_x * J_m.T @ J_I.T @ xi - cfg.k_p * cfg.alpha_r * J_m.T @ out.deps_r
-                - cfg.K_v * out.s + out.Y_d @ st0.theta_hat)
+    expected = (g.k_p * g.alpha_x * J_m.T @ J_I.T @ xi - g.k_p * g.alpha_r * J_m.T @ out.deps_r
+                - g.K_v * out.s + out.Y_d @ st0.theta_hat)
     np.testing.assert_allclose(tau, expected, rtol=1e-12)
-    np.testing.assert_allclose(st1.theta_hat, st0.theta_hat - cfg.dt * cfg.L_d * (out.Y_d.T @ out.s), rtol=1e-12)
+    np.testing.assert_allclose(st1.theta_hat, st0.theta_hat - cfg.control_period * cfg.adaptation.L_d
+                               * (out.Y_d.T @ out.s), rtol=1e-12)
     # (23): s = q_dot - J_m^+ (J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε)
-    w = np.linalg.solve(J_I, out.x_a_dot) + cfg.alpha_x * J_I.T @ xi - cfg.alpha_r * out.deps_r
+    w = np.linalg.solve(J_I, out.x_a_dot) + g.alpha_x * J_I.T @ xi - g.alpha_r * out.deps_r
     np.testing.assert_allclose(out.s, q_dot - np.linalg.solve(J_m, w), rtol=1e-10)
 
 
@@ -166,8 +174,8 @@ def test_invisible_feature_is_outside_the_image_region_and_freezes_the_clock():
     assert not out.visible and not out.in_image_region and not out.running
     assert not out.dxi_h.any() and not out.dxi_l.any()
     assert st1.clock.tau == 0.0 and st1.clock.t_r is None
-    _, st2, out2 = ctrl.step(st0, 0.0, q, np.zeros(2), ctrl.cfg.camera.project(ctrl.kin.position(q)))
-    assert out2.running and st2.clock.tau == pytest.approx(ctrl.cfg.dt) and st2.clock.t_r == 0.0
+    _, st2, out2 = ctrl.step(st0, 0.0, q, np.zeros(2), ctrl.cfg.cameras.project(ctrl.kin.position(q)))
+    assert out2.running and st2.clock.tau == pytest.approx(ctrl.cfg.control_period) and st2.clock.t_r == 0.0
 
 
 def test_bad_measurements_are_rejected():
@@ -191,16 +199,197 @@ def test_torque_limit_saturates():
        st.floats(0.0, 3.0), st.booleans())
 def test_float_path_equals_the_array_path(dx, dy, v0, v1, tau, visible):
     """The float specialisation (2 joints, one affine camera) computes what the general array path does."""
-    fast, general = _controller(**{'trajectory.type': 'ellipse'}), _controller(**{'trajectory.type': 'ellipse'})
-    assert fast._fast
-    general._fast = False
+    fast, general = _PAIRS['ellipse']
+    assert fast.fast_path and not general.fast_path
     q = _ik(fast, np.array([0.42 + dx, 0.18 + dy]))
     q_dot = np.array([v0, v1])
-    x = fast.cfg.camera.project(fast.kin.position(q)) if visible else np.array([np.nan, np.nan])
+    x = fast.cfg.cameras.project(fast.kin.position(q)) if visible else np.array([np.nan, np.nan])
     st0 = fast.initial_state()
     st0 = type(st0)(theta_hat=st0.theta_hat, clock=TrajectoryClock(tau, 0.0))
     _, s_fast, o_fast = fast.step(st0, 0.0, q, q_dot, x)
     _, s_gen, o_gen = general.step(st0, 0.0, q, q_dot, x)
-    for name in ('tau', 'q_dot_r', 'q_ddot_r', 's', 'theta_dot'):
-        np.testing.assert_allclose(getattr(o_fast, name), getattr(o_gen, name), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(s_fast.theta_hat, s_gen.theta_hat, rtol=1e-14)
+    _assert_outputs_equal(o_fast, o_gen, s_fast, s_gen)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The fast path against the general one (and pinocchio) over states of real runs
+
+# Both paths evaluate the same expressions, in closed form or through pinocchio's algorithms: they agree to
+# rounding, amplified by the high-order region terms (|∂²f/∂Δx²| up to ~1e5) in q_ddot_r and the torque.
+# 1e-12 relative to each quantity's scale (at least 1) is the issue's figure and leaves three orders of
+# magnitude above the differences measured (a few 1e-15).
+FAST_TOL = 1e-12
+VECTOR_FIELDS = ('tau', 'tau_raw', 'r', 'x_d', 'x_d_dot', 'x_a_dot', 'dxi_h', 'dxi_l', 'deps_r', 'f_h', 's',
+                 'q_dot_r', 'q_ddot_r', 'Y_d', 'theta_dot', 'x_used')
+SCALAR_FIELDS = ('P_c', 'P_r', 'V_hat', 'image_error', 'damping')
+FLAG_FIELDS = ('phase', 'visible', 'in_image_region', 'running', 'theta_held')
+
+
+# In the damped zone of the singularity guard (never entered by the real runs above) B = J_m J_m^T + λ² I is
+# ill-conditioned: just below σ_0 = 0.02 m, λ is still ~0 and cond(B) ~ (0.65 / 0.02)² ~ 1e3. q_ddot_r holds
+# the inverse twice, so the two closed forms (and pinocchio's J_m against the planar one) differ by rounding
+# amplified by up to cond(B)² ~ 1e6, i.e. ~1e-10 relative (measured up to 3e-11); 1e-9 there.
+GUARD_TOL = 1e-9
+
+#: (fast, general) controllers per trajectory: the step is a function of its arguments, so one pair serves
+#: every example.
+_PAIRS = {name: (DualSpaceController(build_config({'trajectory.type': name})),
+                 DualSpaceController(build_config({'trajectory.type': name}), fast=False))
+          for name in ('line', 'ellipse')}
+
+
+def _close(a, b, what, tol=FAST_TOL):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    finite = np.abs(b[np.isfinite(b)])
+    scale = max(1.0, float(finite.max(initial=0.0)))
+    np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale, err_msg=what)
+
+
+def _assert_outputs_equal(o_fast, o_gen, s_fast, s_gen, where='', tol=FAST_TOL):
+    for name in VECTOR_FIELDS + SCALAR_FIELDS:
+        _close(getattr(o_fast, name), getattr(o_gen, name), f'{name} {where}', tol)
+    for name in FLAG_FIELDS:
+        assert getattr(o_fast, name) == getattr(o_gen, name), f'{name} {where}'
+    _close(s_fast.theta_hat, s_gen.theta_hat, f'theta_hat {where}', tol)
+    assert s_fast.clock == s_gen.clock and s_fast.t_v == s_gen.t_v
+
+
+@pytest.fixture(scope='module')
+def run_states():
+    """(scenario, controller parameters, [(k, state before step k, t, q, q_dot, x, x_stamp)]) of real runs.
+
+    Each scenario runs 6 s in the offline loop (reaching, transition, tracking); the controller is then
+    replayed on the recorded inputs to get the state before each step; every 40th step is kept, plus the
+    steps around the phase changes.
+    """
+    out = []
+    for name in ('line', 'ellipse'):
+        scn = load_scenario(name)
+        tb = run_offline(scn, 6.0).table
+        ctrl = DualSpaceController(build_config(scn.controller))
+        state = ctrl.initial_state()
+        q = np.column_stack([tb['q1'], tb['q2']])
+        v = np.column_stack([tb['dq1'], tb['dq2']])
+        x = np.column_stack([tb['x_meas_h'], tb['x_meas_v']])
+        changes = set(np.flatnonzero(np.diff(tb['phase'])).tolist())
+        keep = set(range(0, len(tb['t']), 40)) | {k + d for k in changes for d in (-1, 0, 1, 2)}
+        states = []
+        for k, t in enumerate(tb['t'].tolist()):
+            if k in keep:
+                states.append((k, state, t, q[k], v[k], x[k], t))
+            _, state, out_k = ctrl.step(state, t, q[k], v[k], x[k], t)
+            np.testing.assert_array_equal(out_k.tau, [tb['tau1'][k], tb['tau2'][k]])   # the run's own commands
+        out.append((name, dict(scn.controller), states))
+    return out
+
+
+def test_fast_path_equals_the_general_path_over_states_of_real_runs(run_states):
+    """Fast (closed-form kinematics and regressor, float law) and general (pinocchio, numpy) steps agree."""
+    for name, params, states in run_states:
+        fast = DualSpaceController(build_config(params))
+        general = DualSpaceController(build_config(params), fast=False)
+        assert fast.fast_path and not general.fast_path
+        phases = set()
+        for k, state, t, q, v, x, stamp in states:
+            _, s_fast, o_fast = fast.step(state, t, q, v, x, stamp)
+            _, s_gen, o_gen = general.step(state, t, q, v, x, stamp)
+            _assert_outputs_equal(o_fast, o_gen, s_fast, s_gen, f'{name} step {k}')
+            phases.add(int(o_fast.phase))
+        assert phases == {0, 1, 2}, f'{name}: the sample must cover reaching, transition and tracking'
+
+
+def test_fast_models_equal_pinocchio_over_states_of_real_runs(run_states):
+    """Closed-form kinematics, regressor and kinetic-energy row against pinocchio's at the same states."""
+    from dual_space_controller.core.models import GeneralModel, PinocchioDynamics
+
+    for _name, params, states in run_states:
+        ctrl = DualSpaceController(build_config(params))
+        general, pdyn = GeneralModel(ctrl.kin, ctrl.cfg.cameras), PinocchioDynamics(ctrl.reg)
+        rng = np.random.default_rng(0)
+        for _k, state, _t, q, v, _x, _s in states:
+            ql, vl = q.tolist(), v.tolist()
+            a, b = ctrl.model.evaluate(ql, vl), general.evaluate(ql, vl)
+            for f in ('r', 'r_dot', 'J_m', 'J_m_dot', 'J_I', 'J_I_pinv', 'x_dot', 'sigma'):
+                _close(np.reshape(getattr(a, f), np.shape(getattr(b, f))), getattr(b, f), f)
+            from dual_space_controller.core.laws import Reference
+            ref = Reference(*(rng.uniform(-3, 3, 2).tolist() for _ in range(4)))
+            theta = state.theta_hat.tolist()
+            Ya, ta = ctrl.dyn.torque(ql, vl, ref, theta, [8.0, 3.0])
+            Yb, tb_ = pdyn.torque(ql, vl, ref, theta, [8.0, 3.0])
+            _close(ctrl.dyn.matrix(Ya), pdyn.matrix(Yb), 'Y_d')
+            _close(ta, tb_, 'tau')
+            _close(ctrl.dyn.theta_rate(Ya, ref.s, [0.5, 0.2, 0.1]), pdyn.theta_rate(Yb, ref.s, [0.5, 0.2, 0.1]),
+                   'theta_dot')
+            _close(ctrl.dyn.kinetic(ql, ref.s, theta), pdyn.kinetic(ql, ref.s, theta), 'kinetic')
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(1e-6, 0.02), st.floats(-1.0, 1.0), st.floats(-0.5, 0.5), st.floats(-1.0, 1.0),
+       st.booleans())
+def test_fast_path_equals_the_general_path_under_the_singularity_guard(q2, q1, v0, v1, visible):
+    """Near the stretched arm (q2 -> 0) the damped inverse is used; the float law's closed form agrees."""
+    fast, general = _PAIRS['line']
+    q, q_dot = np.array([q1, q2]), np.array([v0, v1])
+    x = fast.cfg.cameras.project(fast.kin.position(q)) if visible else np.array([np.nan, np.nan])
+    st0 = fast.initial_state()
+    _, s_fast, o_fast = fast.step(st0, 0.0, q, q_dot, x)
+    _, s_gen, o_gen = general.step(st0, 0.0, q, q_dot, x)
+    assert o_fast.damping > 0.0
+    _assert_outputs_equal(o_fast, o_gen, s_fast, s_gen, tol=GUARD_TOL)
+
+
+@pytest.mark.parametrize('over, fast', [
+    ({}, True),
+    ({'controller_type': 'image_only'}, True),
+    ({'controller_type': 'cartesian_only'}, False),      # the baseline law reads arrays
+    ({'camera.model': ['pinhole']}, False),              # J_I depends on r
+    ({'adaptation.parameterization': 'base', 'adaptation.theta_hat0': [],
+      'adaptation.L_d': [0.5]}, True),                    # float law, pinocchio regressor
+])
+def test_the_fast_path_is_chosen_automatically(over, fast):
+    ctrl = _controller(**over)
+    assert ctrl.fast_path == fast
+    planar = over.get('adaptation.parameterization', 'planar_2link') == 'planar_2link'
+    assert (type(ctrl.dyn).__name__ == 'Planar2LinkDynamics') == planar
+
+
+def test_the_three_joint_arm_takes_the_general_path():
+    scn = load_scenario('planar3')
+    ctrl = DualSpaceController(build_config(scn.controller))
+    assert not ctrl.fast_path and type(ctrl.dyn).__name__ == 'PinocchioDynamics'
+    res = run_offline(scn, 0.5)
+    assert np.all(np.isfinite(res.table['tau1']))
+
+
+def test_step_is_a_function_of_its_arguments():
+    """The same state and inputs give the same outputs, whatever ran in between (the history included)."""
+    ctrl = _controller(latency_compensation=True)
+    q0 = _ik(ctrl, np.array([0.43, 0.19]))
+    state = ctrl.initial_state()
+    for k in range(30):    # build an encoder history
+        q = q0 + 1e-3 * k
+        _, state, _ = ctrl.step(state, k * 1e-3, q, np.full(2, 1.0), ctrl.cfg.cameras.project(ctrl.kin.position(q)),
+                                k * 1e-3)
+    x = ctrl.cfg.cameras.project(ctrl.kin.position(q0))
+    args = (state, 0.03, q0 + 0.03, np.full(2, 1.0), x, 0.015)
+    tau1, st1, o1 = ctrl.step(*args)
+    for k in range(5):     # unrelated steps from another state
+        ctrl.step(ctrl.initial_state(), k * 1e-3, q0, np.zeros(2), x, k * 1e-3)
+    tau2, st2, o2 = ctrl.step(*args)
+    np.testing.assert_array_equal(tau1, tau2)
+    np.testing.assert_array_equal(o1.q_ddot_r, o2.q_ddot_r)
+    np.testing.assert_array_equal(st1.theta_hat, st2.theta_hat)
+    assert st1.clock == st2.clock and st1.history == st2.history and st1.steps == st2.steps
+    assert len(st1.history.t) == 31 and not np.array_equal(o1.x_used, x), 'the measurement was compensated'
+
+
+def test_config_view_is_named_like_the_parameters():
+    cfg = build_config({'gains.k_p': 40.0, 'adaptation.L_d': [0.3], 'image_region.N_h': 22,
+                        'cartesian_tracking.lambda': 7.0})
+    assert cfg.gains.k_p == 40.0 and cfg.adaptation.L_d.tolist() == [0.3] and cfg.image_region.N_h == 22
+    assert cfg.cartesian_tracking.lambda_ == 7.0 and cfg.control_period == 0.001
+    assert cfg.image_region.lower.tolist() == [-0.635, 0.625] and cfg.n_theta == 3 and cfg.p == 2
+    with pytest.raises(ValueError):
+        cfg.gains.K_v[0] = 1.0          # frozen, arrays included
+    with pytest.raises(AttributeError):
+        cfg.gains.k_p = 1.0             # type: ignore[misc]

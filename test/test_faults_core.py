@@ -36,7 +36,7 @@ def test_stale_measurement_counts_as_not_visible():
     ctrl = DualSpaceController(build_config({'image_timeout': 0.05}))
     st = ctrl.initial_state()
     q = np.array([0.49, 1.78])
-    x = ctrl.cfg.camera.project(ctrl.kin.position(q))
+    x = ctrl.cfg.cameras.project(ctrl.kin.position(q))
     _, _, fresh = ctrl.step(st, 1.0, q, np.zeros(2), x, x_stamp=0.97)
     _, _, stale = ctrl.step(st, 1.0, q, np.zeros(2), x, x_stamp=0.9)
     assert fresh.visible and not stale.visible
@@ -96,7 +96,7 @@ def test_theta_projection_onto_a_box():
     q, q_dot = np.array([0.3, 1.2]), np.array([2.0, -3.0])
     for k in range(200):
         _, st, _ = ctrl.step(st, k * 1e-3, q, q_dot, np.array([np.nan, np.nan]))
-        assert np.all(st.theta_hat >= cfg.theta_min) and np.all(st.theta_hat <= cfg.theta_max)
+        assert np.all(st.theta_hat >= cfg.adaptation.theta_min) and np.all(st.theta_hat <= cfg.adaptation.theta_max)
 
 
 def test_theta_update_that_would_make_the_inertia_indefinite_is_held():
@@ -114,7 +114,7 @@ def test_theta_update_that_would_make_the_inertia_indefinite_is_held():
 
 
 @pytest.mark.parametrize('over, name', [
-    ({'adaptation.theta_hat0': [0.1, 0.2, 0.1]}, 'adaptation.theta_hat0'),          # indefinite M
+    ({'adaptation.theta_hat0': [0.1, 0.2, 0.1]}, 'adaptation.theta_hat0'),          # indefinite M, held
     ({'adaptation.theta_min': [0.3, 0.0, 0.0]}, 'adaptation.theta_hat0'),           # theta_hat0 outside
     ({'adaptation.theta_min': [0.1, 0.0]}, 'adaptation.theta_min'),
     ({'adaptation.theta_min': [0.3, 0.1, 0.1], 'adaptation.theta_max': [0.2, 0.2, 0.2]}, 'adaptation.theta_min'),
@@ -123,3 +123,56 @@ def test_inconsistent_estimates_are_refused(over, name):
     with pytest.raises(ConfigError) as e:
         DualSpaceController(build_config(over))
     assert e.value.name == name
+
+
+INDEFINITE = [0.1, 0.2, 0.1]     # θ2 (θ1 - θ2) = -0.02 < θ3²: M(θ_hat, q) indefinite for every q
+
+
+def test_indefinite_initial_inertia_is_refused_while_it_is_kept_positive():
+    with pytest.raises(ConfigError) as e:
+        build_config({'adaptation.theta_hat0': INDEFINITE, 'adaptation.keep_inertia_positive': True})
+    assert e.value.name == 'adaptation.theta_hat0' and 'keep_inertia_positive is true' in str(e.value)
+
+
+def test_indefinite_initial_inertia_is_accepted_with_a_warning_without_the_hold():
+    """The law (23)-(25) needs the true M positive, not M(θ_hat): with the hold off such a θ_hat0 runs."""
+    from dual_space_controller.core.errors import ConfigWarning
+
+    cfg = build_config({'adaptation.theta_hat0': INDEFINITE, 'adaptation.keep_inertia_positive': False})
+    assert len(cfg.warnings) == 1 and "'adaptation.theta_hat0'" in cfg.warnings[0]
+    with pytest.warns(ConfigWarning, match='indefinite'):
+        ctrl = DualSpaceController(cfg)
+    st = ctrl.initial_state()
+    np.testing.assert_array_equal(st.theta_hat, INDEFINITE)
+    assert not planar_inertia_positive(st.theta_hat)
+    for k in range(50):
+        tau, st, out = ctrl.step(st, k * 1e-3, np.array([0.3, 1.2]), np.array([1.0, -1.0]), np.array([np.nan, np.nan]))
+        assert np.all(np.isfinite(tau)) and not out.theta_held
+    # a run-time switch of the hold on is refused by the same rule (θ_hat0 is part of the configuration)
+    with pytest.raises(ConfigError, match='keep_inertia_positive'):
+        cfg.with_updates({'adaptation.keep_inertia_positive': True})
+
+
+@pytest.mark.parametrize('name, value, rule', [
+    ('gains.k_p', 1e9, '<= 1000'),
+    ('gains.alpha_x', 1e6, '<= 10'),
+    ('adaptation.L_d', [1e9, 0.5, 0.5], '<= 1000'),
+    ('gains.K_v', [1e-12, 3.0], '>= 0.001'),
+    ('torque_limit', [1e300, 10.0], '<= 10000'),
+    ('gains.alpha_r', 1.0, '<= 0.01'),
+])
+def test_absurd_gains_are_refused_with_the_rule(name, value, rule):
+    with pytest.raises(ConfigError) as e:
+        build_config({name: value})
+    assert e.value.name == name and rule in str(e.value)
+
+
+def test_controller_torque_limit_never_exceeds_the_urdf_effort_limits():
+    build_config({'torque_limit': [20.0, 10.0]})          # the URDF's own limits: accepted
+    with pytest.raises(ConfigError) as e:
+        build_config({'torque_limit': [20.0, 10.5]})
+    msg = str(e.value)
+    assert e.value.name == 'torque_limit' and '[20.0, 10.5]' in msg and '[20.0, 10.0]' in msg and 'scara.urdf' in msg
+    # also at run time (the on-set callback builds the configuration with with_updates)
+    with pytest.raises(ConfigError, match='effort limits'):
+        build_config({}).with_updates({'torque_limit': [25.0, 5.0]})

@@ -20,7 +20,7 @@ def test_static_markers_show_regions_and_paths_in_both_frames():
     assert by_ns['fov'].header.frame_id == BASE_FRAME and by_ns['image_region'].header.frame_id == IMAGE_FRAME
     assert all(m.type == Marker.LINE_STRIP and len(m.points) > 4 for m in back.markers)
     # the field of view drawn on the plane maps back onto the image region's boundary
-    cam = cfg.camera.cameras[0]
+    cam = cfg.cameras.cameras[0]
     for p in by_ns['fov'].points[::7]:
         x = cam.project(np.array([p.x, p.y]))
         on_edge = np.isclose(x[0], [-0.635, -0.505], atol=1e-9).any() or np.isclose(x[1], [0.625, 0.755],

@@ -90,7 +90,7 @@ def test_sweep_3x3_grid_writes_a_loadable_best_parameter_file(tmp_path):
     assert set(best) == {'gains.k_p', 'gains.alpha_x'}
     assert best['gains.k_p'] == float(rows[0]['p:gains.k_p'])
     cfg = build_config(load_scenario('line', [out / 'best.yaml']).controller)
-    assert cfg.k_p == best['gains.k_p'] and cfg.alpha_x == pytest.approx(best['gains.alpha_x'])
+    assert cfg.gains.k_p == best['gains.k_p'] and cfg.gains.alpha_x == pytest.approx(best['gains.alpha_x'])
     json.dumps(best)
 
 

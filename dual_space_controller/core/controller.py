@@ -1,8 +1,9 @@
 """The dual task-space adaptive controller: sliding vector (23), torque (24), adaptation (25), V (28).
 
 One control step takes the measured joint state (q, q_dot), the measured image features x (V; NaN for a point
-the camera does not see) and the controller state (θ_hat, trajectory clock), and returns the torque, the new
-state and diagnostics. No middleware, no I/O: the same object runs in the offline loop and in the ROS node.
+the camera does not see) and the controller state (θ_hat, trajectory clock, encoder history), and returns the
+torque, the new state and diagnostics. No middleware, no I/O: the same object runs in the offline loop and in
+the ROS node, and ``step(state, ...)`` depends only on its arguments and the configuration.
 
 With ``ξ = Δξ_h + Δξ_l`` (16)-(17), ``ε = Δε_r`` (21), ``x_a_dot`` the reference vector and the controller's
 own models J_m(q) (kinematics) and J_I(r) (camera calibration):
@@ -14,42 +15,46 @@ own models J_m(q) (kinematics) and J_I(r) (camera calibration):
     θ_hat'   = -L_d Y_d^T s                                                 (25)
 
 The adaptation (25) is integrated with the explicit Euler rule over one control period.
+
+Seams (chosen once per configuration, :meth:`DualSpaceController.set_config`): the controller's models
+(:mod:`.models`: general pinocchio/numpy, or the planar arm with an affine camera on floats), the reference
+law (:mod:`.laws`: the paper's law on arrays or on floats, or the cartesian_only baseline) and the regressor
+(pinocchio's, or the planar_2link set in closed form). The step itself is written once.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
+import warnings
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.core.camera_model import AffineCamera
-from dual_space_controller.core.config import ControllerConfig
-from dual_space_controller.core.errors import ConfigError, MeasurementError
-from dual_space_controller.core.kinematics import (
-    ArmKinematics,
-    damped_right_pinv,
-    damped_right_pinv_rate,
-    damping,
-    left_pinv,
-    left_pinv_rate,
-    load_urdf_model,
-    right_pinv,
-    right_pinv_rate,
-    scale_link_lengths,
-    smallest_singular_value,
+from dual_space_controller.core.config import ControllerConfig, planar_inertia_positive
+from dual_space_controller.core.errors import ConfigError, ConfigWarning, MeasurementError
+from dual_space_controller.core.kinematics import ArmKinematics, damping, load_urdf_model, scale_link_lengths
+from dual_space_controller.core.laws import (
+    CartesianTrackingLaw,
+    DualSpaceLaw,
+    DualSpaceLaw2x2,
+    Reference,
+    ReferenceLaw,
+    RegionTerms,
 )
+from dual_space_controller.core.models import AdaptiveDynamics, Kin, TaskModel, select_models
 from dual_space_controller.core.params import resolve_config_path
 from dual_space_controller.core.regions import cartesian_terms, image_terms
 from dual_space_controller.core.regressor import Regressor
 from dual_space_controller.core.trajectory import TrajectoryClock
 
 Array = NDArray[np.float64]
+
+__all__ = ['ControllerState', 'DualSpaceController', 'EncoderHistory', 'Phase', 'StepOutput', 'lyapunov',
+           'planar_inertia_positive']
 
 
 class Phase(IntEnum):
@@ -60,21 +65,53 @@ class Phase(IntEnum):
     TRACKING = 2     #: inside both: Δε_r = 0, the trajectory clock runs, vision-only tracking
 
 
-@dataclass(frozen=True)
-class ControllerState:
-    """What the controller carries from one step to the next."""
+class EncoderHistory(NamedTuple):
+    """Recent end-effector positions from the controller's kinematics, for latency compensation (immutable).
+
+    ``t`` (s) increasing, ``r`` the positions h(q(t)) (m).
+    """
+
+    t: tuple[float, ...] = ()
+    r: tuple[tuple[float, ...], ...] = ()
+
+    def record(self, t: float, r: list[float], length: float) -> EncoderHistory:
+        """This history with (t, r) appended and entries older than ``t - length`` dropped."""
+        i = bisect.bisect_left(self.t, t - length)
+        return EncoderHistory((*self.t[i:], t), (*self.r[i:], tuple(r)))
+
+    def at(self, t: float) -> tuple[float, ...] | None:
+        """R at time ``t`` by linear interpolation; None outside the history (or with fewer than 2 entries)."""
+        ts = self.t
+        if len(ts) < 2 or not ts[0] <= t <= ts[-1]:
+            return None
+        i = bisect.bisect_left(ts, t)
+        if i == 0:
+            return self.r[0]
+        t0, t1 = ts[i - 1], ts[i]
+        a = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+        r0, r1 = self.r[i - 1], self.r[i]
+        return tuple(p + a * (q - p) for p, q in zip(r0, r1, strict=True))
+
+
+class ControllerState(NamedTuple):
+    """Everything the controller carries from one step to the next (immutable).
+
+    A NamedTuple: one is built every control period, and a frozen dataclass costs three times as much.
+    """
 
     theta_hat: Array
     clock: TrajectoryClock
     t_v: float | None = None     #: first time the feature was inside the image region (s)
     steps: int = 0
+    history: EncoderHistory = EncoderHistory()   #: only recorded with latency_compensation
 
 
 @dataclass(slots=True)
 class StepOutput:
     """Everything one step computed (for the command, diagnostics and tests); treat as read-only.
 
-    Not frozen: a frozen dataclass of 27 fields costs ~4 us to build, a tenth of a control step.
+    Not frozen: a frozen dataclass of 27 fields costs ~4 us to build, a tenth of a control step. The fields
+    and their order are the layout of the published controller state: do not reorder.
     """
 
     tau: Array          #: commanded torque (N m), after the optional limit
@@ -105,184 +142,104 @@ class StepOutput:
     x_used: Array | None = None  #: the measurement after the timeout and latency handling
 
 
-class DualSpaceController:
-    """The paper's controller with its own kinematic model, camera calibration and dynamic estimates."""
+def _read_only(a: Array) -> Array:
+    a.flags.writeable = False
+    return a
+
+
+class _Constants:
+    """The floats of one configuration that the step reads (rebuilt by set_config)."""
 
     def __init__(self, cfg: ControllerConfig) -> None:
-        v = cfg.values
-        model = load_urdf_model(resolve_config_path(v['urdf_file']), v['joint_names'])
-        if v['kinematic_scale'] != 1.0:
-            scale_link_lengths(model, float(v['kinematic_scale']))
-        self.kin = ArmKinematics(model, v['end_effector_frame'])
-        self.reg = Regressor(model, v['adaptation.parameterization'])
-        if cfg.theta_hat0.shape[0] == 0:     # from the controller URDF's inertials (its nominal model)
-            pi = np.concatenate([model.inertias[j].toDynamicParameters() for j in range(1, model.njoints)])
-            self._theta0 = self.reg.base_from_inertial(pi) * float(v['adaptation.initial_scale'])
-        elif self.reg.size != cfg.theta_hat0.shape[0]:
-            raise ConfigError('adaptation.theta_hat0', v['adaptation.theta_hat0'],
-                              f'must have {self.reg.size} values for parameterization '
-                              f"{v['adaptation.parameterization']}")
-        else:
-            self._theta0 = cfg.theta_hat0.copy()
+        ir, cr, ad = cfg.image_region, cfg.cartesian_region, cfg.adaptation
+        self.m2 = 2 * cfg.m
+        self.lower: tuple[float, ...] = tuple(ir.lower.tolist())
+        self.upper: tuple[float, ...] = tuple(ir.upper.tolist())
+        self.N_h, self.N_l, self.a_h, self.a_l = ir.N_h, ir.N_l, ir.a_h, ir.a_l
+        self.r_c: tuple[float, ...] = tuple(cr.center.tolist())
+        self.r_w: tuple[float, ...] = tuple(cr.half_width.tolist())
+        self.k_pa_x = cfg.gains.k_p * cfg.gains.alpha_x
+        self.k_pa_r = cfg.gains.k_p * cfg.gains.alpha_r
+        self.P_c_plateau = self.k_pa_x * 0.5 * cfg.m * (ir.a_h + ir.a_l)   # P_c with every f_h, f_l >= 0
+        self.K_v: list[float] = cfg.gains.K_v.tolist()
+        L_d = ad.L_d.tolist()
+        self.L_d: list[float] = L_d * cfg.n_theta if len(L_d) == 1 else L_d
+        self.adapt = ad.enabled
+        self.tau_max: list[float] | None = None if cfg.torque_limit is None else cfg.torque_limit.tolist()
+        self.theta_min: list[float] | None = None if ad.theta_min is None else ad.theta_min.tolist()
+        self.theta_max: list[float] | None = None if ad.theta_max is None else ad.theta_max.tolist()
+        self.hold = ad.keep_inertia_positive and ad.parameterization == 'planar_2link'
+        self.sigma0 = cfg.singularity.sigma_threshold
+        self.lambda_max = cfg.singularity.damping_max
+        self.dt = cfg.control_period
+        self.image_timeout = cfg.image_timeout
+        self.latency_comp = cfg.latency_compensation
+        self.history = cfg.encoder_history
+        self.nan_x: list[float] = [math.nan] * self.m2
+        self.nan_x_arr = _read_only(np.full(self.m2, math.nan))
+        self.zero_x: list[float] = [0.0] * self.m2
+        self.zero_x_arr = _read_only(np.zeros(self.m2))
+        self.zero_p: list[float] = [0.0] * cfg.p
+        self.zero_p_arr = _read_only(np.zeros(cfg.p))
+        self.inf_m: list[float] = [math.inf] * cfg.m
+        self.inf_m_arr = _read_only(np.full(cfg.m, math.inf))
+        self.zero_theta_arr = _read_only(np.zeros(cfg.n_theta))
+
+
+class DualSpaceController:
+    """The paper's controller with its own kinematic model, camera calibration and dynamic estimates.
+
+    ``fast=False`` forces the general models and law (the tests compare both paths).
+    """
+
+    def __init__(self, cfg: ControllerConfig, *, fast: bool = True) -> None:
+        model = load_urdf_model(resolve_config_path(cfg.urdf_file), cfg.joint_names)
+        if cfg.kinematic_scale != 1.0:
+            scale_link_lengths(model, cfg.kinematic_scale)
+        self.kin = ArmKinematics(model, cfg.end_effector_frame)
+        self.reg = Regressor(model, cfg.adaptation.parameterization)
         self.n_theta = self.reg.size     #: size of θ_hat in the chosen parameterization
-        for name, box in (('adaptation.theta_min', cfg.theta_min), ('adaptation.theta_max', cfg.theta_max)):
-            if box is not None and box.shape[0] != self.n_theta:
-                raise ConfigError(name, v[name], f'must be empty or have {self.n_theta} values')
-        if cfg.theta_min is not None and cfg.theta_max is not None and np.any(cfg.theta_min > cfg.theta_max):
-            raise ConfigError('adaptation.theta_min', v['adaptation.theta_min'], 'must not exceed adaptation.theta_max')
-        if (cfg.theta_min is not None and np.any(self._theta0 < cfg.theta_min)) or \
-                (cfg.theta_max is not None and np.any(self._theta0 > cfg.theta_max)):
-            raise ConfigError('adaptation.theta_hat0', self._theta0.tolist(),
-                              'must lie inside [adaptation.theta_min, adaptation.theta_max]')
-        self._planar = v['adaptation.parameterization'] == 'planar_2link'
-        if self._planar and not planar_inertia_positive(self._theta0):
-            raise ConfigError('adaptation.theta_hat0', self._theta0.tolist(),
-                              'gives an indefinite inertia M(theta) for some q: needs θ2 > 0 and θ2 (θ1 - θ2) > θ3²')
-        self._hist_t: deque[float] = deque()
-        self._hist_r: deque[Array] = deque()
-        if cfg.L_d.shape[0] not in (1, self.reg.size):
-            raise ConfigError('adaptation.L_d', v['adaptation.L_d'],
-                              f'must have one value or {self.reg.size} (the size of theta_hat)')
-        if self.kin.p > cfg.n:
-            raise ConfigError('joint_names', v['joint_names'], f'need n >= p = {self.kin.p} joints')
+        self._allow_fast = fast
+        for text in cfg.warnings:
+            warnings.warn(text, ConfigWarning, stacklevel=2)
         self.cfg = cfg
-        self._square = self.kin.p == cfg.n
-        self._cache(cfg)
+        self._configure(cfg)
 
-    def _cache(self, cfg: ControllerConfig) -> None:
-        """Constants of one configuration (recomputed when the configuration changes)."""
-        self._lower = tuple(cfg.lower.tolist())
-        self._upper = tuple(cfg.upper.tolist())
-        self._r_c = tuple(cfg.r_c.tolist())
-        self._r_w = tuple(cfg.r_w.tolist())
-        self._zero_x = np.zeros(2 * cfg.m)
-        self._nan_x = np.full(2 * cfg.m, np.nan)
-        self._zero_p = np.zeros(self.kin.p)
-        self._inf_m = np.full(cfg.m, np.inf)
-        # (J_I, J_I^T, J_I^+) when every camera is affine (J_I constant, J_I_dot = 0), else None
-        self._J_I_const: tuple[Array, Array, Array] | None = None
-        if all(isinstance(c, AffineCamera) for c in cfg.camera.cameras):
-            J_I = np.array(cfg.camera.jacobian(cfg.r_c))
-            self._J_I_const = (J_I, J_I.T.copy(), left_pinv(J_I))
-        # The default world's case (2 joints, planar r, one affine camera) runs the sliding-vector algebra on
-        # Python floats: numpy's ~1 us per call on 2-vectors was a third of the step. Both paths are tested
-        # to agree (test_core.py::test_float_path_equals_the_array_path).
-        self._fast = self._J_I_const is not None and cfg.n == 2 and self.kin.p == 2 and cfg.m == 1
-        if self._J_I_const is not None and cfg.m == 1:
-            J_I, _, J_I_pinv = self._J_I_const
-            self._J_I_floats = tuple(J_I.ravel().tolist())
-            self._J_I_pinv_floats = tuple(J_I_pinv.ravel().tolist())
-        self._gain_floats = (cfg.alpha_x, cfg.alpha_r, cfg.k_p, *cfg.K_v.tolist())
-
-    def _cartesian_tracking(self, J_m: Array, J_m_dot: Array, q_dot: Array, r: Array, r_dot: Array, x_d: Array,
-                            x_d_dot: Array, x_d_ddot: Array, lam: float) -> tuple[Array, Array, Array, Array]:
-        """Baseline: Slotine-Li adaptive tracking in Cartesian space (Slotine & Li 1987, task-space form).
-
-        The desired image trajectory is mapped into the plane through the controller's camera calibration,
-        ``r_d = h_I^-1(x_d)``, ``r_d_dot = J_I^+ x_d_dot``, ``r_d_ddot = J_I^+ (x_d_ddot - J_I_dot r_d_dot)``;
-        then ``q_dot_r = J_m^+ (r_d_dot - λ e)``, ``e = r - r_d``, and ``τ = -K_c J_m^T e - K_v s + Y_d θ_hat``.
-        A calibration error moves r_d, so this law converges to the wrong image point.
-        """
-        cfg = self.cfg
-        cam = cfg.camera
-        r_d = cam.inverse(x_d)
-        J_I = cam.jacobian(r_d)
-        J_I_pinv = left_pinv(J_I)
-        r_d_dot = J_I_pinv @ x_d_dot
-        r_d_ddot = J_I_pinv @ (x_d_ddot - cam.jacobian_dot(r_d, r_d_dot) @ r_d_dot)
-        e, e_dot = r - r_d, r_dot - r_d_dot
-        w = r_d_dot - cfg.lam * e
-        w_dot = r_d_ddot - cfg.lam * e_dot
-        J_m_pinv, J_m_pinv_rate = self._task_inverse(J_m, J_m_dot, lam)
-        q_dot_r = J_m_pinv @ w
-        q_ddot_r = J_m_pinv_rate @ w + J_m_pinv @ w_dot
-        return q_dot_r, q_ddot_r, q_dot - q_dot_r, -cfg.k_c * (J_m.T @ e)
-
-    def _task_inverse(self, J_m: Array, J_m_dot: Array, lam: float) -> tuple[Array, Array]:
-        """``J_m^+`` and ``d/dt J_m^+``: exact (right) pseudo-inverse, or damped by ``lam`` near a singularity.
-
-        In the damped zone the rate is taken at constant λ (λ changes slowly with σ_min there); the
-        paper's analysis assumes a non-singular J_m, so this zone is a safety net, not part of the proof.
-        """
-        if lam > 0.0:
-            J_pinv, B_inv = damped_right_pinv(J_m, lam)
-            return J_pinv, damped_right_pinv_rate(J_m, J_m_dot, B_inv)
-        J_pinv = right_pinv(J_m)
-        if self._square:   # d/dt J^-1 = -J^-1 J_dot J^-1
-            return J_pinv, -J_pinv @ J_m_dot @ J_pinv
-        return J_pinv, right_pinv_rate(J_m, J_m_dot, J_pinv)
-
-    def _age_and_latency(self, t: float, r: Array, x: Array, x_stamp: float) -> Array:
-        """Stale measurements -> not visible; latency compensation from the encoder history."""
-        cfg = self.cfg
-        age = t - x_stamp
-        if cfg.image_timeout > 0.0 and age > cfg.image_timeout + 1e-12:
-            stale: Array = self._nan_x
-            return stale
-        if not cfg.latency_comp:
-            return x
-        ht, hr = self._hist_t, self._hist_r
-        ht.append(t)
-        hr.append(r)
-        while ht and ht[0] < t - cfg.history:
-            ht.popleft()
-            hr.popleft()
-        if age <= 0.0 or len(ht) < 2 or x_stamp < ht[0]:
-            return x
-        # r at the capture time by linear interpolation in the history
-        i = bisect.bisect_left(ht, x_stamp)
-        if i == 0:
-            r_cap = hr[0]
+    def _configure(self, cfg: ControllerConfig) -> None:
+        """Choose the seams and cache the constants of one configuration."""
+        g = cfg.gains
+        if cfg.controller_type == 'cartesian_only':
+            law: ReferenceLaw = CartesianTrackingLaw(cfg.cameras, cfg.cartesian_tracking.lambda_,
+                                                     cfg.cartesian_tracking.stiffness)
         else:
-            t0, t1 = ht[i - 1], ht[i]
-            a = 0.0 if t1 == t0 else (x_stamp - t0) / (t1 - t0)
-            r_cap = hr[i - 1] + a * (hr[i] - hr[i - 1])
-        J_I = self._J_I_const[0] if self._J_I_const is not None else cfg.camera.jacobian(r)
-        out: Array = x + J_I @ (r - r_cap)
-        return out
+            law = DualSpaceLaw(g.k_p, g.alpha_x, g.alpha_r, use_cartesian=cfg.controller_type == 'dual_space')
+        model, dyn = select_models(self.kin, self.reg, cfg.cameras,
+                                   general_law=cfg.controller_type == 'cartesian_only', fast=self._allow_fast)
+        if model.floats:
+            law = DualSpaceLaw2x2(g.k_p, g.alpha_x, g.alpha_r, use_cartesian=law.uses_cartesian_region)
+        self.model: TaskModel = model
+        self.law: ReferenceLaw = law
+        self.dyn: AdaptiveDynamics = dyn
+        self._c = _Constants(cfg)
 
-    def _sliding_2x2(self, J_m: Array, J_m_dot: Array, q_dot: Array, xi: Array, xi_dot: Array, x_a_dot: Array,
-                     x_a_ddot: Array, eps: Array, eps_dot: Array) -> tuple[Array, Array, Array, Array]:
-        """(23) and q_ddot_r for n = p = 2m = 2 on floats: returns q_dot_r, q_ddot_r, s and k_p J_m^T (...)."""
-        ax, ar, kp = self._gain_floats[:3]
-        j00, j01, j10, j11 = J_m.ravel().tolist()
-        d00, d01, d10, d11 = J_m_dot.ravel().tolist()
-        i00, i01, i10, i11 = self._J_I_floats
-        p00, p01, p10, p11 = self._J_I_pinv_floats
-        v0, v1 = q_dot.tolist()
-        g0, g1 = xi.tolist()
-        gd0, gd1 = xi_dot.tolist()
-        a0, a1 = x_a_dot.tolist()
-        aa0, aa1 = x_a_ddot.tolist()
-        e0, e1 = eps.tolist()
-        ed0, ed1 = eps_dot.tolist()
-        f0 = ax * (i00 * g0 + i10 * g1) - ar * e0          # α_x J_I^T ξ - α_r ε
-        f1 = ax * (i01 * g0 + i11 * g1) - ar * e1
-        w0 = p00 * a0 + p01 * a1 + f0
-        w1 = p10 * a0 + p11 * a1 + f1
-        wd0 = p00 * aa0 + p01 * aa1 + ax * (i00 * gd0 + i10 * gd1) - ar * ed0
-        wd1 = p10 * aa0 + p11 * aa1 + ax * (i01 * gd0 + i11 * gd1) - ar * ed1
-        det = j00 * j11 - j01 * j10
-        qr0 = (j11 * w0 - j01 * w1) / det
-        qr1 = (j00 * w1 - j10 * w0) / det
-        b0 = wd0 - (d00 * qr0 + d01 * qr1)                 # w_dot - J_m_dot q_dot_r
-        b1 = wd1 - (d10 * qr0 + d11 * qr1)
-        return (np.array((qr0, qr1)), np.array(((j11 * b0 - j01 * b1) / det, (j00 * b1 - j10 * b0) / det)),
-                np.array((v0 - qr0, v1 - qr1)), np.array((kp * (j00 * f0 + j10 * f1), kp * (j01 * f0 + j11 * f1))))
+    @property
+    def fast_path(self) -> bool:
+        """Whether the float models and law are in use (the default world's case)."""
+        return self.model.floats
 
     def set_config(self, cfg: ControllerConfig) -> None:
         """Apply a new configuration (gains); call between steps, at the top of a cycle."""
-        if cfg.values['adaptation.parameterization'] != self.cfg.values['adaptation.parameterization']:
-            raise ConfigError('adaptation.parameterization', cfg.values['adaptation.parameterization'],
+        if cfg.adaptation.parameterization != self.cfg.adaptation.parameterization:
+            raise ConfigError('adaptation.parameterization', cfg.adaptation.parameterization,
                               'is structural and cannot change at run time')
         self.cfg = cfg
-        self._cache(cfg)
+        self._configure(cfg)
 
     def initial_state(self) -> ControllerState:
-        """θ_hat = θ_hat0, clock at zero."""
-        self._hist_t.clear()
-        self._hist_r.clear()
-        return ControllerState(theta_hat=self._theta0.copy(), clock=TrajectoryClock())
+        """θ_hat = θ_hat0, clock at zero, empty encoder history."""
+        return ControllerState(theta_hat=np.array(self.cfg.initial_theta_hat), clock=TrajectoryClock())
+
+    # -- the step -------------------------------------------------------------------------------------------
 
     def step(self, state: ControllerState, t: float, q: Array, q_dot: Array, x: Array,
              x_stamp: float | None = None) -> tuple[Array, ControllerState, StepOutput]:
@@ -292,144 +249,119 @@ class DualSpaceController:
         treated as not visible (holding an old image point is dangerous), and with ``latency_compensation``
         it is moved to the present, ``x += J_I (h(q_now) - h(q_capture))``, from the encoder history.
         """
-        cfg = self.cfg
-        if q.shape != (cfg.n,) or q_dot.shape != (cfg.n,):
-            raise MeasurementError(f'q and q_dot must have shape ({cfg.n},), got {q.shape} and {q_dot.shape}')
-        if x.shape != (2 * cfg.m,):
-            raise MeasurementError(f'x must have shape ({2 * cfg.m},), got {x.shape}')
-        r, J_m, J_m_dot = self.kin.update(q, q_dot)
-        if x_stamp is not None:
-            x = self._age_and_latency(t, r, x, x_stamp)
-        fast = self._fast
-        if fast:   # n = p = 2, one affine camera: the 2x2 algebra on floats (see _cache)
-            j00, j01, j10, j11 = J_m.ravel().tolist()
-            v0, v1 = q_dot.tolist()
-            r_dot: Any = [j00 * v0 + j01 * v1, j10 * v0 + j11 * v1]
-            tr = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11
-            det = j00 * j11 - j01 * j10
-            sigma = math.sqrt(max(0.0, 0.5 * (tr - math.sqrt(max(0.0, tr * tr - 4.0 * det * det)))))
-        else:
-            r_dot = J_m @ q_dot
-            sigma = smallest_singular_value(J_m)
-        lam = damping(sigma, cfg.sigma0, cfg.lambda_max)   # singularity guard: 0 away from singularities
-        fast = fast and lam == 0.0
+        c = self._c
+        n = self.cfg.n
+        if q.shape != (n,) or q_dot.shape != (n,):
+            raise MeasurementError(f'q and q_dot must have shape ({n},), got {q.shape} and {q_dot.shape}')
+        if x.shape != (c.m2,):
+            raise MeasurementError(f'x must have shape ({c.m2},), got {x.shape}')
+        ql, qdl, theta = q.tolist(), q_dot.tolist(), state.theta_hat.tolist()
+        kin = self.model.evaluate(ql, qdl)                        # the controller's models (1)-(3)
+        lam = damping(kin.sigma, c.sigma0, c.lambda_max)          # singularity guard: 0 away from singularities
+        history = state.history.record(t, kin.r, c.history) if c.latency_comp else state.history
+        x_used, xl = self._measurement(t, kin, x, x_stamp, history)
+        rt = self._regions(kin, xl, state.clock.tau)                              # (8)-(22)
+        ref = self.law.reference(kin, lam, qdl, rt)                               # (23)
+        Y, tau_raw, tau = self._torque(ql, qdl, ref, theta)                       # (24)
+        theta_dot, theta_new, held = self._adapt(Y, ref.s, state.theta_hat, theta)   # (25)
 
-        # Cartesian region (18)-(21)
-        if cfg.use_cartesian:
-            ct = cartesian_terms(r, r_dot, self._r_c, self._r_w)
-            eps, eps_dot, in_cartesian = ct.deps_r, ct.deps_r_dot, ct.inside
-            P_r = cfg.k_p * cfg.alpha_r * ct.potential
-        else:
-            eps = eps_dot = self._zero_p
-            P_r = 0.0
-            in_cartesian = True
+        new_state = ControllerState(theta_new, state.clock.advance(t, c.dt, rt.running),
+                                    state.t_v if state.t_v is not None or not rt.in_image else t,
+                                    state.steps + 1, history)
+        V_hat = self.dyn.kinetic(ql, ref.s, theta) + rt.P_c + rt.P_r
+        phase = (Phase.TRACKING if rt.in_cartesian else Phase.TRANSITION) if rt.in_image else Phase.REACHING
+        tau_arr = np.array(tau)
+        zx = c.zero_x
+        out = StepOutput(
+            tau_arr, tau_arr if tau is tau_raw else np.array(tau_raw), phase, rt.visible, rt.in_image, rt.running,
+            np.array(kin.r), np.array(rt.x_d), c.zero_x_arr if rt.x_d_dot is zx else np.array(rt.x_d_dot),
+            c.zero_x_arr if rt.x_a_dot is zx else np.array(rt.x_a_dot),
+            c.zero_x_arr if rt.dxi_h is zx else np.array(rt.dxi_h),
+            c.zero_x_arr if rt.dxi_l is zx else np.array(rt.dxi_l),
+            c.zero_p_arr if rt.eps is c.zero_p else np.array(rt.eps),
+            c.inf_m_arr if rt.f_h is c.inf_m else np.array(rt.f_h),
+            np.array(ref.s), np.array(ref.q_dot_r), np.array(ref.q_ddot_r), self.dyn.matrix(Y), theta_dot,
+            rt.P_c, rt.P_r, V_hat, rt.image_error, lam, held, x_used)
+        return tau_arr, new_state, out
 
-        # Desired trajectory and its clock (22): frozen outside the Cartesian region or without vision.
-        xl = x.tolist()
+    def _regions(self, kin: Kin, xl: list[float], tau: float) -> RegionTerms:
+        """Cartesian region (18)-(21), the desired trajectory and its clock (22), image region (8)-(17)."""
+        c = self._c
+        law = self.law
+        if law.uses_cartesian_region:
+            ct = cartesian_terms(kin.r, kin.r_dot, c.r_c, c.r_w)
+            eps, eps_dot, in_cartesian, P_r = ct.deps_r, ct.deps_r_dot, ct.inside, c.k_pa_r * ct.potential
+        else:
+            eps, eps_dot, in_cartesian, P_r = c.zero_p, c.zero_p, True, 0.0
         visible = all(map(math.isfinite, xl))
-        # (the cartesian_only baseline has no reaching phase: its trajectory runs from t = 0)
-        running = (in_cartesian and visible) or cfg.controller_type == 'cartesian_only'
-        x_d, x_d_dot, x_d_ddot = cfg.trajectory.evaluate(state.clock.tau)
-        if not running:
-            x_d_dot = x_d_ddot = self._zero_x
+        running = (in_cartesian and visible) or law.clock_always_runs
+        x_d, x_d_dot, x_d_ddot = self.cfg.desired_trajectory.evaluate_lists(tau)
+        if not running:   # frozen outside the Cartesian region or without vision
+            x_d_dot = x_d_ddot = c.zero_x
+        if not visible:   # outside the image region: region errors zero, P_c at its plateau
+            z = c.zero_x
+            return RegionTerms(x_d, x_d_dot, x_d_ddot, z, z, z, z, eps, eps_dot, z, z, c.inf_m, c.P_c_plateau, P_r,
+                               False, False, in_cartesian, running, math.nan)
+        it = image_terms(xl, x_d, x_d_dot, x_d_ddot, kin.x_dot, c.lower, c.upper, c.N_h, c.N_l, c.a_h, c.a_l)
+        return RegionTerms(x_d, x_d_dot, x_d_ddot, it.xi, it.xi_dot, it.x_a_dot, it.x_a_ddot, eps, eps_dot,
+                           it.dxi_h, it.dxi_l, it.f_h, c.k_pa_x * it.potential, P_r, True, it.inside, in_cartesian,
+                           running, math.dist(xl, x_d))
 
-        # The controller's camera model at its own r: constant for affine cameras (cached).
-        J_I_dot: Array | None = None
-        if self._J_I_const is not None:
-            J_I, J_I_T, J_I_pinv = self._J_I_const
-        else:
-            J_I = cfg.camera.jacobian(r)
-            J_I_T = J_I.T
-            J_I_pinv = left_pinv(J_I)
-            J_I_dot = cfg.camera.jacobian_dot(r, np.asarray(r_dot))
-        if fast:
-            i00, i01, i10, i11 = self._J_I_floats
-            x_dot: Any = [i00 * r_dot[0] + i01 * r_dot[1], i10 * r_dot[0] + i11 * r_dot[1]]
-        else:
-            x_dot = J_I @ r_dot
+    def _measurement(self, t: float, kin: Kin, x: Array, x_stamp: float | None, history: EncoderHistory
+                     ) -> tuple[Array, list[float]]:
+        """Stale measurements -> not visible; latency compensation from the encoder history."""
+        c = self._c
+        if x_stamp is None:
+            return x, x.tolist()
+        age = t - x_stamp
+        if c.image_timeout > 0.0 and age > c.image_timeout + 1e-12:
+            return c.nan_x_arr, c.nan_x
+        if not c.latency_comp or age <= 0.0:
+            return x, x.tolist()
+        r_cap = history.at(x_stamp)
+        if r_cap is None:
+            return x, x.tolist()
+        dr = np.array([a - b for a, b in zip(kin.r, r_cap, strict=True)])
+        J_I = np.reshape(kin.J_I, (c.m2, len(dr))) if self.model.floats else kin.J_I
+        out: Array = x + J_I @ dr
+        return out, out.tolist()
 
-        # Image region (8)-(17) and the reference vector
-        if visible:
-            it = image_terms(x, x_d, x_d_dot, x_d_ddot, x_dot, self._lower, self._upper,
-                             cfg.N_h, cfg.N_l, cfg.a_h, cfg.a_l)
-            dxi_h, dxi_l, xi, xi_dot, x_a_dot, x_a_ddot, f_h = it[:7]
-            P_c = cfg.k_p * cfg.alpha_x * it.potential
-            in_image = it.inside
-            image_error = math.sqrt(sum((a - b) ** 2 for a, b in zip(xl, x_d.tolist(), strict=True)))
-        else:
-            # Not visible: treated as outside the image region (region errors zero; P at its plateau).
-            f_h = self._inf_m
-            dxi_h = dxi_l = xi = xi_dot = x_a_dot = x_a_ddot = self._zero_x
-            P_c = cfg.k_p * cfg.alpha_x * 0.5 * cfg.m * (cfg.a_h + cfg.a_l)
-            in_image = False
-            image_error = float('nan')
+    def _torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float]
+                ) -> tuple[Any, list[float], list[float]]:
+        """(24): ``τ = force - K_v s + Y_d θ_hat``, then the optional limit; returns (Y_d, τ_raw, τ)."""
+        c = self._c
+        Y, tau_raw = self.dyn.torque(q, q_dot, ref, theta, c.K_v)
+        if c.tau_max is None:
+            return Y, tau_raw, tau_raw
+        return Y, tau_raw, [min(max(v, -lim), lim) for v, lim in zip(tau_raw, c.tau_max, strict=True)]
 
-        # Sliding vector (23) and its analytic derivative:
-        #   w = J_I^+ x_a_dot + α_x J_I^T ξ - α_r ε,  q_dot_r = J_m^+ w,  q_ddot_r = d/dt(J_m^+) w + J_m^+ w_dot
-        if cfg.controller_type == 'cartesian_only':
-            q_dot_r, q_ddot_r, s, force = self._cartesian_tracking(J_m, J_m_dot, q_dot, r, np.asarray(r_dot),
-                                                                   x_d, x_d_dot, x_d_ddot, lam)
-        elif fast:
-            q_dot_r, q_ddot_r, s, force = self._sliding_2x2(J_m, J_m_dot, q_dot, xi, xi_dot, x_a_dot, x_a_ddot,
-                                                            eps, eps_dot)
-        else:
-            img_force = cfg.alpha_x * (J_I_T @ xi)         # α_x J_I^T ξ (m/s; also the torque's spring)
-            task_force = img_force - cfg.alpha_r * eps     # α_x J_I^T ξ - α_r Δε_r
-            w = J_I_pinv @ x_a_dot + task_force
-            w_dot = J_I_pinv @ x_a_ddot + cfg.alpha_x * (J_I_T @ xi_dot) - cfg.alpha_r * eps_dot
-            if J_I_dot is not None:
-                w_dot = w_dot + left_pinv_rate(J_I, J_I_dot, J_I_pinv) @ x_a_dot + cfg.alpha_x * (J_I_dot.T @ xi)
-            J_m_pinv, J_m_pinv_rate = self._task_inverse(J_m, J_m_dot, lam)
-            q_dot_r = J_m_pinv @ w
-            q_ddot_r = J_m_pinv_rate @ w + J_m_pinv @ w_dot
-            s = q_dot - q_dot_r
-            force = cfg.k_p * (J_m.T @ task_force)         # k_p J_m^T (α_x J_I^T ξ - α_r ε) of (24)
-
-        # Torque (24) and adaptation (25)
-        Y = self.reg.slotine_li(q, q_dot, q_dot_r, q_ddot_r)
-        theta_hat = state.theta_hat
-        tau_raw = force - cfg.K_v * s + Y @ theta_hat
-        tau = tau_raw if cfg.torque_limit is None else np.clip(tau_raw, -cfg.torque_limit, cfg.torque_limit)
-        theta_dot = -cfg.L_d * (Y.T @ s) if cfg.adapt else np.zeros_like(theta_hat)
-        V_hat = float(self.reg.kinetic_energy_row(q, s) @ theta_hat) + P_c + P_r
-
-        if in_image:
-            phase = Phase.TRACKING if in_cartesian else Phase.TRANSITION
-        else:
-            phase = Phase.REACHING
-        theta_new = theta_hat + cfg.dt * theta_dot
-        if cfg.theta_min is not None or cfg.theta_max is not None:
-            theta_new = np.clip(theta_new, cfg.theta_min, cfg.theta_max)   # projection onto the box
-        theta_held = cfg.keep_pd and self._planar and not planar_inertia_positive(theta_new)
-        if theta_held:
-            theta_new = theta_hat
-        new_state = ControllerState(
-            theta_hat=theta_new,
-            clock=state.clock.advance(t, cfg.dt, running),
-            t_v=state.t_v if state.t_v is not None or not in_image else t,
-            steps=state.steps + 1,
-        )
-        out = StepOutput(tau=tau, tau_raw=tau_raw, phase=phase, visible=visible, in_image_region=in_image,
-                         running=running, r=r, x_d=x_d, x_d_dot=x_d_dot, x_a_dot=x_a_dot, dxi_h=dxi_h,
-                         dxi_l=dxi_l, deps_r=eps, f_h=f_h, s=s, q_dot_r=q_dot_r, q_ddot_r=q_ddot_r, Y_d=Y,
-                         theta_dot=theta_dot, P_c=P_c, P_r=P_r, V_hat=V_hat, image_error=image_error,
-                         damping=lam, theta_held=theta_held, x_used=x)
-        return tau, new_state, out
-
-
-def planar_inertia_positive(theta: Array) -> bool:
-    """Whether the planar 2-link ``M(θ, q)`` is positive definite for every q.
-
-    ``M = [[θ1 + 2θ3 c, θ2 + θ3 c], [θ2 + θ3 c, θ2]]`` with c = cos q2; its determinant is
-    ``θ2 (θ1 - θ2) - θ3² c²``, so: ``θ2 > 0`` and ``θ2 (θ1 - θ2) > θ3²``.
-    """
-    t1, t2, t3 = (float(x) for x in theta)
-    return t2 > 0.0 and t2 * (t1 - t2) > t3 * t3
+    def _adapt(self, Y: Any, s: list[float], theta_hat: Array, theta: list[float]) -> tuple[Array, Array, bool]:
+        """(25) by explicit Euler, the box projection and the positive-inertia hold; (θ_dot, θ_new, held)."""
+        c = self._c
+        if not c.adapt:
+            return c.zero_theta_arr, theta_hat, False
+        theta_dot = self.dyn.theta_rate(Y, s, c.L_d)
+        dt = c.dt
+        new = [th + dt * td for th, td in zip(theta, theta_dot, strict=True)]
+        if c.theta_min is not None:     # projection onto the box (coordinate clipping; L_d diagonal)
+            new = [max(v, lo) for v, lo in zip(new, c.theta_min, strict=True)]
+        if c.theta_max is not None:
+            new = [min(v, hi) for v, hi in zip(new, c.theta_max, strict=True)]
+        held = c.hold and not planar_inertia_positive(new)
+        return np.array(theta_dot), theta_hat if held else np.array(new), held
 
 
 def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:
     """Lyapunov-like function (28): ``1/2 s^T M s + P_c + P_r + 1/2 Δθ^T L_d^-1 Δθ`` (L_d diagonal).
 
-    ``kinetic`` is ``1/2 s^T M(q) s`` (the kinetic energy of the arm at velocity s, J).
+    ``kinetic`` is ``1/2 s^T M(q) s`` (the kinetic energy of the arm at velocity s, J); ``L_d`` has one value
+    or one per parameter.
     """
-    return float(kinetic + P_c + P_r + 0.5 * float(dtheta @ (dtheta / L_d)))
+    d = dtheta.tolist()
+    ls = L_d.tolist()
+    if len(ls) == 1:
+        ls = ls * len(d)
+    quad = 0.0
+    for di, li in zip(d, ls, strict=True):
+        quad += di * (di / li)
+    return float(kinetic + P_c + P_r + 0.5 * quad)

@@ -20,3 +20,7 @@ class ConfigError(DscError, ValueError):
 
 class MeasurementError(DscError, ValueError):
     """A measurement has the wrong shape or non-finite values where finite ones are required."""
+
+
+class ConfigWarning(UserWarning):
+    """A parameter is accepted but worth saying (the message names it and why it is accepted)."""

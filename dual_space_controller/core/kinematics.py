@@ -94,12 +94,27 @@ def right_pinv(J: Array) -> Array:
     return J.T @ np.linalg.inv(J @ J.T)
 
 
+def sigma_min_2x2(j00: float, j01: float, j10: float, j11: float) -> float:
+    """σ_min of a 2 x 2 matrix: ``|det J| / σ_max`` with ``σ_max² = (t + sqrt(t² - 4 det²)) / 2``, t = ||J||_F².
+
+    (Not ``(t - sqrt(t² - 4 det²)) / 2``, which cancels catastrophically near a singular J.)
+    """
+    det = j00 * j11 - j01 * j10
+    tr = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11
+    smax = math.sqrt(0.5 * (tr + math.sqrt(max(0.0, tr * tr - 4.0 * det * det))))
+    return abs(det) / smax if smax > 0.0 else 0.0
+
+
 def smallest_singular_value(J: Array) -> float:
-    """σ_min of a p x n task Jacobian (p <= n); for 2 x n in closed form from ``J J^T``."""
+    """σ_min of a p x n task Jacobian (p <= n); for 2 x n in closed form (see :func:`sigma_min_2x2`)."""
+    if J.shape == (2, 2):
+        a, b, c, d = J.ravel().tolist()
+        return sigma_min_2x2(a, b, c, d)
     if J.shape[0] == 2:
-        (a, b), (_, c) = (J @ J.T).tolist()
+        (a, b), (_, c) = (J @ J.T).tolist()        # J J^T = [[a, b], [b, c]]: σ² are its eigenvalues
         tr, det = a + c, a * c - b * b
-        return math.sqrt(max(0.0, 0.5 * (tr - math.sqrt(max(0.0, tr * tr - 4.0 * det)))))
+        lmax = 0.5 * (tr + math.sqrt(max(0.0, tr * tr - 4.0 * det)))
+        return math.sqrt(max(0.0, det) / lmax) if lmax > 0.0 else 0.0
     return float(np.linalg.svd(J, compute_uv=False)[-1])
 
 

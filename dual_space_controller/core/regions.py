@@ -146,34 +146,50 @@ def cartesian_region_error_rate(f: Array, grad: Array, r_dot: Array, half_width:
 # ---------------------------------------------------------------------------------------------------------
 # The control step's evaluator: the same equations on Python floats, one pass over the 2m coordinates.
 # For m = 1 this is about ten times faster than the array functions above (numpy's per-call overhead of
-# ~1 us dominates 2-vectors); the tests check that both agree.
+# ~1 us dominates 2-vectors); the tests check that both agree. Inputs are sequences of floats (arrays are
+# converted); outputs are lists.
+
+Floats = Sequence[float] | Array
+
+
+def _floats(v: Floats) -> list[float]:
+    if type(v) is list:
+        return v
+    if isinstance(v, np.ndarray):
+        out: list[float] = v.tolist()
+        return out
+    return list(v)
 
 
 class ImageTerms(NamedTuple):
     """Image-side quantities of one control step (V-based; see the module docstring)."""
 
-    dxi_h: Array      #: (16)
-    dxi_l: Array      #: (17)
-    xi: Array         #: Δξ_h + Δξ_l
-    xi_dot: Array     #: d/dt (Δξ_h + Δξ_l)
-    x_a_dot: Array    #: reference vector
-    x_a_ddot: Array   #: its time derivative
-    f_h: Array        #: (m,) high-order region function per point
-    potential: float  #: Σ_i P_hi + P_li of (11) without k_p α_x
-    inside: bool      #: every point inside its high-order region (f_h < 0)
+    dxi_h: list[float]      #: (16)
+    dxi_l: list[float]      #: (17)
+    xi: list[float]         #: Δξ_h + Δξ_l
+    xi_dot: list[float]     #: d/dt (Δξ_h + Δξ_l)
+    x_a_dot: list[float]    #: reference vector
+    x_a_ddot: list[float]   #: its time derivative
+    f_h: list[float]        #: (m,) high-order region function per point
+    potential: float        #: Σ_i P_hi + P_li of (11) without k_p α_x
+    inside: bool            #: every point inside its high-order region (f_h < 0)
 
 
-def image_terms(x: Array, x_d: Array, x_d_dot: Array, x_d_ddot: Array, x_dot: Array | Sequence[float],
+def image_terms(x: Floats, x_d: Floats, x_d_dot: Floats, x_d_ddot: Floats, x_dot: Floats,
                 lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
                 ) -> ImageTerms:
     """(8)-(17), the reference vector and their time derivatives in one pass on floats."""
-    xl, dl, vl, al = x.tolist(), x_d.tolist(), x_d_dot.tolist(), x_d_ddot.tolist()
-    xdl = x_dot.tolist() if isinstance(x_dot, np.ndarray) else x_dot
+    xl, dl, vl, al, xdl = _floats(x), _floats(x_d), _floats(x_d_dot), _floats(x_d_ddot), _floats(x_dot)
     n2 = len(xl)
+    if n2 == 2:
+        return _image_terms_1(xl, dl, vl, al, xdl, lower, upper, N_h, N_l, a_h, a_l)
     dh, dlo, dhd, dld, xa, xaa = [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2, [0.0] * n2
+    xi, xi_dot = [0.0] * n2, [0.0] * n2
     fh_out: list[float] = []
     pot = 0.0
+    inside = True
     gh, gl, ghd, gld = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
+    Nh1, Nl1 = N_h * (N_h - 1), N_l * (N_l - 1)
     for i in range(0, n2, 2):
         fh = fl = fhd = fld = 0.0
         for j in (0, 1):
@@ -192,49 +208,105 @@ def image_terms(x: Array, x_d: Array, x_d_dot: Array, x_d_ddot: Array, x_dot: Ar
             fh += uN1 * u
             fhd += N_h * uN1 * ud
             gh[j] = N_h * uN1 / den
-            ghd[j] = N_h * (N_h - 1) * uN2 * ud / den + N_h * uN1 * vd / den2
+            ghd[j] = Nh1 * uN2 * ud / den + N_h * uN1 * vd / den2
             uN2 = u ** (N_l - 2)
             uN1 = uN2 * u
             fl += uN1 * u
             fld += N_l * uN1 * ud
             gl[j] = N_l * uN1 / den
-            gld[j] = N_l * (N_l - 1) * uN2 * ud / den + N_l * uN1 * vd / den2
+            gld[j] = Nl1 * uN2 * ud / den + N_l * uN1 * vd / den2
         fh -= 1.0
         fl -= 1.0
         mh = fh if fh < 0.0 else 0.0
         ml = fl if fl < 0.0 else 0.0
         fh_out.append(fh)
+        inside = inside and fh < 0.0
         pot += 0.5 * a_h * (1.0 - mh * mh) + 0.5 * a_l * (1.0 - ml * ml)
         for j in (0, 1):
             k = i + j
-            dh[k] = a_h * mh * gh[j]
-            dlo[k] = a_l * ml * gl[j]
-            dhd[k] = a_h * ((fhd * gh[j] if fh < 0.0 else 0.0) + mh * ghd[j])
-            dld[k] = a_l * ((fld * gl[j] if fl < 0.0 else 0.0) + ml * gld[j])
-    xi = [p + q for p, q in zip(dh, dlo, strict=True)]
-    xi_dot = [p + q for p, q in zip(dhd, dld, strict=True)]
-    return ImageTerms(np.array(dh), np.array(dlo), np.array(xi), np.array(xi_dot), np.array(xa), np.array(xaa),
-                      np.array(fh_out), pot, all(f < 0.0 for f in fh_out))
+            h, lo = a_h * mh * gh[j], a_l * ml * gl[j]
+            hd = a_h * ((fhd * gh[j] if fh < 0.0 else 0.0) + mh * ghd[j])
+            ld = a_l * ((fld * gl[j] if fl < 0.0 else 0.0) + ml * gld[j])
+            dh[k], dlo[k], dhd[k], dld[k] = h, lo, hd, ld
+            xi[k], xi_dot[k] = h + lo, hd + ld
+    return ImageTerms(dh, dlo, xi, xi_dot, xa, xaa, fh_out, pot, inside)
+
+
+def _coordinate(x: float, x_d: float, v: float, acc: float, x_dot: float, lower: float, upper: float, N_h: int,
+                N_l: int) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """One coordinate's terms: x_a_dot, x_a_ddot, u^N_h, its rate, ∂f_h/∂Δx and its rate; the same for N_l."""
+    d = x - x_d
+    den = (lower if d <= 0.0 else upper) - x_d
+    u = d / den
+    xa = v * (1.0 - u)
+    ud = (x_dot - xa) / den
+    den2 = den * den
+    uN2 = u ** (N_h - 2)
+    uN1 = uN2 * u
+    lN2 = u ** (N_l - 2)
+    lN1 = lN2 * u
+    return (xa, acc * (1.0 - u) - v * ud,
+            uN1 * u, N_h * uN1 * ud, N_h * uN1 / den, N_h * (N_h - 1) * uN2 * ud / den + N_h * uN1 * v / den2,
+            lN1 * u, N_l * lN1 * ud, N_l * lN1 / den, N_l * (N_l - 1) * lN2 * ud / den + N_l * lN1 * v / den2)
+
+
+def _image_terms_1(xl: list[float], dl: list[float], vl: list[float], al: list[float], xdl: list[float],
+                   lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
+                   ) -> ImageTerms:
+    """:func:`image_terms` for one point (m = 1), unrolled: the same operations in the same order."""
+    xa0, xaa0, ph0, phd0, gh0, ghd0, pl0, pld0, gl0, gld0 = _coordinate(
+        xl[0], dl[0], vl[0], al[0], xdl[0], lower[0], upper[0], N_h, N_l)
+    xa1, xaa1, ph1, phd1, gh1, ghd1, pl1, pld1, gl1, gld1 = _coordinate(
+        xl[1], dl[1], vl[1], al[1], xdl[1], lower[1], upper[1], N_h, N_l)
+    fh = 0.0 + ph0 + ph1 - 1.0
+    fl = 0.0 + pl0 + pl1 - 1.0
+    fhd = 0.0 + phd0 + phd1
+    fld = 0.0 + pld0 + pld1
+    mh = fh if fh < 0.0 else 0.0
+    ml = fl if fl < 0.0 else 0.0
+    pot = 0.0 + (0.5 * a_h * (1.0 - mh * mh) + 0.5 * a_l * (1.0 - ml * ml))
+    h0, h1, l0, l1 = a_h * mh * gh0, a_h * mh * gh1, a_l * ml * gl0, a_l * ml * gl1
+    hd0 = a_h * ((fhd * gh0 if fh < 0.0 else 0.0) + mh * ghd0)
+    hd1 = a_h * ((fhd * gh1 if fh < 0.0 else 0.0) + mh * ghd1)
+    ld0 = a_l * ((fld * gl0 if fl < 0.0 else 0.0) + ml * gld0)
+    ld1 = a_l * ((fld * gl1 if fl < 0.0 else 0.0) + ml * gld1)
+    return ImageTerms([h0, h1], [l0, l1], [h0 + l0, h1 + l1], [hd0 + ld0, hd1 + ld1], [xa0, xa1], [xaa0, xaa1],
+                      [fh], pot, fh < 0.0)
 
 
 class CartesianTerms(NamedTuple):
     """Cartesian-side quantities of one control step."""
 
-    deps_r: Array        #: (21)
-    deps_r_dot: Array    #: its time derivative
-    potential: float     #: (19) without k_p α_r
-    inside: bool         #: Δε_r == 0
+    deps_r: list[float]        #: (21)
+    deps_r_dot: list[float]    #: its time derivative
+    potential: float           #: (19) without k_p α_r
+    inside: bool               #: Δε_r == 0
 
 
-def cartesian_terms(r: Array, r_dot: Array | Sequence[float], center: Sequence[float], half_width: Sequence[float]
+def _cartesian_coordinate(ri: float, vi: float, ci: float, wi: float) -> tuple[float, float, float, bool]:
+    """One coordinate of (18)-(21): Δε_r, its rate, its potential term, outside."""
+    d = ri - ci
+    w2 = wi * wi
+    f = d * d / w2 - 1.0
+    if f > 0.0:
+        g = 2.0 * d / w2
+        return f * g, g * vi * g + f * 2.0 * vi / w2, 0.5 * f * f, True
+    return 0.0, 0.0, 0.0, False
+
+
+def cartesian_terms(r: Floats, r_dot: Floats, center: Sequence[float], half_width: Sequence[float]
                     ) -> CartesianTerms:
     """(18)-(21) and the rate of (21) in one pass on floats."""
+    rl, vl = _floats(r), _floats(r_dot)
+    if len(rl) == 2:   # p = 2, unrolled: the same operations in the same order
+        e0, ed0, p0, out0 = _cartesian_coordinate(rl[0], vl[0], center[0], half_width[0])
+        e1, ed1, p1, out1 = _cartesian_coordinate(rl[1], vl[1], center[1], half_width[1])
+        return CartesianTerms([e0, e1], [ed0, ed1], 0.0 + p0 + p1, not (out0 or out1))
     eps: list[float] = []
     eps_dot: list[float] = []
     pot = 0.0
     outside = False
-    rdl = r_dot.tolist() if isinstance(r_dot, np.ndarray) else r_dot
-    for ri, vi, ci, wi in zip(r.tolist(), rdl, center, half_width, strict=True):
+    for ri, vi, ci, wi in zip(rl, vl, center, half_width, strict=True):
         d = ri - ci
         w2 = wi * wi
         f = d * d / w2 - 1.0
@@ -247,4 +319,4 @@ def cartesian_terms(r: Array, r_dot: Array | Sequence[float], center: Sequence[f
         else:
             eps.append(0.0)
             eps_dot.append(0.0)
-    return CartesianTerms(np.array(eps), np.array(eps_dot), pot, not outside)
+    return CartesianTerms(eps, eps_dot, pot, not outside)

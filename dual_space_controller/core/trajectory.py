@@ -5,19 +5,23 @@ is zero while the end effector is outside the Cartesian region (Δε_r != 0), so
 Δε_r = 0 and starts at t_r, the first time the Cartesian region is reached. The paper's ``t - t_r`` is this
 ``τ`` (if the arm never leaves the region again after t_r they are equal).
 
-All trajectories return ``(x_d, x_d_dot, x_d_ddot)`` (V, V/s, V/s^2), each of length 2m, analytically.
+All trajectories return ``(x_d, x_d_dot, x_d_ddot)`` (V, V/s, V/s^2), each of length 2m, analytically:
+``evaluate`` as arrays, ``evaluate_lists`` as lists of floats (the control step's form; the same numbers).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, field
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+
+
+Lists = tuple[list[float], list[float], list[float]]
 
 
 class Trajectory(Protocol):
@@ -26,6 +30,14 @@ class Trajectory(Protocol):
     def evaluate(self, tau: float) -> tuple[Array, Array, Array]:
         """Desired position, velocity and acceleration at clock time ``tau`` (s)."""
         ...
+
+    def evaluate_lists(self, tau: float) -> Lists:
+        """:meth:`evaluate` as lists of floats."""
+        ...
+
+
+def _arrays(lists: Lists) -> tuple[Array, Array, Array]:
+    return np.array(lists[0]), np.array(lists[1]), np.array(lists[2])
 
 
 def _ramp(k: float, tau: float) -> tuple[float, float, float]:
@@ -42,8 +54,12 @@ class ConstantPoint:
 
     def evaluate(self, tau: float) -> tuple[Array, Array, Array]:
         """``x_d = origin``, zero velocity and acceleration."""
-        z = np.zeros_like(self.origin)
-        return self.origin.copy(), z, z.copy()
+        return _arrays(self.evaluate_lists(tau))
+
+    def evaluate_lists(self, tau: float) -> Lists:
+        """:meth:`evaluate` as lists."""
+        z = [0.0] * self.origin.shape[0]
+        return self.origin.tolist(), z, z.copy()
 
 
 @dataclass(frozen=True)
@@ -58,14 +74,24 @@ class LineTrajectory:
     origin: Array
     velocity: Array
     k: float
+    _vel: tuple[float, ...] = field(init=False, repr=False, compare=False, default=())
+    _pairs: tuple[tuple[float, float], ...] = field(init=False, repr=False, compare=False, default=())
 
     def evaluate(self, tau: float) -> tuple[Array, Array, Array]:
         """Position, velocity and acceleration of the ramped line."""
+        return _arrays(self.evaluate_lists(tau))
+
+    def evaluate_lists(self, tau: float) -> Lists:
+        """:meth:`evaluate` as lists."""
         E, dE, ddE = _ramp(self.k, tau)
         # d/dτ [τ E] = E + τ E',  d²/dτ² [τ E] = 2 E' + τ E''
-        return (self.origin + self.velocity * (tau * E),
-                self.velocity * (E + tau * dE),
-                self.velocity * (2.0 * dE + tau * ddE))
+        a, b, c = tau * E, E + tau * dE, 2.0 * dE + tau * ddE
+        vel = self._vel
+        return [o + v * a for o, v in self._pairs], [v * b for v in vel], [v * c for v in vel]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, '_vel', tuple(self.velocity.tolist()))
+        object.__setattr__(self, '_pairs', tuple(zip(self.origin.tolist(), self.velocity.tolist(), strict=True)))
 
 
 @dataclass(frozen=True)
@@ -82,15 +108,20 @@ class EllipseTrajectory:
     omega: float
     phase: float
     k: float
+    _pairs: tuple[tuple[float, float], ...] = field(init=False, repr=False, compare=False, default=())
 
     def evaluate(self, tau: float) -> tuple[Array, Array, Array]:
         """Position, velocity and acceleration of the ramped ellipse (h: cos, v: sin, for every point)."""
+        return _arrays(self.evaluate_lists(tau))
+
+    def evaluate_lists(self, tau: float) -> Lists:
+        """:meth:`evaluate` as lists."""
         E, dE, ddE = _ramp(self.k, tau)
         w = self.omega
         c, s = math.cos(w * tau + self.phase), math.sin(w * tau + self.phase)
         # per coordinate: g = A trig, g' and g'' (h: cos, v: sin), on floats (2m values)
         pos, vel, acc = [], [], []
-        for k, (ck, ak) in enumerate(zip(self.center.tolist(), self.amplitude.tolist(), strict=True)):
+        for k, (ck, ak) in enumerate(self._pairs):
             if k % 2 == 0:
                 g, g1 = ak * c, -ak * w * s
             else:
@@ -99,12 +130,18 @@ class EllipseTrajectory:
             pos.append(ck + g * E)
             vel.append(g1 * E + g * dE)
             acc.append(g2 * E + 2.0 * g1 * dE + g * ddE)
-        return np.array(pos), np.array(vel), np.array(acc)
+        return pos, vel, acc
+
+    def __post_init__(self) -> None:
+        # (centre, amplitude) per coordinate as floats, once (the step evaluates this every period)
+        object.__setattr__(self, '_pairs', tuple(zip(self.center.tolist(), self.amplitude.tolist(), strict=True)))
 
 
-@dataclass(frozen=True)
-class TrajectoryClock:
-    """State of the clock of (22): ``tau`` (s) advances only while Δε_r = 0; ``t_r`` is the first such time."""
+class TrajectoryClock(NamedTuple):
+    """State of the clock of (22): ``tau`` (s) advances only while Δε_r = 0; ``t_r`` is the first such time.
+
+    Immutable (a NamedTuple: built every control period, three times cheaper than a frozen dataclass).
+    """
 
     tau: float = 0.0
     t_r: float | None = None

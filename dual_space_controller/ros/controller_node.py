@@ -249,7 +249,7 @@ class ControllerNode(Node):
         self.lockstep = self.mode == 'lockstep'
         if self.lockstep:
             self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
-        self.dt_ns = period_ns(cfg.dt)
+        self.dt_ns = period_ns(cfg.control_period)
         self.order = JointOrder(cfg.values['joint_names'])
         self.state = self.core.initial_state()
         self.layout: StateVector | None = None          # fixed at the first step
@@ -400,7 +400,7 @@ class ControllerNode(Node):
     # -- the update step ------------------------------------------------------------------------------------
     def _update(self) -> None:
         if self.lockstep:
-            dt = self.core.cfg.dt
+            dt = self.core.cfg.control_period
             while self._js_queue and self._img_queue:
                 stamp, q, v = self._js_queue.popleft()
                 x, x_ns = self._img_queue.popleft()
@@ -513,7 +513,7 @@ class ControllerNode(Node):
         """Static markers once (transient local); a timer for the path markers (see the module docstring)."""
         period = float(self.values['markers.period'])
         cfg = self.core.cfg
-        self._path_every = 0 if period <= 0.0 else max(1, round(PATH_SAMPLE_PERIOD / cfg.dt))
+        self._path_every = 0 if period <= 0.0 else max(1, round(PATH_SAMPLE_PERIOD / cfg.control_period))
         npts = int(self.values['markers.path_points'])
         self._ee_path: deque[list[float]] = deque(maxlen=npts)
         self._image_path: deque[list[float]] = deque(maxlen=npts)

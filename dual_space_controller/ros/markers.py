@@ -64,19 +64,19 @@ def static_markers(cfg: Any, stamp: Any, horizon_samples: int = 400) -> Any:
 
     from dual_space_controller.core.trajectory import sample
 
-    cam = cfg.camera.cameras[0]
-    lower, upper = cfg.lower[:2].tolist(), cfg.upper[:2].tolist()
+    cam = cfg.cameras.cameras[0]
+    lower, upper = cfg.image_region.lower[:2].tolist(), cfg.image_region.upper[:2].tolist()
     img_rect = _rectangle(lower, upper, 20)
     arr = MarkerArray()
     ms = arr.markers
     ms.append(_marker('image_region', IMAGE_FRAME, stamp, Marker.LINE_STRIP, img_rect, width=0.001))
     ms.append(_marker('fov', BASE_FRAME, stamp, Marker.LINE_STRIP, [cam.inverse(np.array(p)) for p in img_rect],
                       width=0.002))
-    c, w = cfg.r_c, cfg.r_w
+    c, w = cfg.cartesian_region.center, cfg.cartesian_region.half_width
     ms.append(_marker('cartesian_region', BASE_FRAME, stamp, Marker.LINE_STRIP,
                       _rectangle((c - w).tolist(), (c + w).tolist()), width=0.002))
-    horizon = float(cfg.values['trajectory.horizon'])
-    xs = sample(cfg.trajectory, horizon, step=max(horizon / horizon_samples, 1e-3))[:, :2]
+    horizon = cfg.trajectory.horizon
+    xs = sample(cfg.desired_trajectory, horizon, step=max(horizon / horizon_samples, 1e-3))[:, :2]
     ms.append(_marker('desired_image_path', IMAGE_FRAME, stamp, Marker.LINE_STRIP, xs, width=0.0006))
     ms.append(_marker('desired_path', BASE_FRAME, stamp, Marker.LINE_STRIP, [cam.inverse(x) for x in xs],
                       width=0.001))

@@ -362,7 +362,7 @@ def table_from_recording(rec: Recording, mode: str, *, controller_params: Mappin
             theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
         except ValueError:
             pass
-        L_d = ctrl.cfg.L_d
+        L_d = ctrl.cfg.adaptation.L_d
         model, data = plant.model, plant.model.createData()
     cams = None
     if true_camera:

@@ -346,7 +346,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
     except ValueError:
         theta_true = np.full(ctrl.n_theta, np.nan)
     data = plant.model.createData()
-    dt, dt_ns = cfg.dt, period_ns(cfg.dt)
+    dt, dt_ns = cfg.control_period, period_ns(cfg.control_period)
     f = _field_slices(rec.state_names)
     js = {s: (q, v, e) for s, q, v, e in rec.joint_states}
     js_stamps = sorted(js)
@@ -368,7 +368,7 @@ def build_table(rec: Recording, scn: Scenario, mode: str) -> tuple[dict[str, np.
         out = _step_output(f, vec)
         theta_hat = g('theta_hat')
         kinetic = pin.computeKineticEnergy(plant.model, data, q, out.s)
-        V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - theta_true, cfg.L_d)
+        V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - theta_true, cfg.adaptation.L_d)
         t = round(stamp / dt_ns) * dt if mode == 'lockstep' else (stamp - t0) * 1e-9
         rows.append(row_from_step(t, q, v, true_cams.project(r_true), g('x'), r_true, effort, theta_hat, out, V))
     if not rows:

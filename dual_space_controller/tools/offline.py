@@ -60,12 +60,11 @@ def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array
     xt, xm, xd = x_true.tolist(), x_meas.tolist(), out.x_d.tolist()
     for i in range(0, len(xd), 2):
         row += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
-    row += [*r_true.tolist()[:2], *out.r.tolist()[:2], *out.tau.tolist(), *effort.tolist(), *out.s.tolist(),
-            *theta_hat.tolist()]
     eps = out.deps_r.tolist()
-    row += [eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase), float(out.in_image_region),
-            float(not out.deps_r.any()), float(out.running), float(out.visible), out.image_error,
-            float(out.theta_held), out.damping]
+    row += [*r_true.tolist()[:2], *out.r.tolist()[:2], *out.tau.tolist(), *effort.tolist(), *out.s.tolist(),
+            *theta_hat.tolist(), eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase),
+            float(out.in_image_region), float(not any(eps)), float(out.running), float(out.visible),
+            out.image_error, float(out.theta_held), out.damping]
     return row
 
 
@@ -82,15 +81,15 @@ def run_offline(scn: Scenario, duration: float | None = None,
     camera = PsdCamera.from_params(scn.camera)
     ctrl = DualSpaceController(build_config(scn.controller))
     cfg = ctrl.cfg
-    dt = cfg.dt
+    dt = cfg.control_period
     if abs(plant.control_period - dt) > 1e-12:
         raise ConfigError('control_period', plant.control_period,
                           f'the plant and the controller must share one control period (controller: {dt})')
     if camera.m != cfg.m:
-        raise ConfigError('camera.model', scn.controller['camera.model'],
+        raise ConfigError('camera.model', list(cfg.camera.model),
                           f'the controller expects m = {cfg.m} feature points, the camera gives {camera.m}')
     if plant.n != cfg.n:
-        raise ConfigError('joint_names', scn.controller['joint_names'],
+        raise ConfigError('joint_names', list(cfg.joint_names),
                           f'the plant has {plant.n} joints, the controller {cfg.n}')
     try:
         theta_true = ctrl.reg.base_from_inertial(plant.true_inertial_parameters())
@@ -98,10 +97,12 @@ def run_offline(scn: Scenario, duration: float | None = None,
         theta_true = np.full(ctrl.n_theta, np.nan)
     steps = round(T / dt) + 1
     cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
-    data = np.empty((steps, len(cols)))
+    rows: list[list[float]] = []
     nan_x = np.full(2 * cfg.m, np.nan)
-    true_cams = camera.cameras
-    truth_data = plant.model.createData()   # the loop's own pinocchio data for the true V
+    project = camera.cameras.project
+    truth_model, truth_data = plant.model, plant.model.createData()   # the loop's own data for the true V
+    kinetic_energy = pin.computeKineticEnergy
+    L_d = cfg.adaptation.L_d
     state = ctrl.initial_state()
     for k in range(steps):
         t = k * dt
@@ -111,14 +112,15 @@ def run_offline(scn: Scenario, duration: float | None = None,
         frame = camera.latest(t)
         x = nan_x if frame is None else frame.values
         tau, new_state, out = ctrl.step(state, t, q, q_dot, x, None if frame is None else frame.capture_time)
-        kinetic = pin.computeKineticEnergy(plant.model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
-        V = lyapunov(kinetic, out.P_c, out.P_r, state.theta_hat - theta_true, cfg.L_d)
+        kinetic = kinetic_energy(truth_model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
+        V = lyapunov(kinetic, out.P_c, out.P_r, state.theta_hat - theta_true, L_d)
         plant.step(tau)
-        data[k] = row_from_step(t, q, q_dot, true_cams.project(r_true), x, r_true, plant.applied_effort,
-                                state.theta_hat, out, V)
+        rows.append(row_from_step(t, q, q_dot, project(r_true), x, r_true, plant.applied_effort, state.theta_hat,
+                                  out, V))
         if on_step is not None:
             on_step(k, out)
         state = new_state
+    data = np.array(rows, dtype=np.float64)
     table = {c: data[:, j] for j, c in enumerate(cols)}
     meta = run_meta(scn, theta_true)
     return RunResult(table=table, metrics=compute_metrics(table, meta), meta=meta)

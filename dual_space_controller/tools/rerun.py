@@ -194,7 +194,7 @@ def load_inputs(reader: BagReader, params: Mapping[str, Any], mode: str | None =
     if limits is None:
         limits = effective_parameters(params, ())[2]
     cfg = build_config(params)
-    dt, dt_ns, m2 = cfg.dt, ros_messages.period_ns(cfg.dt), 2 * cfg.m
+    dt, dt_ns, m2 = cfg.control_period, ros_messages.period_ns(cfg.control_period), 2 * cfg.m
     nan_x = np.full(m2, math.nan)
     order = ros_messages.JointOrder(params['joint_names'])
     notes: list[str] = []
@@ -373,7 +373,7 @@ def _realtime_steps(rec: Any, joints: list[tuple[int, int, Array, Array]],
                 exact = False
             x, x_ns = nan_x, None                  # before the first image: the node's NaN, no stamp
         else:
-            if cfg.latency_comp and len({images[i][2] for i in run}) > 1 and exact:
+            if cfg.latency_compensation and len({images[i][2] for i in run}) > 1 and exact:
                 notes.append(f'step {k} (and maybe later): repeated image values with latency compensation: the '
                              'capture stamp is ambiguous')
                 exact = False
