@@ -1,19 +1,23 @@
 """Cost of one control step and the offline closed-loop rate, for the default world at 1 kHz.
 
-Usage: ``scripts/dev.sh env python bench/bench_controller.py [--steps N]``
+Usage: ``scripts/dev.sh env python bench/bench_controller.py [--steps N] [--repeat R] [--json FILE]``
 
 - one control step (regions, sliding vector, analytic q_ddot_r, regressor, torque, adaptation, V_hat), timed
-  call by call with ``perf_counter_ns`` over N recorded states of a real ellipse run (so every phase and the
-  high-order terms are exercised): median and p99 in microseconds;
+  call by call with ``perf_counter_ns`` over the recorded states of a real ellipse run (so every phase and the
+  high-order terms are exercised), called as the offline loop calls it (with the frame's capture stamp):
+  median and p99 in microseconds, R passes over the states. The same for the general path (pinocchio and
+  numpy, ``DualSpaceController(cfg, fast=False)``), which the fast path must equal (test_core.py);
 - the offline closed loop (plant RK4 + camera + controller + true V + recording) in control steps per
-  second, over 20 s of the ellipse experiment.
+  second over N steps of the ellipse experiment, construction included: the median of R runs.
 
-The machine is shared and noisy: quote the medians, and compare figures measured side by side in one run.
+``--json FILE`` writes ``{"step_median_us", "step_p99_us", "offline_steps_per_s", ...}``. The machine is shared
+and noisy: quote the medians, and compare figures measured side by side in one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -28,39 +32,73 @@ from dual_space_controller.tools.offline import run_offline
 from dual_space_controller.tools.scenario import load_scenario
 
 
+def time_steps(ctrl: DualSpaceController, qs: np.ndarray, vs: np.ndarray, xs: np.ndarray, repeat: int
+               ) -> np.ndarray:
+    """Per-call times (us) of ``repeat`` passes over the recorded inputs, the controller's own states."""
+    clock = time.perf_counter_ns
+    out = np.empty((repeat, qs.shape[0]))
+    for r in range(repeat):
+        state = ctrl.initial_state()
+        for k in range(qs.shape[0]):
+            q, v, x, t = qs[k], vs[k], xs[k], k * 1e-3
+            c0 = clock()
+            _, state, _ = ctrl.step(state, t, q, v, x, t)
+            out[r, k] = (clock() - c0) * 1e-3
+    return out[:, 100:]   # after the warm-up
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--steps', type=int, default=20_000, help='control steps in the offline run (1 ms each)')
+    ap.add_argument('--repeat', type=int, default=3, help='offline runs and passes over the states')
+    ap.add_argument('--json', type=Path, help='write the figures to this file')
     args = ap.parse_args()
 
     scn = load_scenario('ellipse')
-    t0 = time.perf_counter()
-    res = run_offline(scn, args.steps / 1000.0)
-    wall = time.perf_counter() - t0
-    rate = res.metrics['steps'] / wall
+    rates = []
+    res = None
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        res = run_offline(scn, args.steps / 1000.0)
+        rates.append(res.metrics['steps'] / (time.perf_counter() - t0))
+    assert res is not None
+    rate = float(np.median(rates))
 
     tb = res.table
-    ctrl = DualSpaceController(build_config(scn.controller))
-    state = ctrl.initial_state()
     qs = np.column_stack([tb['q1'], tb['q2']])
     vs = np.column_stack([tb['dq1'], tb['dq2']])
     xs = np.column_stack([tb['x_meas_h'], tb['x_meas_v']])
-    times = np.empty(qs.shape[0])
-    for k in range(qs.shape[0]):
-        q, v, x = qs[k], vs[k], xs[k]
-        c0 = time.perf_counter_ns()
-        _, state, _ = ctrl.step(state, k * 1e-3, q, v, x)
-        times[k] = (time.perf_counter_ns() - c0) * 1e-3
-    warm = times[100:]
     visible = np.isfinite(xs[100:, 0])
-    print('control step (default world, planar_2link, m = 1), us per call over', warm.size, 'calls:')
-    print(f'  all phases:        median {np.median(warm):6.1f}   p99 {np.percentile(warm, 99):6.1f}')
-    print(f'  feature visible:   median {np.median(warm[visible]):6.1f}   p99 {np.percentile(warm[visible], 99):6.1f}')
-    if (~visible).any():
-        print(f'  outside the view:  median {np.median(warm[~visible]):6.1f}   '
-              f'p99 {np.percentile(warm[~visible], 99):6.1f}')
+    fast = DualSpaceController(build_config(scn.controller))
+    general = DualSpaceController(build_config(scn.controller), fast=False)
+    times = time_steps(fast, qs, vs, xs, args.repeat)
+    times_general = time_steps(general, qs, vs, xs, 1)
+    vis = np.broadcast_to(visible, times.shape)
+
+    def fig(a: np.ndarray) -> tuple[float, float]:
+        return float(np.median(a)), float(np.percentile(a, 99))
+
+    med, p99 = fig(times)
+    med_v, p99_v = fig(times[vis])
+    med_o, p99_o = fig(times[~vis]) if (~vis).any() else (float('nan'), float('nan'))
+    med_g, p99_g = fig(times_general)
+    print(f'control step (default world, planar_2link, m = 1, fast path: {fast.fast_path}), us per call, '
+          f'{times.size} calls:')
+    print(f'  all phases:        median {med:6.1f}   p99 {p99:6.1f}')
+    print(f'  feature visible:   median {med_v:6.1f}   p99 {p99_v:6.1f}')
+    print(f'  outside the view:  median {med_o:6.1f}   p99 {p99_o:6.1f}')
+    print(f'  general path:      median {med_g:6.1f}   p99 {p99_g:6.1f}   (pinocchio + numpy, fast=False)')
     print(f'offline closed loop (ellipse, {res.metrics["steps"]} steps of 1 ms): {rate:,.0f} steps/s '
-          f'= {rate / 1000:.1f}x real time at 1 kHz')
+          f'= {rate / 1000:.1f}x real time at 1 kHz (median of {len(rates)}: '
+          + ', '.join(f'{r:,.0f}' for r in rates) + ')')
+    if args.json:
+        args.json.write_text(json.dumps({
+            'step_median_us': med, 'step_p99_us': p99, 'offline_steps_per_s': rate,
+            'step_visible_median_us': med_v, 'step_outside_median_us': med_o,
+            'step_general_median_us': med_g, 'step_general_p99_us': p99_g,
+            'offline_runs_steps_per_s': rates, 'offline_steps': int(res.metrics['steps']),
+            'fast_path': fast.fast_path,
+        }, indent=2) + '\n')
 
 
 if __name__ == '__main__':

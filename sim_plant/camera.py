@@ -94,6 +94,8 @@ class PsdCamera:
             (float(a), float(b), float(c), float(d)) for a, b, c, d in w.tolist())
         # affine cameras have no "behind": the per-point depth test is skipped for them
         self._needs_depth = tuple(not isinstance(c, AffineCamera) for c in cameras.cameras)
+        # one affine camera: the projection on floats
+        self._affine1 = cameras.cameras[0] if self.m == 1 and isinstance(cameras.cameras[0], AffineCamera) else None
         # the visibility arrays of a single point, shared (read-only)
         self._vis1 = {v: _frozen(np.array([v], dtype=np.bool_)) for v in (False, True)}
         if not (math.isfinite(frame_rate) and frame_rate > 0.0):
@@ -182,6 +184,16 @@ class PsdCamera:
         Point i is visible iff r is in front of camera i and its TRUE projection x_i lies in the window
         (boundaries included); noise is added to visible points only.
         """
+        if self._affine1 is not None:    # the default world: one affine camera, on floats
+            if r.shape != (2,):
+                raise MeasurementError(f'r must have shape (2,), got {r.shape}')
+            xh, xv = self._affine1.project_floats(*r.tolist())
+            h0, h1, v0, v1 = self._win[0]
+            seen = h0 <= xh <= h1 and v0 <= xv <= v1
+            x = np.array((xh, xv)) if seen else np.array((math.nan, math.nan))
+            if self._noise_std > 0.0:
+                x += self._noise_std * self._draw(2)
+            return x, self._vis1[seen]
         x = self.cameras.project(r)  # a new array (V)
         vals = x.tolist()
         vis = [False] * self.m

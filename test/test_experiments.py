@@ -115,7 +115,10 @@ def _ik(target):
     ('trajectory.type', 'spiral', 'trajectory.type'),
     ('gains.k_pp', 1.0, 'gains.k_pp'),
     ('gains.k_p', 'fast', 'gains.k_p'),
-    ('adaptation.theta_hat0', [0.1, 0.2], 'adaptation.L_d'),
+    ('adaptation.theta_hat0', [0.1, 0.2], 'adaptation.theta_hat0'),   # 3 values for planar_2link
+    ('adaptation.L_d', [0.5, 0.5], 'adaptation.L_d'),                  # one value or 3
+    ('gains.k_p', 1e9, 'gains.k_p'),                                    # beyond its range
+    ('torque_limit', [30.0, 10.0], 'torque_limit'),                     # above the URDF effort limit
 ])
 def test_invalid_parameter_files_name_the_parameter(tmp_path, param, value, name):
     f = tmp_path / 'bad.yaml'
@@ -190,7 +193,7 @@ def test_tilted_pinhole_camera_converges(name):
     ov = _pinhole_overrides()
     scn = load_scenario(name, overrides={'psd_camera': ov,
                                          'controller': {f'camera.{k}': v for k, v in ov.items()}})
-    ctrl_cam = build_config(scn.controller).camera
+    ctrl_cam = build_config(scn.controller).cameras
     r = np.array([0.44, 0.2])
     assert np.abs(ctrl_cam.jacobian_dot(r, np.array([0.1, 0.05]))).max() > 1e-3   # exercised: J_I varies
     res = run_offline(scn)

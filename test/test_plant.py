@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -369,3 +370,67 @@ def test_param_file_lists_every_parameter_at_its_default() -> None:
 def test_structural_parameters_are_read_only() -> None:
     for name in ('urdf_file', 'joint_names', 'end_effector_frame'):
         assert PLANT_PARAMS.specs[name].read_only
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The closed-form fast path against pinocchio (ABA and kinematics), over states of real runs
+
+# Closed-form M^-1 (tau - C v) and ABA are two algorithms for the same numbers: they differ by rounding
+# (a few 1e-15 measured); the issue's 1e-12 relative to each quantity's scale (at least 1) leaves margin.
+FAST_TOL = 1e-12
+
+
+def _scale_close(a: np.ndarray, b: np.ndarray, what: str) -> None:
+    np.testing.assert_allclose(a, b, rtol=0, atol=FAST_TOL * max(1.0, float(np.abs(b).max())), err_msg=what)
+
+
+@pytest.fixture(scope='module')
+def run_states() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(q, v, commanded tau) every 25th step of 6 s of the line and the ellipse in the offline loop."""
+    from dual_space_controller.tools.offline import run_offline
+    from dual_space_controller.tools.scenario import load_scenario
+
+    out = []
+    for name in ('line', 'ellipse'):
+        tb = run_offline(load_scenario(name), 6.0).table
+        for k in range(0, len(tb['t']), 25):
+            out.append((np.array([tb['q1'][k], tb['q2'][k]]), np.array([tb['dq1'][k], tb['dq2'][k]]),
+                        np.array([tb['tau1'][k], tb['tau2'][k]])))
+    return out
+
+
+def test_the_planar_fast_path_is_chosen_for_the_scara_only(tmp_path: Path) -> None:
+    assert default_plant().fast_path and not ScaraPlant.from_params(PLANT_PARAMS.validate({}), fast=False).fast_path
+    three = ScaraPlant.from_urdf(CONFIG / 'planar3.urdf', joint_names=['joint1', 'joint2', 'joint3'])
+    assert not three.fast_path
+    vertical = ScaraPlant.from_urdf(_arm3(tmp_path), end_effector_frame='tip')
+    assert not vertical.fast_path
+
+
+@pytest.mark.parametrize('friction', [[0.0, 0.0], [0.3, 0.1]])
+def test_fast_dynamics_equal_aba_over_states_of_real_runs(run_states: list[Any], friction: list[float]) -> None:
+    fast = default_plant(viscous_friction=friction)
+    general = ScaraPlant.from_params(PLANT_PARAMS.validate({'viscous_friction': friction}), fast=False)
+    for q, v, tau in run_states:
+        _scale_close(fast.acceleration(q, v, tau), general.acceleration(q, v, tau), 'acceleration')
+        # pinocchio's ABA itself, at the same state
+        ref = pin.aba(general.model, general.data, q, v, tau - np.array(friction) * v)
+        _scale_close(fast.acceleration(q, v, tau), ref, 'aba')
+        fast.reset(q, v)
+        general.reset(q, v)
+        fast.step(tau)
+        general.step(tau)
+        _scale_close(fast.q, general.q, 'q after one RK4 step')
+        _scale_close(fast.v, general.v, 'v after one RK4 step')
+        np.testing.assert_array_equal(fast.applied_effort, general.applied_effort)
+        _scale_close(fast.marker_position_3d(), general.marker_position_3d(), 'marker position')
+        _scale_close(fast.marker_position(), general.marker_position(), 'marker position (2-D)')
+
+
+def test_fast_path_saturates_and_rejects_like_the_general_one() -> None:
+    for fast in (True, False):
+        p = ScaraPlant.from_params(PLANT_PARAMS.validate({}), fast=fast)
+        p.step(np.array([math.inf, -100.0]))     # saturated, as the general path does
+        np.testing.assert_array_equal(p.applied_effort, [20.0, -10.0])
+        with pytest.raises(MeasurementError):
+            p.step(np.array([0.0, math.nan]))

@@ -167,6 +167,11 @@ class AffineCamera:
         j00, j01, j10, j11 = self._j
         return np.array((j00 * r0 + j01 * r1 + self._b[0], j10 * r0 + j11 * r1 + self._b[1]))
 
+    def project_floats(self, r0: float, r1: float) -> tuple[float, float]:
+        """:meth:`project` on floats (the same operations)."""
+        j00, j01, j10, j11 = self._j
+        return j00 * r0 + j01 * r1 + self._b[0], j10 * r0 + j11 * r1 + self._b[1]
+
     def jacobian(self, r: FloatArray) -> FloatArray:
         """J_I = beta R(phi) (V/m), eq. (3); constant, returned as a shared read-only array."""
         _check_r(r)

@@ -83,15 +83,15 @@ _SPECS: list[ParamSpec] = [
     ParamSpec('cartesian_region.half_width', 'double_array', [0.045, 0.045], '|r_b - r_c| per coordinate (18)',
               'm', length=2, min=0.0, min_exclusive=True, read_only=True),
     # gains (23)-(25)
-    ParamSpec('gains.k_p', 'double', 50.0, 'potential stiffness k_p (13), (19), (24); at most 1e3: then the '
-              'image spring k_p alpha_x J_m^T J_I^T dxi peaks near 130 N m with the default alpha_x, six times '
-              'the SCARA effort limit', '1', min=0.0, min_exclusive=True, max=1e3),
+    ParamSpec('gains.k_p', 'double', 50.0, 'potential stiffness k_p (13), (19), (24); at most 1e3: the image '
+              'spring k_p alpha_x J_m^T J_I^T dxi peaks at 5.4 N m in the default ellipse run, so at 1e3 it asks '
+              'for over 100 N m, five times the SCARA effort limit', '1', min=0.0, min_exclusive=True, max=1e3),
     ParamSpec('gains.alpha_x', 'double', 0.2, 'image weight alpha_x (23)-(24): alpha_x J_I^T dxi is a reference '
-              'velocity; with the region error up to ~1.3 /V, alpha_x = 10 asks for ~13 m/s, twice what a 0.65 m '
-              'arm at 10 rad/s can move; at most 10', '1', min=0.0, min_exclusive=True, max=10.0),
+              'velocity; with the region error up to ~1.3 /V, alpha_x = 10 asks for ~13 m/s, more than a 0.65 m arm '
+              'with 10 rad/s joint limits can move; at most 10', '1', min=0.0, min_exclusive=True, max=10.0),
     ParamSpec('gains.alpha_r', 'double', 1e-4, 'Cartesian weight alpha_r (23)-(24): alpha_r deps_r is a '
-              'reference velocity; at the default start (0.17 m from the region) deps_r ~ 760 /m, so alpha_r = '
-              '0.01 asks for 7.6 m/s; at most 0.01', '1', min=0.0, min_exclusive=True, max=0.01),
+              'reference velocity; at the default start (0.17 m from the region) deps_r ~ (-770, 640) /m, so '
+              'alpha_r = 0.01 asks for ~10 m/s; at most 0.01', '1', min=0.0, min_exclusive=True, max=0.01),
     ParamSpec('gains.K_v', 'double_array', [8.0, 3.0], 'diagonal of K_v (24), one per joint; at least 1e-3 (a '
               'damping time constant M/K_v of a minute for a 0.06 kg m^2 link: no damping) and at most 1e3 (the '
               '1 kHz zero-order hold needs K_v dt / M < 2, i.e. M > 0.5 kg m^2 at 1e3)', 'N m s/rad',

@@ -47,7 +47,7 @@ from dual_space_controller.core.laws import (
 )
 from dual_space_controller.core.models import AdaptiveDynamics, Kin, TaskModel, select_models
 from dual_space_controller.core.params import resolve_config_path
-from dual_space_controller.core.regions import cartesian_terms, image_terms
+from dual_space_controller.core.regions import cartesian_terms_floats, image_terms_floats
 from dual_space_controller.core.regressor import Regressor
 from dual_space_controller.core.trajectory import TrajectoryClock
 
@@ -153,6 +153,7 @@ class _Constants:
     def __init__(self, cfg: ControllerConfig) -> None:
         ir, cr, ad = cfg.image_region, cfg.cartesian_region, cfg.adaptation
         self.m2 = 2 * cfg.m
+        self.x_d_of = cfg.desired_trajectory.evaluate_lists     #: x_d(τ) and its rates, lists
         self.lower: tuple[float, ...] = tuple(ir.lower.tolist())
         self.upper: tuple[float, ...] = tuple(ir.upper.tolist())
         self.N_h, self.N_l, self.a_h, self.a_l = ir.N_h, ir.N_l, ir.a_h, ir.a_l
@@ -178,12 +179,14 @@ class _Constants:
         self.nan_x: list[float] = [math.nan] * self.m2
         self.nan_x_arr = _read_only(np.full(self.m2, math.nan))
         self.zero_x: list[float] = [0.0] * self.m2
-        self.zero_x_arr = _read_only(np.zeros(self.m2))
         self.zero_p: list[float] = [0.0] * cfg.p
-        self.zero_p_arr = _read_only(np.zeros(cfg.p))
         self.inf_m: list[float] = [math.inf] * cfg.m
-        self.inf_m_arr = _read_only(np.full(cfg.m, math.inf))
-        self.zero_theta_arr = _read_only(np.zeros(cfg.n_theta))
+        self.zero_theta: list[float] = [0.0] * cfg.n_theta
+        # the output's vectors in one flat array (see step): slices in the order of the fields
+        sizes = (cfg.n, cfg.n, cfg.p, self.m2, self.m2, self.m2, self.m2, self.m2, cfg.p, cfg.m, cfg.n, cfg.n,
+                 cfg.n, cfg.n_theta, cfg.n_theta)
+        ends = np.cumsum(sizes).tolist()
+        self.field_slices: tuple[slice, ...] = tuple(slice(e - k, e) for e, k in zip(ends, sizes, strict=True))
 
 
 class DualSpaceController:
@@ -257,31 +260,30 @@ class DualSpaceController:
             raise MeasurementError(f'x must have shape ({c.m2},), got {x.shape}')
         ql, qdl, theta = q.tolist(), q_dot.tolist(), state.theta_hat.tolist()
         kin = self.model.evaluate(ql, qdl)                        # the controller's models (1)-(3)
-        lam = damping(kin.sigma, c.sigma0, c.lambda_max)          # singularity guard: 0 away from singularities
+        # singularity guard: λ = 0 away from singular configurations
+        lam = 0.0 if kin.sigma >= c.sigma0 else damping(kin.sigma, c.sigma0, c.lambda_max)
         history = state.history.record(t, kin.r, c.history) if c.latency_comp else state.history
         x_used, xl = self._measurement(t, kin, x, x_stamp, history)
         rt = self._regions(kin, xl, state.clock.tau)                              # (8)-(22)
         ref = self.law.reference(kin, lam, qdl, rt)                               # (23)
         Y, tau_raw, tau = self._torque(ql, qdl, ref, theta)                       # (24)
-        theta_dot, theta_new, held = self._adapt(Y, ref.s, state.theta_hat, theta)   # (25)
+        theta_dot, theta_new, held = self._adapt(Y, ref.s, theta)                  # (25)
 
-        new_state = ControllerState(theta_new, state.clock.advance(t, c.dt, rt.running),
+        # every vector of the output (and θ_hat of the new state) from one array: one allocation, views
+        flat = np.array([*tau, *tau_raw, *kin.r, *rt.x_d, *rt.x_d_dot, *rt.x_a_dot, *rt.dxi_h, *rt.dxi_l,
+                         *rt.eps, *rt.f_h, *ref.s, *ref.q_dot_r, *ref.q_ddot_r, *theta_dot, *theta_new])
+        fs = c.field_slices
+        tau_arr = flat[fs[0]]
+        new_state = ControllerState(flat[fs[14]], state.clock.advance(t, c.dt, rt.running),
                                     state.t_v if state.t_v is not None or not rt.in_image else t,
                                     state.steps + 1, history)
         V_hat = self.dyn.kinetic(ql, ref.s, theta) + rt.P_c + rt.P_r
         phase = (Phase.TRACKING if rt.in_cartesian else Phase.TRANSITION) if rt.in_image else Phase.REACHING
-        tau_arr = np.array(tau)
-        zx = c.zero_x
         out = StepOutput(
-            tau_arr, tau_arr if tau is tau_raw else np.array(tau_raw), phase, rt.visible, rt.in_image, rt.running,
-            np.array(kin.r), np.array(rt.x_d), c.zero_x_arr if rt.x_d_dot is zx else np.array(rt.x_d_dot),
-            c.zero_x_arr if rt.x_a_dot is zx else np.array(rt.x_a_dot),
-            c.zero_x_arr if rt.dxi_h is zx else np.array(rt.dxi_h),
-            c.zero_x_arr if rt.dxi_l is zx else np.array(rt.dxi_l),
-            c.zero_p_arr if rt.eps is c.zero_p else np.array(rt.eps),
-            c.inf_m_arr if rt.f_h is c.inf_m else np.array(rt.f_h),
-            np.array(ref.s), np.array(ref.q_dot_r), np.array(ref.q_ddot_r), self.dyn.matrix(Y), theta_dot,
-            rt.P_c, rt.P_r, V_hat, rt.image_error, lam, held, x_used)
+            tau_arr, flat[fs[1]], phase, rt.visible, rt.in_image, rt.running, flat[fs[2]], flat[fs[3]],
+            flat[fs[4]], flat[fs[5]], flat[fs[6]], flat[fs[7]], flat[fs[8]], flat[fs[9]], flat[fs[10]],
+            flat[fs[11]], flat[fs[12]], self.dyn.matrix(Y), flat[fs[13]], rt.P_c, rt.P_r, V_hat, rt.image_error,
+            lam, held, x_used)
         return tau_arr, new_state, out
 
     def _regions(self, kin: Kin, xl: list[float], tau: float) -> RegionTerms:
@@ -289,20 +291,21 @@ class DualSpaceController:
         c = self._c
         law = self.law
         if law.uses_cartesian_region:
-            ct = cartesian_terms(kin.r, kin.r_dot, c.r_c, c.r_w)
+            ct = cartesian_terms_floats(kin.r, kin.r_dot, c.r_c, c.r_w)
             eps, eps_dot, in_cartesian, P_r = ct.deps_r, ct.deps_r_dot, ct.inside, c.k_pa_r * ct.potential
         else:
             eps, eps_dot, in_cartesian, P_r = c.zero_p, c.zero_p, True, 0.0
         visible = all(map(math.isfinite, xl))
         running = (in_cartesian and visible) or law.clock_always_runs
-        x_d, x_d_dot, x_d_ddot = self.cfg.desired_trajectory.evaluate_lists(tau)
+        x_d, x_d_dot, x_d_ddot = c.x_d_of(tau)
         if not running:   # frozen outside the Cartesian region or without vision
             x_d_dot = x_d_ddot = c.zero_x
         if not visible:   # outside the image region: region errors zero, P_c at its plateau
             z = c.zero_x
             return RegionTerms(x_d, x_d_dot, x_d_ddot, z, z, z, z, eps, eps_dot, z, z, c.inf_m, c.P_c_plateau, P_r,
                                False, False, in_cartesian, running, math.nan)
-        it = image_terms(xl, x_d, x_d_dot, x_d_ddot, kin.x_dot, c.lower, c.upper, c.N_h, c.N_l, c.a_h, c.a_l)
+        it = image_terms_floats(xl, x_d, x_d_dot, x_d_ddot, kin.x_dot, c.lower, c.upper, c.N_h, c.N_l, c.a_h,
+                                c.a_l)
         return RegionTerms(x_d, x_d_dot, x_d_ddot, it.xi, it.xi_dot, it.x_a_dot, it.x_a_ddot, eps, eps_dot,
                            it.dxi_h, it.dxi_l, it.f_h, c.k_pa_x * it.potential, P_r, True, it.inside, in_cartesian,
                            running, math.dist(xl, x_d))
@@ -335,11 +338,11 @@ class DualSpaceController:
             return Y, tau_raw, tau_raw
         return Y, tau_raw, [min(max(v, -lim), lim) for v, lim in zip(tau_raw, c.tau_max, strict=True)]
 
-    def _adapt(self, Y: Any, s: list[float], theta_hat: Array, theta: list[float]) -> tuple[Array, Array, bool]:
+    def _adapt(self, Y: Any, s: list[float], theta: list[float]) -> tuple[list[float], list[float], bool]:
         """(25) by explicit Euler, the box projection and the positive-inertia hold; (θ_dot, θ_new, held)."""
         c = self._c
         if not c.adapt:
-            return c.zero_theta_arr, theta_hat, False
+            return c.zero_theta, theta, False
         theta_dot = self.dyn.theta_rate(Y, s, c.L_d)
         dt = c.dt
         new = [th + dt * td for th, td in zip(theta, theta_dot, strict=True)]
@@ -347,8 +350,9 @@ class DualSpaceController:
             new = [max(v, lo) for v, lo in zip(new, c.theta_min, strict=True)]
         if c.theta_max is not None:
             new = [min(v, hi) for v, hi in zip(new, c.theta_max, strict=True)]
-        held = c.hold and not planar_inertia_positive(new)
-        return np.array(theta_dot), theta_hat if held else np.array(new), held
+        if c.hold and not planar_inertia_positive(new):
+            return theta_dot, theta, True
+        return theta_dot, new, False
 
 
 def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:

@@ -179,7 +179,14 @@ def image_terms(x: Floats, x_d: Floats, x_d_dot: Floats, x_d_ddot: Floats, x_dot
                 lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
                 ) -> ImageTerms:
     """(8)-(17), the reference vector and their time derivatives in one pass on floats."""
-    xl, dl, vl, al, xdl = _floats(x), _floats(x_d), _floats(x_d_dot), _floats(x_d_ddot), _floats(x_dot)
+    return image_terms_floats(_floats(x), _floats(x_d), _floats(x_d_dot), _floats(x_d_ddot), _floats(x_dot),
+                              lower, upper, N_h, N_l, a_h, a_l)
+
+
+def image_terms_floats(xl: list[float], dl: list[float], vl: list[float], al: list[float], xdl: list[float],
+                       lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
+                       ) -> ImageTerms:
+    """:func:`image_terms` of lists of floats (the control step's entry)."""
     n2 = len(xl)
     if n2 == 2:
         return _image_terms_1(xl, dl, vl, al, xdl, lower, upper, N_h, N_l, a_h, a_l)
@@ -232,46 +239,66 @@ def image_terms(x: Floats, x_d: Floats, x_d_dot: Floats, x_d_ddot: Floats, x_dot
     return ImageTerms(dh, dlo, xi, xi_dot, xa, xaa, fh_out, pot, inside)
 
 
-def _coordinate(x: float, x_d: float, v: float, acc: float, x_dot: float, lower: float, upper: float, N_h: int,
-                N_l: int) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-    """One coordinate's terms: x_a_dot, x_a_ddot, u^N_h, its rate, ∂f_h/∂Δx and its rate; the same for N_l."""
-    d = x - x_d
-    den = (lower if d <= 0.0 else upper) - x_d
-    u = d / den
-    xa = v * (1.0 - u)
-    ud = (x_dot - xa) / den
-    den2 = den * den
-    uN2 = u ** (N_h - 2)
-    uN1 = uN2 * u
-    lN2 = u ** (N_l - 2)
-    lN1 = lN2 * u
-    return (xa, acc * (1.0 - u) - v * ud,
-            uN1 * u, N_h * uN1 * ud, N_h * uN1 / den, N_h * (N_h - 1) * uN2 * ud / den + N_h * uN1 * v / den2,
-            lN1 * u, N_l * lN1 * ud, N_l * lN1 / den, N_l * (N_l - 1) * lN2 * ud / den + N_l * lN1 * v / den2)
-
-
 def _image_terms_1(xl: list[float], dl: list[float], vl: list[float], al: list[float], xdl: list[float],
                    lower: Sequence[float], upper: Sequence[float], N_h: int, N_l: int, a_h: float, a_l: float
                    ) -> ImageTerms:
     """:func:`image_terms` for one point (m = 1), unrolled: the same operations in the same order."""
-    xa0, xaa0, ph0, phd0, gh0, ghd0, pl0, pld0, gl0, gld0 = _coordinate(
-        xl[0], dl[0], vl[0], al[0], xdl[0], lower[0], upper[0], N_h, N_l)
-    xa1, xaa1, ph1, phd1, gh1, ghd1, pl1, pld1, gl1, gld1 = _coordinate(
-        xl[1], dl[1], vl[1], al[1], xdl[1], lower[1], upper[1], N_h, N_l)
-    fh = 0.0 + ph0 + ph1 - 1.0
-    fl = 0.0 + pl0 + pl1 - 1.0
-    fhd = 0.0 + phd0 + phd1
-    fld = 0.0 + pld0 + pld1
-    mh = fh if fh < 0.0 else 0.0
-    ml = fl if fl < 0.0 else 0.0
+    Nh1, Nl1 = N_h * (N_h - 1), N_l * (N_l - 1)
+    # coordinate h
+    d = xl[0] - dl[0]
+    den = (lower[0] if d <= 0.0 else upper[0]) - dl[0]
+    u = d / den
+    v = vl[0]
+    xa0 = v * (1.0 - u)
+    ud = (xdl[0] - xa0) / den
+    xaa0 = al[0] * (1.0 - u) - v * ud
+    den2 = den * den
+    uN2 = u ** (N_h - 2)
+    uN1 = uN2 * u
+    fh = 0.0 + uN1 * u
+    fhd = 0.0 + N_h * uN1 * ud
+    gh0 = N_h * uN1 / den
+    ghd0 = Nh1 * uN2 * ud / den + N_h * uN1 * v / den2
+    uN2 = u ** (N_l - 2)
+    uN1 = uN2 * u
+    fl = 0.0 + uN1 * u
+    fld = 0.0 + N_l * uN1 * ud
+    gl0 = N_l * uN1 / den
+    gld0 = Nl1 * uN2 * ud / den + N_l * uN1 * v / den2
+    # coordinate v
+    d = xl[1] - dl[1]
+    den = (lower[1] if d <= 0.0 else upper[1]) - dl[1]
+    u = d / den
+    v = vl[1]
+    xa1 = v * (1.0 - u)
+    ud = (xdl[1] - xa1) / den
+    xaa1 = al[1] * (1.0 - u) - v * ud
+    den2 = den * den
+    uN2 = u ** (N_h - 2)
+    uN1 = uN2 * u
+    fh += uN1 * u
+    fhd += N_h * uN1 * ud
+    gh1 = N_h * uN1 / den
+    ghd1 = Nh1 * uN2 * ud / den + N_h * uN1 * v / den2
+    uN2 = u ** (N_l - 2)
+    uN1 = uN2 * u
+    fl += uN1 * u
+    fld += N_l * uN1 * ud
+    gl1 = N_l * uN1 / den
+    gld1 = Nl1 * uN2 * ud / den + N_l * uN1 * v / den2
+    fh -= 1.0
+    fl -= 1.0
+    inh, inl = fh < 0.0, fl < 0.0
+    mh = fh if inh else 0.0
+    ml = fl if inl else 0.0
     pot = 0.0 + (0.5 * a_h * (1.0 - mh * mh) + 0.5 * a_l * (1.0 - ml * ml))
     h0, h1, l0, l1 = a_h * mh * gh0, a_h * mh * gh1, a_l * ml * gl0, a_l * ml * gl1
-    hd0 = a_h * ((fhd * gh0 if fh < 0.0 else 0.0) + mh * ghd0)
-    hd1 = a_h * ((fhd * gh1 if fh < 0.0 else 0.0) + mh * ghd1)
-    ld0 = a_l * ((fld * gl0 if fl < 0.0 else 0.0) + ml * gld0)
-    ld1 = a_l * ((fld * gl1 if fl < 0.0 else 0.0) + ml * gld1)
+    hd0 = a_h * ((fhd * gh0 if inh else 0.0) + mh * ghd0)
+    hd1 = a_h * ((fhd * gh1 if inh else 0.0) + mh * ghd1)
+    ld0 = a_l * ((fld * gl0 if inl else 0.0) + ml * gld0)
+    ld1 = a_l * ((fld * gl1 if inl else 0.0) + ml * gld1)
     return ImageTerms([h0, h1], [l0, l1], [h0 + l0, h1 + l1], [hd0 + ld0, hd1 + ld1], [xa0, xa1], [xaa0, xaa1],
-                      [fh], pot, fh < 0.0)
+                      [fh], pot, inh)
 
 
 class CartesianTerms(NamedTuple):
@@ -297,7 +324,12 @@ def _cartesian_coordinate(ri: float, vi: float, ci: float, wi: float) -> tuple[f
 def cartesian_terms(r: Floats, r_dot: Floats, center: Sequence[float], half_width: Sequence[float]
                     ) -> CartesianTerms:
     """(18)-(21) and the rate of (21) in one pass on floats."""
-    rl, vl = _floats(r), _floats(r_dot)
+    return cartesian_terms_floats(_floats(r), _floats(r_dot), center, half_width)
+
+
+def cartesian_terms_floats(rl: list[float], vl: list[float], center: Sequence[float], half_width: Sequence[float]
+                           ) -> CartesianTerms:
+    """:func:`cartesian_terms` of lists of floats (the control step's entry)."""
     if len(rl) == 2:   # p = 2, unrolled: the same operations in the same order
         e0, ed0, p0, out0 = _cartesian_coordinate(rl[0], vl[0], center[0], half_width[0])
         e1, ed1, p1, out1 = _cartesian_coordinate(rl[1], vl[1], center[1], half_width[1])
