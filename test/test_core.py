@@ -314,13 +314,13 @@ def test_fast_models_equal_pinocchio_over_states_of_real_runs(run_states):
             from dual_space_controller.core.laws import Reference
             ref = Reference(*(rng.uniform(-3, 3, 2).tolist() for _ in range(4)))
             theta = state.theta_hat.tolist()
-            Ya, ta = ctrl.dyn.torque(ql, vl, ref, theta, [8.0, 3.0])
-            Yb, tb_ = pdyn.torque(ql, vl, ref, theta, [8.0, 3.0])
+            Ya, ta, Ta = ctrl.dyn.torque(ql, vl, ref, theta, [8.0, 3.0])
+            Yb, tb_, Tb = pdyn.torque(ql, vl, ref, theta, [8.0, 3.0])
             _close(ctrl.dyn.matrix(Ya), pdyn.matrix(Yb), 'Y_d')
             _close(ta, tb_, 'tau')
+            _close(Ta, Tb, 'kinetic')
             _close(ctrl.dyn.theta_rate(Ya, ref.s, [0.5, 0.2, 0.1]), pdyn.theta_rate(Yb, ref.s, [0.5, 0.2, 0.1]),
                    'theta_dot')
-            _close(ctrl.dyn.kinetic(ql, ref.s, theta), pdyn.kinetic(ql, ref.s, theta), 'kinetic')
 
 
 @settings(max_examples=60, deadline=None)

@@ -240,8 +240,8 @@ def planar_inertia_positive(theta: Array | tuple[float, ...] | list[float]) -> b
     ``M = [[θ1 + 2θ3 c, θ2 + θ3 c], [θ2 + θ3 c, θ2]]`` with c = cos q2; its determinant is
     ``θ2 (θ1 - θ2) - θ3² c²``, so: ``θ2 > 0`` and ``θ2 (θ1 - θ2) > θ3²``.
     """
-    t1, t2, t3 = (float(x) for x in theta)
-    return t2 > 0.0 and t2 * (t1 - t2) > t3 * t3
+    t1, t2, t3 = theta
+    return bool(t2 > 0.0 and t2 * (t1 - t2) > t3 * t3)
 
 
 def make_trajectory(tr: TrajectoryConfig, m: int) -> Trajectory:

@@ -266,7 +266,7 @@ class DualSpaceController:
         x_used, xl = self._measurement(t, kin, x, x_stamp, history)
         rt = self._regions(kin, xl, state.clock.tau)                              # (8)-(22)
         ref = self.law.reference(kin, lam, qdl, rt)                               # (23)
-        Y, tau_raw, tau = self._torque(ql, qdl, ref, theta)                       # (24)
+        Y, tau_raw, tau, T_hat = self._torque(ql, qdl, ref, theta)                # (24)
         theta_dot, theta_new, held = self._adapt(Y, ref.s, theta)                  # (25)
 
         # every vector of the output (and θ_hat of the new state) from one array: one allocation, views
@@ -277,7 +277,7 @@ class DualSpaceController:
         new_state = ControllerState(flat[fs[14]], state.clock.advance(t, c.dt, rt.running),
                                     state.t_v if state.t_v is not None or not rt.in_image else t,
                                     state.steps + 1, history)
-        V_hat = self.dyn.kinetic(ql, ref.s, theta) + rt.P_c + rt.P_r
+        V_hat = T_hat + rt.P_c + rt.P_r
         phase = (Phase.TRACKING if rt.in_cartesian else Phase.TRANSITION) if rt.in_image else Phase.REACHING
         out = StepOutput(
             tau_arr, flat[fs[1]], phase, rt.visible, rt.in_image, rt.running, flat[fs[2]], flat[fs[3]],
@@ -330,13 +330,13 @@ class DualSpaceController:
         return out, out.tolist()
 
     def _torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float]
-                ) -> tuple[Any, list[float], list[float]]:
-        """(24): ``τ = force - K_v s + Y_d θ_hat``, then the optional limit; returns (Y_d, τ_raw, τ)."""
+                ) -> tuple[Any, list[float], list[float], float]:
+        """(24): ``τ = force - K_v s + Y_d θ_hat``, then the optional limit; (Y_d, τ_raw, τ, 1/2 s^T M(θ_hat) s)."""
         c = self._c
-        Y, tau_raw = self.dyn.torque(q, q_dot, ref, theta, c.K_v)
+        Y, tau_raw, T_hat = self.dyn.torque(q, q_dot, ref, theta, c.K_v)
         if c.tau_max is None:
-            return Y, tau_raw, tau_raw
-        return Y, tau_raw, [min(max(v, -lim), lim) for v, lim in zip(tau_raw, c.tau_max, strict=True)]
+            return Y, tau_raw, tau_raw, T_hat
+        return Y, tau_raw, [min(max(v, -lim), lim) for v, lim in zip(tau_raw, c.tau_max, strict=True)], T_hat
 
     def _adapt(self, Y: Any, s: list[float], theta: list[float]) -> tuple[list[float], list[float], bool]:
         """(25) by explicit Euler, the box projection and the positive-inertia hold; (θ_dot, θ_new, held)."""
@@ -355,14 +355,15 @@ class DualSpaceController:
         return theta_dot, new, False
 
 
-def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array, L_d: Array) -> float:
+def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array | list[float], L_d: Array | list[float]
+             ) -> float:
     """Lyapunov-like function (28): ``1/2 s^T M s + P_c + P_r + 1/2 Δθ^T L_d^-1 Δθ`` (L_d diagonal).
 
     ``kinetic`` is ``1/2 s^T M(q) s`` (the kinetic energy of the arm at velocity s, J); ``L_d`` has one value
-    or one per parameter.
+    or one per parameter. Arrays or lists of floats (the same arithmetic either way).
     """
-    d = dtheta.tolist()
-    ls = L_d.tolist()
+    d = dtheta.tolist() if isinstance(dtheta, np.ndarray) else dtheta
+    ls = L_d.tolist() if isinstance(L_d, np.ndarray) else L_d
     if len(ls) == 1:
         ls = ls * len(d)
     quad = 0.0

@@ -135,16 +135,15 @@ class AdaptiveDynamics(Protocol):
     """
 
     def torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float], K_v: list[float]
-               ) -> tuple[Any, list[float]]:
-        """``(Y_d, τ)`` with ``τ = force - K_v s + Y_d θ_hat`` (24), before any limit (N m)."""
+               ) -> tuple[Any, list[float], float]:
+        """``(Y_d, τ, T)``: (24) before any limit and the kinetic term of V_hat.
+
+        ``τ = force - K_v s + Y_d θ_hat`` (N m), ``T = 1/2 s^T M(θ_hat, q) s`` (J).
+        """
         ...
 
     def theta_rate(self, Y: Any, s: list[float], L_d: list[float]) -> list[float]:
         """``θ_hat' = -L_d Y_d^T s`` (25)."""
-        ...
-
-    def kinetic(self, q: list[float], v: list[float], theta: list[float]) -> float:
-        """``1/2 v^T M(θ, q) v`` (J)."""
         ...
 
     def matrix(self, Y: Any) -> Array:
@@ -159,20 +158,17 @@ class PinocchioDynamics:
         self.reg = reg
 
     def torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float], K_v: list[float]
-               ) -> tuple[Any, list[float]]:
-        """Via :meth:`Regressor.slotine_li`."""
-        Y = self.reg.slotine_li(np.array(q), np.array(q_dot), np.array(ref.q_dot_r), np.array(ref.q_ddot_r))
-        tau: list[float] = (np.array(ref.force) - np.array(K_v) * np.array(ref.s) + Y @ np.array(theta)).tolist()
-        return Y, tau
+               ) -> tuple[Any, list[float], float]:
+        """Via :meth:`Regressor.slotine_li` and pinocchio's kinetic-energy regressor."""
+        qa, s, th = np.array(q), np.array(ref.s), np.array(theta)
+        Y = self.reg.slotine_li(qa, np.array(q_dot), np.array(ref.q_dot_r), np.array(ref.q_ddot_r))
+        tau: list[float] = (np.array(ref.force) - np.array(K_v) * s + Y @ th).tolist()
+        return Y, tau, float(self.reg.kinetic_energy_row(qa, s) @ th)
 
     def theta_rate(self, Y: Any, s: list[float], L_d: list[float]) -> list[float]:
         """``-L_d (Y_d^T s)`` on arrays."""
         rate: list[float] = (-np.array(L_d) * (Y.T @ np.array(s))).tolist()
         return rate
-
-    def kinetic(self, q: list[float], v: list[float], theta: list[float]) -> float:
-        """Via pinocchio's kinetic-energy regressor."""
-        return float(self.reg.kinetic_energy_row(np.array(q), np.array(v)) @ np.array(theta))
 
     def matrix(self, Y: Any) -> Array:
         """``Y`` is already the array."""
@@ -181,17 +177,19 @@ class PinocchioDynamics:
 
 
 class Planar2LinkDynamics:
-    """The planar_2link set in closed form (:func:`.planar.planar_2link_regressor`), on floats."""
+    """The planar_2link set in closed form, on floats (the formulas of :mod:`.planar`)."""
 
     def torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float], K_v: list[float]
-               ) -> tuple[Any, list[float]]:
-        """(24) written out for n = 2, n_theta = 3."""
+               ) -> tuple[Any, list[float], float]:
+        """(24) written out for n = 2, n_theta = 3, and T from :func:`.planar.planar_2link_kinetic_row`."""
         (v1, v2), (a1, a2) = ref.q_dot_r, ref.q_ddot_r
         Y = planar_2link_regressor(q[1], q_dot[0], q_dot[1], v1, v2, a1, a2)
         y0, y1, y2, y3, y4, y5 = Y
         t1, t2, t3 = theta
         (f0, f1), (s0, s1), (k0, k1) = ref.force, ref.s, K_v
-        return Y, [f0 - k0 * s0 + (y0 * t1 + y1 * t2 + y2 * t3), f1 - k1 * s1 + (y3 * t1 + y4 * t2 + y5 * t3)]
+        k1_, k2_, k3_ = planar_2link_kinetic_row(q[1], s0, s1)
+        T = k1_ * t1 + k2_ * t2 + k3_ * t3
+        return Y, [f0 - k0 * s0 + (y0 * t1 + y1 * t2 + y2 * t3), f1 - k1 * s1 + (y3 * t1 + y4 * t2 + y5 * t3)], T
 
     def theta_rate(self, Y: Any, s: list[float], L_d: list[float]) -> list[float]:
         """(25) written out."""
@@ -199,12 +197,6 @@ class Planar2LinkDynamics:
         s0, s1 = s
         l1, l2, l3 = L_d
         return [-l1 * (y0 * s0 + y3 * s1), -l2 * (y1 * s0 + y4 * s1), -l3 * (y2 * s0 + y5 * s1)]
-
-    def kinetic(self, q: list[float], v: list[float], theta: list[float]) -> float:
-        """``[v1²/2, v1 v2 + v2²/2, cos q2 (v1² + v1 v2)] θ``."""
-        k1, k2, k3 = planar_2link_kinetic_row(q[1], v[0], v[1])
-        t1, t2, t3 = theta
-        return k1 * t1 + k2 * t2 + k3 * t3
 
     def matrix(self, Y: Any) -> Array:
         """The 2 x 3 array."""

@@ -58,8 +58,11 @@ def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array
     """One time-series row in the order of :func:`timeseries_columns` (shared by the offline loop and ROS)."""
     row = [t, *q.tolist(), *q_dot.tolist()]
     xt, xm, xd = x_true.tolist(), x_meas.tolist(), out.x_d.tolist()
-    for i in range(0, len(xd), 2):
-        row += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
+    if len(xd) == 2:
+        row += [xt[0], xt[1], xm[0], xm[1], xd[0], xd[1]]
+    else:
+        for i in range(0, len(xd), 2):
+            row += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
     eps = out.deps_r.tolist()
     row += [*r_true.tolist()[:2], *out.r.tolist()[:2], *out.tau.tolist(), *effort.tolist(), *out.s.tolist(),
             *theta_hat.tolist(), eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase),
@@ -102,7 +105,8 @@ def run_offline(scn: Scenario, duration: float | None = None,
     project = camera.cameras.project
     truth_model, truth_data = plant.model, plant.model.createData()   # the loop's own data for the true V
     kinetic_energy = pin.computeKineticEnergy
-    L_d = cfg.adaptation.L_d
+    L_d = cfg.adaptation.L_d.tolist()
+    theta_true_l = theta_true.tolist()
     state = ctrl.initial_state()
     for k in range(steps):
         t = k * dt
@@ -113,7 +117,8 @@ def run_offline(scn: Scenario, duration: float | None = None,
         x = nan_x if frame is None else frame.values
         tau, new_state, out = ctrl.step(state, t, q, q_dot, x, None if frame is None else frame.capture_time)
         kinetic = kinetic_energy(truth_model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
-        V = lyapunov(kinetic, out.P_c, out.P_r, state.theta_hat - theta_true, L_d)
+        dtheta = [a - b for a, b in zip(state.theta_hat.tolist(), theta_true_l, strict=True)]
+        V = lyapunov(kinetic, out.P_c, out.P_r, dtheta, L_d)
         plant.step(tau)
         rows.append(row_from_step(t, q, q_dot, project(r_true), x, r_true, plant.applied_effort, state.theta_hat,
                                   out, V))
