@@ -1,5 +1,8 @@
 """Cost of one plant step and one camera update+latest, as the offline loop calls them.
 
+The default plant takes the closed-form planar path (sim_plant.plant); the general path (RK4 over
+pinocchio's ABA, any URDF) is timed beside it.
+
 Usage: ``.venv/bin/python bench/bench_plant.py [--steps N] [--repeat R]``
 
 Each figure is the per-call time of a tight loop of N calls, the loop repeated R times after a warm-up:
@@ -76,7 +79,10 @@ def main() -> None:
         return fn
 
     p1 = ScaraPlant.from_params(PLANT_PARAMS.validate({}))
+    assert p1.fast_path
     report('plant step (1 ms, 1 substep)', plant_step(p1), args.steps, args.repeat)
+    p0 = ScaraPlant.from_params(PLANT_PARAMS.validate({}), fast=False)
+    report('plant step, general path (pinocchio ABA)', plant_step(p0), args.steps, args.repeat)
     p2 = ScaraPlant.from_params(PLANT_PARAMS.validate({'viscous_friction': [0.1, 0.05]}))
     report('plant step (1 ms, 1 substep, friction)', plant_step(p2), args.steps, args.repeat)
     p3 = ScaraPlant.from_params(PLANT_PARAMS.validate({}))

@@ -280,10 +280,10 @@ class DualSpaceController:
         V_hat = T_hat + rt.P_c + rt.P_r
         phase = (Phase.TRACKING if rt.in_cartesian else Phase.TRANSITION) if rt.in_image else Phase.REACHING
         out = StepOutput(
-            tau_arr, flat[fs[1]], phase, rt.visible, rt.in_image, rt.running, flat[fs[2]], flat[fs[3]],
-            flat[fs[4]], flat[fs[5]], flat[fs[6]], flat[fs[7]], flat[fs[8]], flat[fs[9]], flat[fs[10]],
-            flat[fs[11]], flat[fs[12]], self.dyn.matrix(Y), flat[fs[13]], rt.P_c, rt.P_r, V_hat, rt.image_error,
-            lam, held, x_used)
+            tau_arr, tau_arr if tau is tau_raw else flat[fs[1]], phase, rt.visible, rt.in_image, rt.running,
+            flat[fs[2]], flat[fs[3]], flat[fs[4]], flat[fs[5]], flat[fs[6]], flat[fs[7]], flat[fs[8]], flat[fs[9]],
+            flat[fs[10]], flat[fs[11]], flat[fs[12]], self.dyn.matrix(Y), flat[fs[13]], rt.P_c, rt.P_r, V_hat,
+            rt.image_error, lam, held, x_used)
         return tau_arr, new_state, out
 
     def _regions(self, kin: Kin, xl: list[float], tau: float) -> RegionTerms:

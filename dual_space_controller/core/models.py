@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dual_space_controller.core.camera_model import AffineCamera, StackedCameras
-from dual_space_controller.core.kinematics import ArmKinematics, left_pinv, sigma_min_2x2, smallest_singular_value
+from dual_space_controller.core.kinematics import ArmKinematics, left_pinv, smallest_singular_value
 from dual_space_controller.core.planar import (
     PlanarKinematics,
     planar_2link_kinetic_row,
@@ -113,11 +113,8 @@ class PlanarAffineModel:
         self._J_I_pinv: tuple[float, float, float, float] = tuple(left_pinv(J_I).ravel().tolist())  # type: ignore[assignment]
 
     def evaluate(self, q: list[float], q_dot: list[float]) -> Kin:
-        """r, J_m, J_m_dot in closed form; σ_min of the 2x2 J_m from its trace and determinant."""
-        v1, v2 = q_dot
-        rx, ry, rdx, rdy, J, J_dot = self.kin.floats(q[0], q[1], v1, v2)
-        j00, j01, j10, j11 = J
-        sigma = sigma_min_2x2(j00, j01, j10, j11)
+        """r, J_m, J_m_dot and σ_min(J_m) in closed form."""
+        rx, ry, rdx, rdy, J, J_dot, sigma = self.kin.floats(q[0], q[1], q_dot[0], q_dot[1])
         i00, i01, i10, i11 = self._J_I
         return Kin([rx, ry], [rdx, rdy], J, J_dot, sigma, self._J_I, self._J_I_pinv, None,
                    [i00 * rdx + i01 * rdy, i10 * rdx + i11 * rdy])

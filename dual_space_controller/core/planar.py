@@ -105,8 +105,12 @@ class PlanarKinematics:
 
     def floats(self, q1: float, q2: float, v1: float, v2: float
                ) -> tuple[float, float, float, float, tuple[float, float, float, float],
-                          tuple[float, float, float, float]]:
-        """``(r_x, r_y, r_dot_x, r_dot_y, J_m, J_m_dot)``, the matrices row-major (m, m/s, m, m/s)."""
+                          tuple[float, float, float, float], float]:
+        """``(r_x, r_y, r_dot_x, r_dot_y, J_m, J_m_dot, σ_min(J_m))``, the matrices row-major (m, m/s, m).
+
+        σ_min = |det J_m| / σ_max with σ_max² = (t + sqrt(t² - 4 det²)) / 2, t = ||J_m||_F² (no cancellation
+        near a singular J_m; :func:`~dual_space_controller.core.kinematics.sigma_min_2x2`).
+        """
         a1 = self._psi1 + q1
         a12 = a1 + self._psi2 + q2
         c1, s1 = math.cos(a1), math.sin(a1)
@@ -119,8 +123,11 @@ class PlanarKinematics:
         rdx = -dy * v1 - ey * v2
         rdy = dx * v1 + ex * v2
         w = v1 + v2
+        det = ey * dx - dy * ex          # det [[-d_y, -e_y], [d_x, e_x]]
+        tr = dy * dy + ey * ey + dx * dx + ex * ex
+        smax = math.sqrt(0.5 * (tr + math.sqrt(max(0.0, tr * tr - 4.0 * det * det))))
         return (self._t1[0] + dx, self._t1[1] + dy, rdx, rdy, (-dy, -ey, dx, ex),
-                (-rdy, -w * ex, rdx, -w * ey))
+                (-rdy, -w * ex, rdx, -w * ey), abs(det) / smax if smax > 0.0 else 0.0)
 
     def position_floats(self, q1: float, q2: float) -> tuple[float, float]:
         """``h(q)`` (m)."""

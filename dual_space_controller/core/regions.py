@@ -310,17 +310,6 @@ class CartesianTerms(NamedTuple):
     inside: bool               #: Δε_r == 0
 
 
-def _cartesian_coordinate(ri: float, vi: float, ci: float, wi: float) -> tuple[float, float, float, bool]:
-    """One coordinate of (18)-(21): Δε_r, its rate, its potential term, outside."""
-    d = ri - ci
-    w2 = wi * wi
-    f = d * d / w2 - 1.0
-    if f > 0.0:
-        g = 2.0 * d / w2
-        return f * g, g * vi * g + f * 2.0 * vi / w2, 0.5 * f * f, True
-    return 0.0, 0.0, 0.0, False
-
-
 def cartesian_terms(r: Floats, r_dot: Floats, center: Sequence[float], half_width: Sequence[float]
                     ) -> CartesianTerms:
     """(18)-(21) and the rate of (21) in one pass on floats."""
@@ -331,9 +320,20 @@ def cartesian_terms_floats(rl: list[float], vl: list[float], center: Sequence[fl
                            ) -> CartesianTerms:
     """:func:`cartesian_terms` of lists of floats (the control step's entry)."""
     if len(rl) == 2:   # p = 2, unrolled: the same operations in the same order
-        e0, ed0, p0, out0 = _cartesian_coordinate(rl[0], vl[0], center[0], half_width[0])
-        e1, ed1, p1, out1 = _cartesian_coordinate(rl[1], vl[1], center[1], half_width[1])
-        return CartesianTerms([e0, e1], [ed0, ed1], 0.0 + p0 + p1, not (out0 or out1))
+        e0 = ed0 = p0 = e1 = ed1 = p1 = 0.0
+        d = rl[0] - center[0]
+        w2 = half_width[0] * half_width[0]
+        f0 = d * d / w2 - 1.0
+        if f0 > 0.0:
+            g = 2.0 * d / w2
+            e0, ed0, p0 = f0 * g, g * vl[0] * g + f0 * 2.0 * vl[0] / w2, 0.5 * f0 * f0
+        d = rl[1] - center[1]
+        w2 = half_width[1] * half_width[1]
+        f1 = d * d / w2 - 1.0
+        if f1 > 0.0:
+            g = 2.0 * d / w2
+            e1, ed1, p1 = f1 * g, g * vl[1] * g + f1 * 2.0 * vl[1] / w2, 0.5 * f1 * f1
+        return CartesianTerms([e0, e1], [ed0, ed1], 0.0 + p0 + p1, not (f0 > 0.0 or f1 > 0.0))
     eps: list[float] = []
     eps_dot: list[float] = []
     pot = 0.0

@@ -116,7 +116,8 @@ class EllipseTrajectory:
 
     def evaluate_lists(self, tau: float) -> Lists:
         """:meth:`evaluate` as lists."""
-        E, dE, ddE = _ramp(self.k, tau)
+        e = math.exp(-self.k * tau)          # the ramp E = 1 - e^(-k τ) and its rates (_ramp)
+        E, dE, ddE = 1.0 - e, self.k * e, -self.k * self.k * e
         w = self.omega
         c, s = math.cos(w * tau + self.phase), math.sin(w * tau + self.phase)
         # per coordinate: g = A trig, g' and g'' (h: cos, v: sin), on floats (2m values)
