@@ -475,8 +475,9 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
     ctrl_argv = [sys.executable, '-m', 'dual_space_controller.ros.controller_node', '--ros-args']
     for f in recorded.scn.files:
         ctrl_argv += ['--params-file', str(f)]
+    # peers '': the joint states and images come from the replay node, the commands go to the listener
     ctrl_argv += ['-p', 'mode:=lockstep', '-p', 'use_sim_time:=true', '-p', 'wait_for_subscribers:=1',
-                  '-p', 'wait_for_state_subscribers:=1']
+                  '-p', 'wait_for_state_subscribers:=1', '-p', "peers.plant:=''", '-p', "peers.camera:=''"]
     listener = Listener()
     controller: subprocess.Popen[str] | None = None
     replayer: Replayer | None = None

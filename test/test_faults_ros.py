@@ -118,6 +118,14 @@ def test_rogue_publisher_on_every_input_topic(ros_domain, no_leftover_processes,
     _run('rogue_publisher', tmp_path)
 
 
+@pytest.mark.slow
+def test_a_second_publisher_of_well_formed_commands_is_refused(ros_domain, no_leftover_processes, tmp_path):
+    """Injected: another node publishes [3, -3] N m commands and joint states at 200 Hz for 2 s while tracking
+    (default peers). Holds: the plant and the controller refuse and count them; no applied torque is the
+    stranger's; tracking continues below 1.3 mV."""
+    _run('stranger_publisher', tmp_path)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # parameters
 

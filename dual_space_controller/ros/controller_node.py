@@ -148,7 +148,7 @@ class ControllerNode(Node):
         self.lockstep = self.mode == 'lockstep'
         if self.lockstep:
             self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
-        self.dt_ns = period_ns(cfg.dt)
+        self.dt_ns = period_ns(cfg.control_period)
         self.order = JointOrder(cfg.values['joint_names'])
         self.state = self.core.initial_state()
         self.layout: StateLayout | None = None          # fixed at the first step
@@ -187,8 +187,6 @@ class ControllerNode(Node):
         self._arrival = 0                               # monotonic ns when the joint state of the step arrived
         self._js_reader, self._img_reader = cdr.JointStateReader(), cdr.ImagePointsReader()
         # realtime: the newest input of each kind the loop took, not yet processed (after_inputs)
-        self._js_pending: tuple[bytes, int] | None = None
-        self._img_pending: bytes | None = None
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
         # counters (status topic; totals also in controller_state)
@@ -260,20 +258,13 @@ class ControllerNode(Node):
         """Not used (no deadlines)."""
 
     def after_inputs(self) -> None:
-        """Realtime: the newest image, then one control step on the newest joint state, after each take.
+        """Realtime: one control step on the newest valid joint state, after each take.
 
-        The older joint states were periods this controller could not answer in time (overruns).
+        Every message was checked (and a bad one counted) as it was taken -- a decode costs ~5-10 us, a step
+        ~100 us; the older valid joint states were periods this controller could not answer in time (overruns).
         """
-        if self.lockstep:
-            return
-        if self._img_pending is not None:
-            raw, self._img_pending = self._img_pending, None
-            self._take_image(raw)
-        if self._js_pending is not None:
-            (raw, t_arrival), self._js_pending = self._js_pending, None
-            self._take_joint_state(raw, t_arrival)
-            if self._js_queue:
-                self._update()
+        if not self.lockstep and self._js_queue:
+            self._update()
 
     def finished(self) -> bool:
         """A start-up failure, or ``max_wall_time`` reached."""
@@ -363,17 +354,12 @@ class ControllerNode(Node):
         self.status.event(LEVEL_WARN)
 
     def _on_joint_state(self, raw: bytes, info: dict[str, Any]) -> None:
-        """Lockstep: check and queue it; realtime: keep the newest of what the loop takes (see after_inputs)."""
+        """Check it; lockstep: queue it; realtime: keep the newest valid one (stepped on in after_inputs)."""
         if not self.js_lock.accept(info.get('publication_sequence_number')):
             self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
                                      f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
             return
-        if self.lockstep:
-            self._take_joint_state(raw, time.monotonic_ns())
-        else:
-            if self._js_pending is not None:
-                self.overruns['unanswered_states'] += 1     # a newer one came before the loop could answer
-            self._js_pending = (raw, time.monotonic_ns())
+        self._take_joint_state(raw, time.monotonic_ns())
 
     def _take_joint_state(self, raw: bytes, t_arrival: int) -> None:
         try:
@@ -394,22 +380,22 @@ class ControllerNode(Node):
             return
         self.joint_states_received += 1
         self._last_js_ns = stamp
+        if not self.lockstep and self._js_queue:
+            self._js_queue.clear()                          # realtime: only the newest valid one is answered;
+            self.overruns['unanswered_states'] += 1         # a newer one came before the loop could answer
         self._js_queue.append((stamp, q.copy(), v.copy(), t_arrival))
         if self.lockstep:
             self._update()       # realtime: after the loop took every waiting input (after_inputs)
 
     def _on_image(self, raw: bytes, info: dict[str, Any]) -> None:
-        """Lockstep: check and queue it (one per step); realtime: keep the newest (see after_inputs)."""
+        """Check it; lockstep: queue it (one per step); realtime: the newest valid one is the image."""
         if not self.img_lock.accept(info.get('publication_sequence_number')):
             self.img_rejects['foreign_publisher'] += 1     # not our camera's: no lockstep slot either
             self.get_logger().warning(f'image points rejected ({self.rejected_images} so far): from another '
                                       f'publisher than {self.img_lock.peer}', throttle_duration_sec=1.0)
             self.status.event(LEVEL_WARN)
             return
-        if self.lockstep:
-            self._take_image(raw)
-        else:
-            self._img_pending = raw
+        self._take_image(raw)
 
     def _take_image(self, raw: bytes) -> None:
         try:
@@ -445,7 +431,7 @@ class ControllerNode(Node):
     # -- the update step ------------------------------------------------------------------------------------
     def _update(self) -> None:
         if self.lockstep:
-            dt = self.core.cfg.dt
+            dt = self.core.cfg.control_period
             while self._js_queue and self._img_queue:
                 stamp, q, v, _ = self._js_queue.popleft()
                 x, x_ns = self._img_queue.popleft()

@@ -25,11 +25,12 @@ Bounded statistics
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -66,6 +67,33 @@ def set_affinity(cpus: Sequence[int]) -> list[int]:
         except OSError:   # a thread that ended meanwhile
             pass
     return sorted(allowed)
+
+
+@contextlib.contextmanager
+def pinned(cpus: Sequence[int], nice: int | None = None) -> Iterator[None]:
+    """Every thread of this process on ``cpus`` (and at ``nice``) inside the block; the previous ones after it.
+
+    The affinity and nice value are the process's own: a runner that set them for one run and kept them would hand
+    them to the next run in the same process (its children inherit them, and the next run's CPU layout is read
+    from them). Empty ``cpus`` and None ``nice``: no change.
+    """
+    before = os.sched_getaffinity(0)
+    nice_before = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        if cpus:
+            for tid in thread_ids():
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(tid, set(cpus))
+        if nice is not None:
+            set_nice(nice)
+        yield
+    finally:
+        if cpus:
+            for tid in thread_ids():
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(tid, before)
+        if nice is not None:
+            set_nice(nice_before)
 
 
 def set_nice(value: int) -> None:

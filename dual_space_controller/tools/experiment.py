@@ -52,6 +52,7 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.ros.realtime import pinned as realtime_pinned
 from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS, bag_to_run, recording_completeness, write_run_meta
 from dual_space_controller.tools.graph import (
     COLLECT_LOCKSTEP,
@@ -226,10 +227,10 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
             for spec in specs:
                 children.append(start_child(spec, run_dir, environment))
             between = None if executor is None else (lambda: _spin_for(executor, 0.05))
-            if other_cpus and not collect:
-                os.sched_setaffinity(0, set(other_cpus))
-            # realtime and not collecting: supervise above the nodes (this thread only sleeps and waits)
-            with fifo(min(priority + 10, 98) if realtime and priority and not collect else 0):
+            # realtime and not collecting: supervise above the nodes, off their CPU (this thread only sleeps and
+            # waits); both undone after the run
+            with realtime_pinned(other_cpus if not collect else ()), \
+                    fifo(min(priority + 10, 98) if realtime and priority and not collect else 0):
                 errors += supervise(children, children[-1], limit, interruption, between=between)
                 if executor is not None:
                     _drain(executor, collector.rec)

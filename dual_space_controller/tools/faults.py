@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -403,6 +404,16 @@ def camera_noise(run_dir: Path) -> CaseResult:
 # Realtime cases: three node processes, a collector here; processes killed, restarted, a rogue publisher
 
 
+def _deserialize(data: bytes, typ: Any) -> Any:
+    """The message of ``data``, or None for bytes that are not one (the rogue's malformed messages)."""
+    from rclpy.serialization import deserialize_message
+
+    try:
+        return deserialize_message(data, typ)
+    except Exception:       # rclpy raises RMWError (pybind11) for bytes Fast CDR cannot read
+        return None
+
+
 class Graph:
     """A realtime run: the three node processes, a collector and a status monitor in this process.
 
@@ -465,12 +476,8 @@ class Graph:
                 self.executor.add_node(n)
             # the loop's nodes on their CPU at SCHED_FIFO, this collector on the others at nice -10
             loop_cpus, other_cpus = graph.cpu_layout()
-            if other_cpus:
-                os.sched_setaffinity(0, set(other_cpus))
-                for tid in realtime.thread_ids():
-                    with contextlib.suppress(OSError):
-                        os.sched_setaffinity(tid, set(other_cpus))
-            realtime.set_nice(graph.RECORDER_NICE)
+            self._pinned: Any = realtime.pinned(other_cpus, graph.RECORDER_NICE)   # undone in __exit__
+            self._pinned.__enter__()
             self.env = harness.child_env()
             stats = self.run_dir / 'plant_stats.json'
             self.specs = {s.name: s for s in graph.node_specs(list(self.scn.files), 'realtime', self.duration,
@@ -500,6 +507,10 @@ class Graph:
         if executor is not None:
             executor.shutdown()
         try_shutdown(context=self.ctx)
+        pinned = getattr(self, '_pinned', None)
+        if pinned is not None:
+            pinned.__exit__(None, None, None)
+            self._pinned = None
 
     # -- serving and decoding -------------------------------------------------------------------------------
     def spin(self, seconds: float) -> None:
@@ -538,7 +549,6 @@ class Graph:
     def _decode(self, *, states_only: bool = False) -> None:
         """Deserialize what arrived since the last call (``states_only``: the controller states only)."""
         from geometry_msgs.msg import PointStamped
-        from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState
 
         from dual_space_controller.ros import messages as ros_messages
@@ -546,7 +556,9 @@ class Graph:
         raw = self._rec.raw
         st = raw.get(ros_topics.TOPIC_CONTROLLER_STATE, [])
         for b in st[self._decoded['st']:]:
-            s = deserialize_message(b, JointState)
+            s = _deserialize(b, JointState)
+            if s is None:
+                continue
             if self.layout is None:
                 self.state_names = list(s.name)
                 self.layout = StateLayout(self.state_names)
@@ -557,16 +569,16 @@ class Graph:
         names = list(self.scn.plant['joint_names'])
         js = raw.get(ros_topics.TOPIC_JOINT_STATES, [])
         for b in js[self._decoded['js']:]:
-            m = deserialize_message(b, JointState)
-            if m.header.frame_id == ROGUE_FRAME or list(m.name) != names:
+            m = _deserialize(b, JointState)
+            if m is None or m.header.frame_id == ROGUE_FRAME or list(m.name) != names:
                 continue
             self.js.append((ros_messages.stamp_ns(m.header.stamp), np.array(m.position), np.array(m.velocity),
                             np.array(m.effort)))
         self._decoded['js'] = len(js)
         mk = raw.get(ros_topics.TOPIC_MARKER, [])
         for b in mk[self._decoded['mk']:]:
-            p = deserialize_message(b, PointStamped)
-            if p.header.frame_id != ROGUE_FRAME:
+            p = _deserialize(b, PointStamped)
+            if p is not None and p.header.frame_id != ROGUE_FRAME:
                 self.markers[ros_messages.stamp_ns(p.header.stamp)] = ros_messages.point_values(p)
         self._decoded['mk'] = len(mk)
 
@@ -592,7 +604,7 @@ class Graph:
     def restart(self, name: str) -> int:
         """Start a node again with the same arguments (log ``<name>-restart<k>.log``); the system time (ns)."""
         k = self._restarts[name] = self._restarts.get(name, 0) + 1
-        spec = harness.ChildSpec(f'{name}-restart{k}', self.specs[name].argv)
+        spec = dataclasses.replace(self.specs[name], name=f'{name}-restart{k}')
         t = time.time_ns()
         self.children[name] = harness.start_child(spec, self.run_dir, self.env)
         return t
@@ -959,6 +971,72 @@ def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, C
     ]
 
 
+#: Every node of the graph trusting any publisher (``peers.*: ''``): the content checks see every message.
+ANY_PEER: dict[str, dict[str, Any]] = {
+    'scara_plant': {'peers': {'controller': '', 'camera': ''}},
+    'psd_camera': {'peers': {'plant': '', 'controller': ''}},
+    'controller': {'peers': {'plant': '', 'camera': ''}},
+}
+#: The stranger's well-formed commands (N m): far from the controller's, so an applied one would show.
+STRANGER_TORQUE = (3.0, -3.0)
+STRANGER_RATE = 200.0      #: Hz, per topic
+STRANGER_DURATION = 2.0    #: s
+
+
+def stranger_main(argv: Sequence[str]) -> int:
+    """The stranger process: well-formed commands and joint states from a second node; write the counts, exit 0."""
+    ap = argparse.ArgumentParser(prog='faults stranger')
+    ap.add_argument('--counts', required=True, help='JSON file of the messages sent per topic')
+    ap.add_argument('--joints', default='joint1,joint2')
+    args = ap.parse_args(list(argv))
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.utilities import try_shutdown
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from dual_space_controller.ros import messages as ros_messages
+    from dual_space_controller.ros import topics as ros_topics
+    rclpy.init(args=['stranger'])
+    node = Node('stranger')
+    qos = ros_topics.LOOP_QOS
+    cmd_pub = node.create_publisher(Float64MultiArray, ros_topics.TOPIC_COMMANDS, qos)
+    js_pub = node.create_publisher(JointState, ros_topics.TOPIC_JOINT_STATES, qos)
+    names = args.joints.split(',')
+    sent = {'commands': 0, 'joint_states': 0}
+    try:
+        end = time.monotonic() + 30.0
+        while cmd_pub.get_subscription_count() < 1 or js_pub.get_subscription_count() < 1:
+            if time.monotonic() > end:
+                print('stranger: error: the nodes did not subscribe within 30 s', file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        time.sleep(0.5)                  # the other side of the discovery
+        t_start = time.time_ns()
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < STRANGER_DURATION:
+            cmd_pub.publish(Float64MultiArray(data=list(STRANGER_TORQUE)))
+            js = JointState(name=names, position=[0.0] * len(names), velocity=[0.0] * len(names),
+                            effort=[0.0] * len(names))
+            js.header.stamp = ros_messages.time_msg(time.time_ns())
+            js.header.frame_id = ROGUE_FRAME       # well-formed; the frame only lets the case's decoder skip it
+            js_pub.publish(js)
+            sent['commands'] += 1
+            sent['joint_states'] += 1
+            k += 1
+            delay = t0 + k / STRANGER_RATE - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        t_end = time.time_ns()
+        time.sleep(0.5)
+        Path(args.counts).write_text(json.dumps({'sent': sent, 'start_ns': t_start, 'end_ns': t_end}, indent=1))
+    finally:
+        node.destroy_node()
+        try_shutdown()
+    return 0
+
+
 def rogue_main(argv: Sequence[str]) -> int:
     """The rogue publisher process: wait for the nodes' subscriptions, flood, write the counts, exit 0."""
     ap = argparse.ArgumentParser(prog='faults rogue')
@@ -1021,6 +1099,58 @@ def rogue_main(argv: Sequence[str]) -> int:
     return 0
 
 
+def stranger_publisher(run_dir: Path) -> CaseResult:
+    """A second, well-formed publisher of commands and joint states (realtime, default peers).
+
+    Injected: while the arm tracks the line (realtime), a process with another node name publishes well-formed
+    commands of [3, -3] N m and well-formed joint states (q = 0) at 200 Hz each for 2 s.
+    Holds: the plant applies commands from its controller only -- the stranger's are refused and counted
+    (``rejected.foreign_publisher``), no applied torque equals the stranger's; the controller refuses the
+    stranger's joint states likewise; the arm tracks on below 1.3 mV.
+    """
+    res = CaseResult('stranger_publisher')
+    counts_file = run_dir / 'stranger_counts.json'
+    with Graph('line', run_dir) as g:
+        if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 0.5), 60.0),
+                         f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
+            g.stop()
+            g.common_checks(res)
+            return res
+        argv = [sys.executable, '-m', 'dual_space_controller.tools.faults', 'stranger', '--counts', str(counts_file)]
+        stranger = harness.start_child(harness.ChildSpec('stranger', argv), run_dir, g.env)
+        try:
+            g.spin_until(lambda: stranger.proc.poll() is not None, 60.0)
+        finally:
+            rc = stranger.stop()
+        g.spin(2.0)
+        g.stop()
+        res.check('the stranger ran to its end', rc == 0 and counts_file.is_file(), f'exit status {rc}')
+        if not counts_file.is_file():
+            g.common_checks(res)
+            return res
+        log = json.loads(counts_file.read_text())
+        plant, ctl = g.last_status('scara_plant'), g.last_status('controller')
+        refused_cmd = int(plant.get('rejected.foreign_publisher', '-1'))
+        refused_js = int(ctl.get('joint_state.rejected.foreign_publisher', '-1'))
+        res.check('the stranger\'s commands refused and counted by the plant', 0 < refused_cmd
+                  <= log['sent']['commands'], f"{refused_cmd} of {log['sent']['commands']} refused")
+        res.check('the stranger\'s joint states refused and counted by the controller', 0 < refused_js
+                  <= log['sent']['joint_states'], f"{refused_js} of {log['sent']['joint_states']} refused")
+        applied = [e for _, _, _, e in g.js if len(e) == 2 and (float(e[0]), float(e[1])) == STRANGER_TORQUE]
+        res.check('no applied torque is the stranger\'s', not applied and bool(g.js),
+                  f'{len(applied)} of {len(g.js)} joint states with effort {list(STRANGER_TORQUE)} N m')
+        st = g.state_stamps()
+        err = g.true_error()
+        during = (st >= log['start_ns']) & (st <= log['end_ns'])
+        peak = float(np.nanmax(err[during])) if during.any() else math.nan
+        res.check(f'tracking below {CONVERGED_ERROR:g} V during and after it', peak < CONVERGED_ERROR
+                  and g.tracking_at_end(), f'peak error during it {peak:.3g} V; {g.end_phases()}')
+        g.common_checks(res)
+        res.figures |= {'peak error': f'{_fmt(peak, "V")} during it',
+                        'messages rejected': f'{refused_cmd} commands, {refused_js} joint states'}
+    return res
+
+
 def rogue_publisher(run_dir: Path) -> CaseResult:
     """A rogue publisher floods every input topic (realtime).
 
@@ -1028,7 +1158,9 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     input topic while the arm tracks the line (realtime): joint states with unknown or missing joints, wrong
     sizes, NaN, inf, |v| = 1e6 rad/s, stamps 10 s in the past or future; image points with the wrong number of
     points, inf or a single NaN, 1e6 V, stamps in the past or future; commands of the wrong length, NaN, inf and
-    (4 per second) 1e9 N m; marker positions with NaN or inf.
+    (4 per second) 1e9 N m; marker positions with NaN or inf. The nodes run with ``peers.*: ''`` (any publisher),
+    so that each message meets the content checks (with the default peers they are all refused as foreign: the
+    case ``stranger_publisher``).
     Holds: no node crashes or logs a traceback; every rejected message is counted by reason on the status topics
     (image and marker messages, which are queued, exactly as many as were sent; joint states and commands,
     kept-last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque
@@ -1036,7 +1168,7 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     """
     res = CaseResult('rogue_publisher')
     counts_file = run_dir / 'rogue_counts.json'
-    with Graph('line', run_dir) as g:
+    with Graph('line', run_dir, nodes=ANY_PEER) as g:
         if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 0.5), 60.0),
                          f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
             g.stop()
@@ -1346,6 +1478,7 @@ CASES: list[FaultCase] = [
     _case('camera killed and restarted', camera_kill_restart),
     _case('controller killed and restarted', controller_kill_restart),
     _case('rogue publisher', rogue_publisher),
+    _case('a second publisher of commands', stranger_publisher),
     _case('bad parameter files', parameter_files),
 ]
 CASE_BY_NAME = {c.name: c for c in CASES}
@@ -1382,6 +1515,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     if args_list[:1] == ['rogue']:
         return rogue_main(args_list[1:])
+    if args_list[:1] == ['stranger']:
+        return stranger_main(args_list[1:])
     ap = argparse.ArgumentParser(prog='faults', description='Run the fault-injection cases on the ROS 2 graph and '
                                  'write the table of what held (OUT/faults.md, OUT/faults.json).')
     ap.add_argument('--out', default='out/faults', help='output directory')
