@@ -57,6 +57,7 @@ class Probe:
 
     def __init__(self, ctx: rclpy.Context) -> None:
         self.node = Node('param_probe', context=ctx)
+        self._clients: dict[tuple[str, str], Any] = {}
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -68,17 +69,26 @@ class Probe:
             self.executor.spin_once(timeout_sec=0.02)
 
     def call(self, node: str, srv: Any, service: str, request: Any, timeout: float = 10.0) -> Any:
-        client = self.node.create_client(srv, f'/{node}/{service}')
-        try:
-            assert client.wait_for_service(timeout_sec=START_TIMEOUT), f'/{node}/{service} never appeared'
+        """One request; re-sent (at most twice) when no answer came within ``timeout``.
+
+        A client that has just discovered the service may send before the server has matched the client's
+        response reader, and that response is lost (a DDS discovery race of ROS 2 services, not the node's
+        fault); the services called here only read or set to the same value, so re-sending is safe.
+        """
+        key = (node, service)
+        client = self._clients.get(key)
+        if client is None:
+            client = self._clients[key] = self.node.create_client(srv, f'/{node}/{service}')
+        assert client.wait_for_service(timeout_sec=START_TIMEOUT), f'/{node}/{service} never appeared'
+        for _attempt in range(3):
             fut = client.call_async(request)
             deadline = time.monotonic() + timeout
-            while not fut.done():
-                assert time.monotonic() < deadline, f'/{node}/{service}: no answer within {timeout} s'
+            while not fut.done() and time.monotonic() < deadline:
                 time.sleep(0.005)
-            return fut.result()
-        finally:
-            self.node.destroy_client(client)
+            if fut.done():
+                return fut.result()
+            client.remove_pending_request(fut)
+        raise AssertionError(f'/{node}/{service}: no answer to 3 requests of {timeout} s each')
 
     def everything(self, node: str) -> tuple[list[str], list[ParameterValue], list[Any]]:
         """Names (list_parameters, recursive), values (ONE get_parameters request), descriptors."""

@@ -2,9 +2,9 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 13522015345
+    nanoseconds: 12726136097
   starting_time:
-    nanoseconds_since_epoch: 1797139263854835239
+    nanoseconds_since_epoch: 1797418811968075383
   message_count: 35014
   topics_with_message_count:
     - topic_metadata:
@@ -168,9 +168,9 @@ rosbag2_bagfile_information:
   files:
     - path: line-reference_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797139263854835239
+        nanoseconds_since_epoch: 1797418811968075383
       duration:
-        nanoseconds: 13522015345
+        nanoseconds: 12726136097
       message_count: 35014
   custom_data:
     recorder.received./joint_states: '5002'
@@ -188,6 +188,6 @@ rosbag2_bagfile_information:
     recorder.received./controller/desired_image_points: '5002'
     recorder.written./controller/desired_image_points: '5002'
     recorder.node: /recorder
-    dual_space_controller.meta: '{"scenario":"line","files":["/work/main/config/scara_plant.yaml","/work/main/config/psd_camera.yaml","/work/main/config/controller.yaml","/work/main/config/scenarios/line.yaml"],"controller_type":"dual_space","trajectory":"line","dt":0.001,"parameterization":"planar_2link","image_region":{"x_hL":[-0.635],"x_hR":[-0.505],"x_vB":[0.625],"x_vT":[0.755]},"cartesian_region":{"center":[0.42,0.18],"half_width":[0.045,0.045]},"fov":{"h_min":[-0.635],"h_max":[-0.505],"v_min":[0.625],"v_max":[0.755]},"true_camera":{"model":["affine"],"beta":[1.0],"phi":[0.3490658503988659],"r_o":[0.42,0.18],"x_o":[-0.57,0.69],"focal":[1.0,-1.0],"principal_point":[-0.57,0.69],"position":[0.42,0.18,1.0],"rpy":[3.141592653589793,0.0,-0.3490658503988659],"marker_height":[0.0]},"theta_true":[0.4275,0.06,0.105],"theta_hat0":[0.25,0.09,0.06],"mode":"lockstep","plant_params":{"urdf_file":"scara.urdf","joint_names":["joint1","joint2"],"end_effector_frame":"tool","initial_position":[0.0,1.7453292519943295],"initial_velocity":[0.0,0.0],"control_period":0.001,"integrator_substeps":1,"torque_limit":[20.0,10.0],"viscous_friction":[0.0,0.0]},"camera_params":{"model":["affine"],"beta":[1.0],"phi":[0.3490658503988659],"r_o":[0.42,0.18],"x_o":[-0.57,0.69],"focal":[1.0,-1.0],"principal_point":[-0.57,0.69],"position":[0.42,0.18,1.0],"rpy":[3.141592653589793,0.0,-0.3490658503988659],"marker_height":[0.0],"fov.h_min":[-0.635],"fov.h_max":[-0.505],"fov.v_min":[0.625],"fov.v_max":[0.755],"noise_std":0.0,"seed":0,"frame_rate":1000.0,"latency":0.0}}'
+    dual_space_controller.meta: '{"scenario":"line","files":["/work/wt/mcore/config/scara_plant.yaml","/work/wt/mcore/config/psd_camera.yaml","/work/wt/mcore/config/controller.yaml","/work/wt/mcore/config/scenarios/line.yaml"],"controller_type":"dual_space","trajectory":"line","dt":0.001,"parameterization":"planar_2link","image_region":{"x_hL":[-0.635],"x_hR":[-0.505],"x_vB":[0.625],"x_vT":[0.755]},"cartesian_region":{"center":[0.42,0.18],"half_width":[0.045,0.045]},"fov":{"h_min":[-0.635],"h_max":[-0.505],"v_min":[0.625],"v_max":[0.755]},"true_camera":{"model":["affine"],"beta":[1.0],"phi":[0.3490658503988659],"r_o":[0.42,0.18],"x_o":[-0.57,0.69],"focal":[1.0,-1.0],"principal_point":[-0.57,0.69],"position":[0.42,0.18,1.0],"rpy":[3.141592653589793,0.0,-0.3490658503988659],"marker_height":[0.0]},"theta_true":[0.4275,0.06,0.105],"theta_hat0":[0.25,0.09,0.06],"mode":"lockstep","plant_params":{"urdf_file":"scara.urdf","joint_names":["joint1","joint2"],"end_effector_frame":"tool","initial_position":[0.0,1.7453292519943295],"initial_velocity":[0.0,0.0],"control_period":0.001,"integrator_substeps":1,"torque_limit":[20.0,10.0],"viscous_friction":[0.0,0.0]},"camera_params":{"model":["affine"],"beta":[1.0],"phi":[0.3490658503988659],"r_o":[0.42,0.18],"x_o":[-0.57,0.69],"focal":[1.0,-1.0],"principal_point":[-0.57,0.69],"position":[0.42,0.18,1.0],"rpy":[3.141592653589793,0.0,-0.3490658503988659],"marker_height":[0.0],"fov.h_min":[-0.635],"fov.h_max":[-0.505],"fov.v_min":[0.625],"fov.v_max":[0.755],"noise_std":0.0,"seed":0,"frame_rate":1000.0,"latency":0.0}}'
     dual_space_controller.core.config: '{"urdf_file":"scara.urdf","joint_names":["joint1","joint2"],"end_effector_frame":"tool","control_period":0.001,"controller_type":"dual_space","kinematic_scale":1.0,"cartesian_tracking.lambda":10.0,"cartesian_tracking.stiffness":500.0,"image_region.x_hL":[-0.635],"image_region.x_hR":[-0.505],"image_region.x_vB":[0.625],"image_region.x_vT":[0.755],"image_region.N_h":20,"image_region.N_l":2,"image_region.a_h":0.002,"image_region.a_l":0.1,"cartesian_region.center":[0.42,0.18],"cartesian_region.half_width":[0.045,0.045],"gains.k_p":50.0,"gains.alpha_x":0.2,"gains.alpha_r":0.0001,"gains.K_v":[8.0,3.0],"torque_limit":[],"adaptation.parameterization":"planar_2link","adaptation.theta_hat0":[0.25,0.09,0.06],"adaptation.initial_scale":1.0,"adaptation.L_d":[0.5,0.5,0.5],"adaptation.enabled":true,"adaptation.theta_min":[],"adaptation.theta_max":[],"adaptation.keep_inertia_positive":true,"singularity.sigma_threshold":0.02,"singularity.damping_max":0.02,"image_timeout":0.1,"latency_compensation":false,"encoder_history":0.25,"trajectory.type":"line","trajectory.k":1.0,"trajectory.origin":[-0.55,0.71],"trajectory.velocity":[-0.002,-0.002],"trajectory.center":[-0.57,0.69],"trajectory.amplitude":[0.026,0.028],"trajectory.omega":12.0,"trajectory.phase":3.141592653589793,"trajectory.horizon":20.0,"camera.model":["affine"],"camera.beta":[1.0],"camera.phi":[0.3490658503988659],"camera.r_o":[0.42,0.18],"camera.x_o":[-0.57,0.69],"camera.focal":[1.0,-1.0],"camera.principal_point":[-0.57,0.69],"camera.position":[0.42,0.18,1.0],"camera.rpy":[3.141592653589793,0.0,-0.3490658503988659],"camera.marker_height":[0.0]}'
   ros_distro: jazzy

@@ -18,6 +18,7 @@ A message taken here comes with rmw's MessageInfo (``source_timestamp``, ``recei
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -125,8 +126,21 @@ SERVICE_PERIOD_NS = 10_000_000
 MAX_WAIT_NS = 50_000_000
 
 
-def _drain(inputs: Sequence[Input]) -> int:
+#: Messages taken between two looks at the clock while draining.
+DRAIN_CHECK_EVERY = 16
+
+
+def _drain(inputs: Sequence[Input], until_ns: int) -> int:
+    """Take every waiting message of every input and hand it to its handler; the number taken.
+
+    Stops early once ``time.monotonic_ns() >= until_ns`` (looked at every :data:`DRAIN_CHECK_EVERY` messages):
+    a handler may cause the next message (lockstep: the plant's state answers a command, whose answer is the
+    next command), and a drain without a bound would then never return to the loop -- the services and
+    timers of the process, its deadlines and its end would wait for the whole run (they did: parameter
+    services unanswered for the length of a lockstep run). What is left is taken in the next pass.
+    """
     n = 0
+    monotonic_ns = time.monotonic_ns
     for i in inputs:
         take = i.sub.handle.take_message
         msg_type = i.sub.msg_type
@@ -136,6 +150,8 @@ def _drain(inputs: Sequence[Input]) -> int:
                 break
             i.handler(got[0], got[1])
             n += 1
+            if n % DRAIN_CHECK_EVERY == 0 and monotonic_ns() >= until_ns:
+                return n
     return n
 
 
@@ -180,7 +196,12 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
             inputs = [i for n in nodes for i in n.inputs]
             waiting = [i.sub for i in inputs if i.wakes]
             waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
-        if _drain(inputs):
+        until = next_service          # drain until the executor or the earliest deadline is due
+        for n in nodes:
+            d = n.next_deadline()
+            if d is not None and d - margin_ns < until:
+                until = d - margin_ns
+        if _drain(inputs, until):
             _after_inputs(nodes)
         if owner.finished() or (idle is not None and idle()):
             return
@@ -192,7 +213,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         now = monotonic_ns()
         if due is not None and now >= due - margin_ns:
             sleep_until(due)
-            if _drain(inputs):          # what arrived during the last stretch: before acting on the deadline
+            if _drain(inputs, due + margin_ns):   # what arrived in the last stretch: before acting on the deadline
                 _after_inputs(nodes)
             now = monotonic_ns()
             for n in nodes:
@@ -228,12 +249,12 @@ def spin_once(executor: Any, timeout_sec: float) -> int:
     from dual_space_controller.ros.process import spin_once_guarded
 
     nodes = loop_nodes(executor)
-    took = _drain([i for n in nodes for i in n.inputs])
+    took = _drain([i for n in nodes for i in n.inputs], time.monotonic_ns() + SERVICE_PERIOD_NS)
     if took:
         _after_inputs(nodes)
     spin_once_guarded(executor, timeout_sec)
     nodes = loop_nodes(executor)
-    more = _drain([i for n in nodes for i in n.inputs])
+    more = _drain([i for n in nodes for i in n.inputs], time.monotonic_ns() + SERVICE_PERIOD_NS)
     if more:
         _after_inputs(nodes)
     return took + more
