@@ -89,8 +89,6 @@ class CameraNode(Node):
         self.camera = PsdCamera.from_params({k: self.values[k] for k in CAMERA_PARAMS.specs})
         self.mode: str = self.values['mode']
         self.lockstep = self.mode == 'lockstep'
-        if self.lockstep:
-            self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self._nan = np.full(2 * self.camera.m, math.nan)
         self._writer = cdr.ImagePointsWriter(self.camera.m, FRAME_IMAGE)
         self.image_pub = self.create_publisher(PoseArray, TOPIC_IMAGE_POINTS, LOOP_QOS)

@@ -71,7 +71,6 @@ import numpy as np
 from geometry_msgs.msg import PointStamped
 from rclpy.executors import Executor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -122,8 +121,6 @@ class PlantNode(Node):
         self._check_limits(self.plant)
         self.mode: str = v['mode']
         self.lockstep = self.mode == 'lockstep'
-        if self.lockstep:
-            self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self.dt = float(v['control_period'])
         self.dt_ns = period_ns(self.dt)
         self.duration = float(v['duration'])

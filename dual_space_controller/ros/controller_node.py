@@ -146,8 +146,6 @@ class ControllerNode(Node):
         v = self.values
         self.mode: str = v['mode']
         self.lockstep = self.mode == 'lockstep'
-        if self.lockstep:
-            self.set_parameters([Parameter('use_sim_time', Parameter.Type.BOOL, True)])
         self.dt_ns = period_ns(cfg.dt)
         self.order = JointOrder(cfg.values['joint_names'])
         self.state = self.core.initial_state()

@@ -142,10 +142,10 @@ TOPICS: tuple[TopicSpec, ...] = (
               (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V'),
     TopicSpec(TOPIC_CLOCK, 'rosgraph_msgs/msg/Clock',
               (Endpoint('scara_plant', 'CLOCK_QOS', 'lockstep'), Endpoint('replay', 'REPLAY_CLOCK_QOS', '--clock')),
-              (Endpoint('controller', 'TIME_SOURCE_QOS', 'lockstep (use_sim_time)'),
-               Endpoint('psd_camera', 'TIME_SOURCE_QOS', 'lockstep (use_sim_time)')),
-              'lockstep: k * control_period as integer nanoseconds, published before step k; replay: the bag '
-              'time of the playback position'),
+              (Endpoint('controller', 'TIME_SOURCE_QOS', 'with use_sim_time:=true (e.g. against replay --clock)'),),
+              'lockstep: k * control_period as integer nanoseconds, published with step k (for recorders, RViz, '
+              'tools; the graph\'s own nodes take their times from the message stamps and do not subscribe); '
+              'replay: the bag time of the playback position'),
     _status('scara_plant', 'the commands received, rejected (by reason, foreign publishers included) and '
             'saturated, the supervisor\'s state and trips (watchdog, overspeed, saturation, non_finite), the '
             'published counts and the realtime set-up (priority, CPUs, CPU guard)'),
