@@ -29,7 +29,7 @@ from dual_space_controller.bag import BagReader
 pytestmark = pytest.mark.ros
 
 REFERENCE = REPO / 'bags' / 'line-reference'
-DAMAGED_CHUNK = 11     # 0-based, in file order: the 12th of 27
+DAMAGED_CHUNK = 11     # 0-based, in file order: the 12th of 25
 
 
 def _run(module: str, args: list[str], env: dict[str, str], timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -87,7 +87,7 @@ def test_replay_refuses_a_damaged_bag_up_front(damaged: tuple[Path, int, int], r
         rclpy.try_shutdown(context=ctx)
     assert proc.returncode == 1, err[-3000:]
     line = _one_error_line(err, 'replay')
-    assert 'nothing played' in line and 'chunk 12 of 27 (bytes ' in line and 'is unreadable' in line, line
+    assert 'nothing played' in line and 'chunk 12 of 25 (bytes ' in line and 'is unreadable' in line, line
     assert f'recover_bag {bag} NEW' in line, line
     assert got == []
 
@@ -101,14 +101,14 @@ def test_report_and_rerun_refuse_a_damaged_bag_and_say_how_to_recover(damaged: t
         r = _run(module, [str(bag), '--out', str(tmp_path / prog), *args], env)
         assert r.returncode == 1, r.stderr[-3000:]
         line = _one_error_line(r.stderr, prog)
-        assert 'chunk 12 of 27 (bytes ' in line and f'recover_bag {bag} NEW' in line, line
+        assert 'chunk 12 of 25 (bytes ' in line and f'recover_bag {bag} NEW' in line, line
 
 
 def test_recover_bag_then_report_rerun_and_replay_state_the_recovery(damaged: tuple[Path, int, int],
                                                                      tmp_path: Path, ros_domain: int,
                                                                      no_leftover_processes: None) -> None:
     bag, lost, total = damaged
-    assert (total, lost) == (35014, 1091)    # the figures README's "Bad bags" quotes
+    assert (total, lost) == (35014, 1360)    # the figures README's "Bad bags" quotes
     env = ros_env(ros_domain)
     rec = tmp_path / 'recovered'
     r = _run('dual_space_controller.bag.recover', [str(bag), str(rec)], env)
@@ -131,7 +131,7 @@ def test_recover_bag_then_report_rerun_and_replay_state_the_recovery(damaged: tu
     assert f'report: warning: {rec}: recovered bag: {note}' in r.stderr
     summary = (tmp_path / 'report' / 'summary.md').read_text()
     assert '**Warning: this bag is not the complete recording**' in summary and note in summary
-    assert 'chunk 12 of 27' in summary
+    assert 'chunk 12 of 25' in summary
     meta = json.loads((tmp_path / 'report' / 'meta.json').read_text())
     assert meta['recovery'][0] == f'recovered bag: {note}'
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dual_space_controller.core.config import build_config
@@ -201,7 +201,14 @@ def test_float_path_equals_the_array_path(dx, dy, v0, v1, tau, visible):
     """The float specialisation (2 joints, one affine camera) computes what the general array path does."""
     fast, general = _PAIRS['ellipse']
     assert fast.fast_path and not general.fast_path
-    q = _ik(fast, np.array([0.42 + dx, 0.18 + dy]))
+    r = np.array([0.42 + dx, 0.18 + dy])
+    # On the Cartesian region's boundary the rate of Δε_r (18)-(21) jumps (f = (r-c)²/w² - 1 changes sign: the
+    # rate is g² v outside, 0 inside), so the last bit of r -- closed form against pinocchio's kinematics -- can
+    # put the two paths on different sides and give q_ddot_r an O(1) difference (hypothesis found r_y exactly
+    # on it). Such states are not a comparison of the two paths: stay 1e-9 away from the boundary.
+    reg = fast.cfg.cartesian_region
+    assume(bool(np.all(np.abs((r - reg.center) ** 2 / reg.half_width ** 2 - 1.0) > 1e-9)))
+    q = _ik(fast, r)
     q_dot = np.array([v0, v1])
     x = fast.cfg.cameras.project(fast.kin.position(q)) if visible else np.array([np.nan, np.nan])
     st0 = fast.initial_state()

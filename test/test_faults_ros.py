@@ -114,7 +114,7 @@ def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ro
 def test_rogue_publisher_on_every_input_topic(ros_domain, no_leftover_processes, tmp_path):
     """Injected: 1000 malformed or out-of-range messages per second for 2 s on /joint_states, the image points,
     the commands and the marker topic while tracking. Holds: no crash or traceback; every rejection counted
-    by reason (queued topics exactly); 1e9 N m commands saturated; tracking again below 1.3 mV afterwards."""
+    by reason (markers exactly); every rogue command refused by the plant; tracking again below 1.3 mV afterwards."""
     _run('rogue_publisher', tmp_path)
 
 

@@ -762,10 +762,17 @@ def camera_kill_restart(run_dir: Path) -> CaseResult:
             g.stop()
             g.common_checks(res)
             return res
+        n_kill = len(g.states)
         t_kill = g.kill('psd_camera')
         t_restart = g.restart('psd_camera')
-        g.spin_until(lambda: bool(g.states) and g.value('visible') == 1.0 and g.state_stamps()[-1] > t_restart,
-                     30.0)
+
+        def frames_back() -> bool:
+            # the loss noticed after the kill, then visible again (the last state decoded at the restart may
+            # still be visible: image_timeout has not passed yet)
+            vis = [g.value('visible', k) for k in range(n_kill, len(g.states))]
+            return 0.0 in vis and 1.0 in vis[vis.index(0.0):]
+
+        g.spin_until(frames_back, 30.0)
         g.spin(4.0)                      # tracking after the return
         g.stop()
         st, vis = g.state_stamps(), g.series('visible')
@@ -858,16 +865,16 @@ def controller_kill_restart(run_dir: Path) -> CaseResult:
         end = t_first_cmd if t_first_cmd is not None else js_t[-1]
         trips = [_log_time(x) for x in plant_log if 'watchdog: no valid command' in x]
         in_episode = [t for t in trips if t_kill <= t <= end]
-        resumed = [_log_time(x) for x in plant_log if 'watchdog: commands resumed' in x]
+        resumed = [_log_time(x) for x in plant_log if 'watchdog: cleared after' in x]   # sim_plant/supervisor.py
         res.check('the trip logged once in the episode, the recovery logged',
                   len(in_episode) == 1 and any(t >= end - 50_000_000 for t in resumed),
                   f'{len(in_episode)} trip line(s) between the kill and the new controller, {len(resumed)} '
                   f'recovery line(s); {len(trips) - len(in_episode)} other trip(s) (the controller late by more '
                   'than the timeout on this host)')
         reports = [(lv, msg, kv) for ts, lv, msg, kv in g.status.get('scara_plant', []) if ts * 1e9 > t_kill]
-        res.check('the plant status reports the trip (ERROR, watchdog tripped) and then ok',
-                  any(lv == 2 and kv.get('watchdog') == 'tripped' for lv, _, kv in reports)
-                  and bool(reports) and reports[-1][2].get('watchdog') == 'ok',
+        res.check('the plant status reports the trip (ERROR, supervisor: watchdog) and then ok',
+                  any(lv == 2 and kv.get('supervisor') == 'watchdog' for lv, _, kv in reports)
+                  and bool(reports) and reports[-1][2].get('supervisor') == 'ok',
                   f'{len(reports)} status messages after the kill; last: '
                   f"{reports[-1][1] if reports else 'none'}")
         err = g.true_error()
@@ -977,6 +984,9 @@ ANY_PEER: dict[str, dict[str, Any]] = {
     'psd_camera': {'peers': {'plant': '', 'controller': ''}},
     'controller': {'peers': {'plant': '', 'camera': ''}},
 }
+#: The rogue case: the controller and the camera trust any publisher (their inputs meet the content checks);
+#: the plant keeps its controller lock (the rogue's commands are refused, whatever they hold).
+ROGUE_PEERS: dict[str, dict[str, Any]] = {k: v for k, v in ANY_PEER.items() if k != 'scara_plant'}
 #: The stranger's well-formed commands (N m): far from the controller's, so an applied one would show.
 STRANGER_TORQUE = (3.0, -3.0)
 STRANGER_RATE = 200.0      #: Hz, per topic
@@ -1158,17 +1168,18 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     input topic while the arm tracks the line (realtime): joint states with unknown or missing joints, wrong
     sizes, NaN, inf, |v| = 1e6 rad/s, stamps 10 s in the past or future; image points with the wrong number of
     points, inf or a single NaN, 1e6 V, stamps in the past or future; commands of the wrong length, NaN, inf and
-    (4 per second) 1e9 N m; marker positions with NaN or inf. The nodes run with ``peers.*: ''`` (any publisher),
-    so that each message meets the content checks (with the default peers they are all refused as foreign: the
-    case ``stranger_publisher``).
+    (4 per second) 1e9 N m; marker positions with NaN or inf. The controller and the camera run with
+    ``peers.*: ''`` (any publisher), so that each message meets their content checks; the plant keeps its lock on
+    the controller's publisher (the plant's content checks and saturation are the lockstep test's, in
+    test_faults_ros.py).
     Holds: no node crashes or logs a traceback; every rejected message is counted by reason on the status topics
-    (image and marker messages, which are queued, exactly as many as were sent; joint states and commands,
-    kept-last-1 in realtime, at least one and at most as many); 1e9 N m commands are saturated (applied torque
-    within the limit); after the flood the arm tracks again below 1.3 mV.
+    (marker messages exactly as many as were sent; joint states and image points, keep-last 100 realtime inputs,
+    at least one and at most as many); every rogue command is refused by the plant as not its controller's;
+    after the flood the arm tracks again below 1.3 mV.
     """
     res = CaseResult('rogue_publisher')
     counts_file = run_dir / 'rogue_counts.json'
-    with Graph('line', run_dir, nodes=ANY_PEER) as g:
+    with Graph('line', run_dir, nodes=ROGUE_PEERS) as g:
         if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 0.5), 60.0),
                          f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
             g.stop()
@@ -1195,27 +1206,26 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
             return int(status.get(key, '-1'))
 
         exact, bounded = [], []
-        saturated = (0, 0)
+        commands_sent = 0
         for key, n in sorted(sent.items()):
             topic, reason = key.split('.', 1)
             if topic == 'image_points':
-                exact.append((key, n, got(ctl, f'image.rejected.{reason}')))
+                bounded.append((key, n, got(ctl, f'image.rejected.{reason}')))
             elif topic == 'marker':
                 exact.append((key, n, got(cam, f'rejected.{reason}')))
             elif topic == 'joint_states':
                 bounded.append((key, n, got(ctl, f'joint_state.rejected.{reason}')))
-            elif reason == 'saturated':
-                saturated = (n, got(plant, 'commands_saturated'))
             else:
-                bounded.append((key, n, got(plant, f'rejected.{reason}')))
+                commands_sent += n
         queued, latest = _merge(exact), _merge(bounded)
-        res.check('image and marker messages (queued): every one rejected and counted by reason',
+        res.check('marker messages: every one rejected and counted by reason',
                   all(c == n for _, n, c in queued), '; '.join(f'{k}: {c}/{n}' for k, n, c in queued))
-        res.check('joint states and commands (keep-last 1): each reason counted, never more than sent',
+        res.check('joint states and image points (keep-last 100 realtime inputs: a flood may overflow them): each '
+                  'reason counted, never more than sent',
                   all(0 < c <= n for _, n, c in latest), '; '.join(f'{k}: {c}/{n}' for k, n, c in latest))
-        res.check('1e9 N m commands saturated by the plant (counted; the applied torque is checked below)',
-                  saturated[0] > 0 and saturated[1] > 0, f'{saturated[1]} saturated commands counted, '
-                  f'{saturated[0]} sent by the rogue (the count includes any of the controller\'s own)')
+        refused = got(plant, 'rejected.foreign_publisher')
+        res.check('every command (malformed, non-finite, 1e9 N m) refused by the plant as not its controller\'s',
+                  0 < refused <= commands_sent, f'{refused} refused of {commands_sent} sent')
         st = g.state_stamps()
         err = g.true_error()
         during = (st >= rogue_log['start_ns']) & (st <= rogue_log['end_ns'])
