@@ -106,7 +106,7 @@ def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ro
     the new controller converges (below 1.3 mV) within 8 s of its first command."""
     res = _run('controller_kill_restart', tmp_path)
     log = (tmp_path / 'controller_kill_restart' / 'scara_plant.log').read_text()
-    assert 'watchdog: no valid command' in log and 'watchdog: commands resumed' in log
+    assert 'watchdog: no valid command' in log and 'watchdog: cleared after' in log
     assert 'zero torque' in res.figures['recovery time']
 
 
