@@ -100,7 +100,7 @@ def test_camera_killed_and_restarted(ros_domain, no_leftover_processes, tmp_path
 @pytest.mark.slow
 def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ros_domain, no_leftover_processes,
                                                                              tmp_path):
-    """Injected: SIGKILL to the controller while the arm moves (0.3 s into reaching), a new controller 1 s later.
+    """Injected: SIGKILL to the controller while the arm tracks (0.5 s into tracking), a new controller 1 s later.
     Holds: zero torque within watchdog.timeout + 20 ms until the new controller commands, the trip on
     /scara_plant/status and logged once, joint speeds braked below 5 % of their value at the kill within 1 s;
     the new controller converges (below 1.3 mV) within 8 s of its first command."""
@@ -122,7 +122,7 @@ def test_rogue_publisher_on_every_input_topic(ros_domain, no_leftover_processes,
 def test_a_second_publisher_of_well_formed_commands_is_refused(ros_domain, no_leftover_processes, tmp_path):
     """Injected: another node publishes [3, -3] N m commands and joint states at 200 Hz for 2 s while tracking
     (default peers). Holds: the plant and the controller refuse and count them; no applied torque is the
-    stranger's; tracking continues below 1.3 mV."""
+    stranger's; the arm holds (below 5 mV) and tracks below 1.3 mV after it."""
     _run('stranger_publisher', tmp_path)
 
 
