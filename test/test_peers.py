@@ -96,3 +96,26 @@ def test_no_peer_configured_accepts_anything(clock):
     g.pubs = [('a', 1), ('b', 2)]
     lock = peers.PublisherLock(g, '/cmd', '')
     assert lock.accept(1) and lock.accept(1) and lock.accept(None)
+
+
+def test_the_sole_writer_whose_node_the_graph_does_not_know_yet_is_accepted_until_named(clock):
+    """Start-up: the node names come on their own discovery topic and can lag behind the data (a lockstep run lost
+    its first marker, and deadlocked, when such a message was refused). The topic's only writer, not yet named,
+    is locked to; once the graph names it another node, what follows is refused."""
+    g = _Graph()
+    g.pubs = [(peers.UNKNOWN_NODE, 1)]
+    lock = peers.PublisherLock(g, '/marker', '/scara_plant')
+    assert lock.accept(1) and lock.accept(2)
+    g.pubs = [('scara_plant', 1)]                   # named: ours
+    _advance(clock, peers.GRAPH_PERIOD)
+    assert all(lock.accept(s) for s in range(3, 20)) and lock.refused == 0
+    g2 = _Graph()
+    g2.pubs = [(peers.UNKNOWN_NODE, 7)]
+    lock2 = peers.PublisherLock(g2, '/marker', '/scara_plant')
+    assert lock2.accept(1)
+    g2.pubs = [('rogue', 7)]                        # named: a stranger
+    _advance(clock, peers.GRAPH_PERIOD)
+    assert not lock2.accept(2) and not lock2.accept(3) and lock2.foreign == ['/rogue']
+    g3 = _Graph()
+    g3.pubs = [(peers.UNKNOWN_NODE, 1), (peers.UNKNOWN_NODE, 2)]
+    assert not peers.PublisherLock(g3, '/marker', '/scara_plant').accept(1), 'two unnamed writers: not known'

@@ -36,6 +36,8 @@ from rclpy.node import Node
 SEQUENCE_WINDOW = 1000
 #: Longest interval between two looks at the graph (s); an anomaly in the sequence looks at once.
 GRAPH_PERIOD = 0.2
+#: The node name the graph gives an endpoint whose node it does not know yet (rmw's placeholder).
+UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 #: A locked writer silent this long (s) may be replaced by a new writer of the same peer (a restart).
 RELOCK_SILENCE = 0.25
 
@@ -79,6 +81,7 @@ class PublisherLock:
         self.foreign: list[str] = []
         self._peer_gids: list[tuple[int, ...]] = []
         self._all_gids: list[tuple[int, ...]] = []
+        self._unknown_gids: list[tuple[int, ...]] = []
         self._gid: tuple[int, ...] | None = None      # the locked writer
         self._last_seq: int | None = None
         self._last_accepted = 0.0
@@ -102,9 +105,11 @@ class PublisherLock:
             return
         self._next_look, self._next_forced = now + GRAPH_PERIOD, now + 0.01
         infos = self.node.get_publishers_info_by_topic(self.topic)
-        named = [(full_name(i.node_name, i.node_namespace), tuple(i.endpoint_gid)) for i in infos]
+        named = [(full_name(i.node_name, i.node_namespace), tuple(i.endpoint_gid)) for i in infos
+                 if i.node_name != UNKNOWN_NODE]
         self._peer_gids = [g for n, g in named if n == self.peer]
-        self._all_gids = [g for _, g in named]
+        self._all_gids = [tuple(i.endpoint_gid) for i in infos]
+        self._unknown_gids = [tuple(i.endpoint_gid) for i in infos if i.node_name == UNKNOWN_NODE]
         self.foreign = sorted(n for n, _ in named if n != self.peer)
 
     def accept(self, seq: int | None) -> bool:
@@ -114,11 +119,13 @@ class PublisherLock:
         now = time.monotonic()
         self.look()
         last = self._last_seq
-        if self._gid is not None and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
+        ours = self._gid is not None and (self._gid in self._peer_gids or self._gid in self._unknown_gids)
+        if ours and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
             self._last_seq, self._last_accepted = seq, now
             return True
         self.look(force=True)
-        if self._gid is not None and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
+        ours = self._gid is not None and (self._gid in self._peer_gids or self._gid in self._unknown_gids)
+        if ours and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
             self._last_seq, self._last_accepted = seq, now   # our writer alone, after a gap (skipped messages)
             return True
         if self._peer_gids and not self.foreign:
@@ -131,6 +138,13 @@ class PublisherLock:
                 self._gid = self._peer_gids[0] if len(self._peer_gids) == 1 else (self._gid or self._peer_gids[0])
                 self._last_seq, self._last_accepted = seq, now
                 return True
+        if self._gid is None and not self.foreign and len(self._all_gids) == 1 and self._unknown_gids:
+            # start-up: the graph knows the topic's only writer but not yet its node (the node names come on
+            # their own discovery topic, which can lag behind the data). Refusing would lose a lockstep step
+            # for good; lock to the sole writer -- a later look that names another node refuses what follows.
+            self._gid = self._unknown_gids[0]
+            self._last_seq, self._last_accepted = seq, now
+            return True
         self.refused += 1
         return False
 
