@@ -27,7 +27,7 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=[PACKAGE, f'{PACKAGE}.core', f'{PACKAGE}.ros', f'{PACKAGE}.bag', f'{PACKAGE}.tools',
-              f'{PACKAGE}.tools.study', 'sim_plant'],
+              f'{PACKAGE}.tools.study', f'{PACKAGE}.tools.faults', 'sim_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

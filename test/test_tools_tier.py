@@ -3,7 +3,7 @@
 - no import circle among the package's modules (module-level and function-local imports alike; imports under
   ``if TYPE_CHECKING:`` are for the type checker only and do not count);
 - ``simulate``, ``report`` and ``sweep`` (and what they import) import, and run offline, without rclpy;
-- no module over 600 lines (faults.py is being split: the one exception, named);
+- no module over 600 lines;
 - the one θ_true helper equals what the controller's own regressor gives (SCARA, 3R arm, scaled links);
 - the progress line: quiet for short work, one line per step % in a log, carriage returns on a terminal.
 """
@@ -30,7 +30,7 @@ from sim_plant.plant import ScaraPlant
 PACKAGES = ('dual_space_controller', 'sim_plant')
 MAX_LINES = 600
 #: Modules allowed over MAX_LINES for now, and why.
-TOO_LONG_FOR_NOW = {'dual_space_controller.tools.faults': 'the fault suite is being split by kind of case (issue 12)'}
+TOO_LONG_FOR_NOW: dict[str, str] = {}
 
 
 def _modules() -> dict[str, Path]:
