@@ -25,7 +25,7 @@ from dual_space_controller.tools.faults.base import (
     _fmt,
     _recovery,
 )
-from dual_space_controller.tools.faults.realtime_graph import Graph, _tracking_for
+from dual_space_controller.tools.faults.realtime_graph import Graph
 
 
 def rogue_messages(joint_names: Sequence[str], m: int) -> list[tuple[str, str, Callable[[int], Any]]]:
@@ -254,10 +254,7 @@ def stranger_publisher(run_dir: Path) -> CaseResult:
     res = CaseResult('stranger_publisher')
     counts_file = run_dir / 'stranger_counts.json'
     with Graph('line', run_dir) as g:
-        if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 0.5), 60.0),
-                         f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
-            g.stop()
-            g.common_checks(res)
+        if not g.tracking_first(res, 0.5):
             return res
         log = g.run_intruder(res, 'stranger', counts_file, 2.0)
         if log is None:
@@ -305,10 +302,7 @@ def rogue_publisher(run_dir: Path) -> CaseResult:
     res = CaseResult('rogue_publisher')
     counts_file = run_dir / 'rogue_counts.json'
     with Graph('line', run_dir, nodes=ROGUE_PEERS) as g:
-        if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 0.5), 60.0),
-                         f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
-            g.stop()
-            g.common_checks(res)
+        if not g.tracking_first(res, 0.5):
             return res
         rogue_log = g.run_intruder(res, 'rogue', counts_file, 3.0)
         if rogue_log is None:

@@ -220,6 +220,18 @@ class Graph:
         self.finished.append((child.name, child.stop()))
         return t
 
+    def tracking_first(self, res: CaseResult, seconds: float) -> bool:
+        """Serve until the arm has tracked for ``seconds`` (at most 60 s), checked as 'tracking before the fault'.
+
+        When it did not, the graph is stopped and the common checks are done (the case returns its result).
+        """
+        if res.check('tracking before the fault', self.spin_until(_tracking_for(self, seconds), 60.0),
+                     f'plant time {self.plant_time():.2f} s, dead: {self.dead()}'):
+            return True
+        self.stop()
+        self.common_checks(res)
+        return False
+
     def run_intruder(self, res: CaseResult, kind: str, counts_file: Path, settle: float) -> dict[str, Any] | None:
         """Run an intruder process (``faults rogue`` or ``faults stranger``) to its end, then stop the graph.
 

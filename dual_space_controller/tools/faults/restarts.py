@@ -23,7 +23,7 @@ from dual_space_controller.tools.faults.base import (
     _log_time,
     _recovery,
 )
-from dual_space_controller.tools.faults.realtime_graph import Graph, _tracking_for
+from dual_space_controller.tools.faults.realtime_graph import Graph
 
 
 def camera_kill_restart(run_dir: Path) -> CaseResult:
@@ -38,10 +38,7 @@ def camera_kill_restart(run_dir: Path) -> CaseResult:
     """
     res = CaseResult('camera_kill_restart')
     with Graph('line', run_dir) as g:
-        if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, 1.0), 60.0),
-                         f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
-            g.stop()
-            g.common_checks(res)
+        if not g.tracking_first(res, 1.0):
             return res
         n_kill = len(g.states)
         t_kill = g.kill('psd_camera')
@@ -108,10 +105,7 @@ def controller_kill_restart(run_dir: Path) -> CaseResult:
     timeout = 0.1
     brake = {'watchdog.timeout': timeout, 'watchdog.brake_damping': 2.0}
     with Graph('line', run_dir, {'scara_plant': brake}) as g:
-        if not res.check('tracking before the fault', g.spin_until(_tracking_for(g, KILL_AFTER_TRACKING), 60.0),
-                         f'plant time {g.plant_time():.2f} s, dead: {g.dead()}'):
-            g.stop()
-            g.common_checks(res)
+        if not g.tracking_first(res, KILL_AFTER_TRACKING):
             return res
         t_kill = g.kill('controller')
         g.spin(1.0)
