@@ -41,12 +41,22 @@ from dual_space_controller.tools.scenario import scenario_files
 pytestmark = pytest.mark.ros
 
 
-def _run(name: str, tmp_path) -> faults.CaseResult:
+#: Attempts of a realtime case. They need CPU headroom that this shared 2-core machine does not always have
+#: (issue 9: the graph takes ~1.8 of the 2 cores); a second attempt on a fresh graph, with both printed, keeps
+#: CI about the fault handling, while a case that fails twice still fails. The lockstep cases get one attempt.
+REALTIME_ATTEMPTS = 2
+
+
+def _run(name: str, tmp_path, attempts: int = 1) -> faults.CaseResult:
     case = faults.CASE_BY_NAME[name]
-    res = faults.run_case(case, tmp_path / name)
-    print(f'{name} ({res.wall_time:.1f} s): ' + '; '.join(f'{k}: {v}' for k, v in res.figures.items()))
-    for c in res.checks:
-        print(f"  [{'ok' if c.ok else 'FAILED'}] {c.what}: {c.detail}")
+    for attempt in range(1, attempts + 1):
+        res = faults.run_case(case, tmp_path / f'{name}-{attempt}' if attempts > 1 else tmp_path / name)
+        print(f'{name} attempt {attempt} ({res.wall_time:.1f} s): '
+              + '; '.join(f'{k}: {v}' for k, v in res.figures.items()))
+        for c in res.checks:
+            print(f"  [{'ok' if c.ok else 'FAILED'}] {c.what}: {c.detail}")
+        if res.passed:
+            return res
     assert res.passed, res.failures()
     return res
 
@@ -94,7 +104,7 @@ def test_camera_killed_and_restarted(ros_domain, no_leftover_processes, tmp_path
     """Injected: SIGKILL to the camera process while tracking the line, then a new camera process.
     Holds: not visible within image_timeout + 50 ms, clock frozen, arm held (true error < 5 mV); tracking
     again below 1.3 mV once frames return; no image rejected."""
-    _run('camera_kill_restart', tmp_path)
+    _run('camera_kill_restart', tmp_path, REALTIME_ATTEMPTS)
 
 
 @pytest.mark.slow
@@ -104,8 +114,8 @@ def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ro
     Holds: zero torque within watchdog.timeout + 20 ms until the new controller commands, the trip on
     /scara_plant/status and logged once, joint speeds braked below 5 % of their value at the kill within 1 s;
     the new controller converges (below 1.3 mV) within 8 s of its first command."""
-    res = _run('controller_kill_restart', tmp_path)
-    log = (tmp_path / 'controller_kill_restart' / 'scara_plant.log').read_text()
+    res = _run('controller_kill_restart', tmp_path, REALTIME_ATTEMPTS)
+    log = (max(tmp_path.glob('controller_kill_restart*')) / 'scara_plant.log').read_text()   # the last attempt
     assert 'watchdog: no valid command' in log and 'watchdog: cleared after' in log
     assert 'zero torque' in res.figures['recovery time']
 
@@ -115,7 +125,7 @@ def test_rogue_publisher_on_every_input_topic(ros_domain, no_leftover_processes,
     """Injected: 1000 malformed or out-of-range messages per second for 2 s on /joint_states, the image points,
     the commands and the marker topic while tracking. Holds: no crash or traceback; every rejection counted
     by reason (markers exactly); every rogue command refused by the plant; tracking again below 1.3 mV afterwards."""
-    _run('rogue_publisher', tmp_path)
+    _run('rogue_publisher', tmp_path, REALTIME_ATTEMPTS)
 
 
 @pytest.mark.slow
@@ -123,7 +133,7 @@ def test_a_second_publisher_of_well_formed_commands_is_refused(ros_domain, no_le
     """Injected: another node publishes [3, -3] N m commands and joint states at 200 Hz for 2 s while tracking
     (default peers). Holds: the plant and the controller refuse and count them; no applied torque is the
     stranger's; the arm holds (below 5 mV) and tracks below 1.3 mV after it."""
-    _run('stranger_publisher', tmp_path)
+    _run('stranger_publisher', tmp_path, REALTIME_ATTEMPTS)
 
 
 # ---------------------------------------------------------------------------------------------------------
