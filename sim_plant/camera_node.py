@@ -62,8 +62,8 @@ from dual_space_controller.ros.params import (
     declare_params,
     parameter_updates,
 )
-from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
-from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
 from dual_space_controller.ros.realtime import RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
@@ -100,12 +100,11 @@ class CameraNode(Node):
                        'frames_dropped': 0}
         self.marker_lock = PublisherLock(self, TOPIC_MARKER, str(self.values['peers.plant']))
         self.inputs: list[Input] = []
-        self._over = False
         self._alone_checks = 0
         self._next_alone = 0.0
         self.failure: str | None = None
         self.rt = RealtimeSetup()
-        self._t_start = time.monotonic()
+        self.wall = WallLimit(float(self.values['max_wall_time']))
         self._last_marker_ns = -1            # lockstep: stamp of the last marker accepted
         self._rejected_at_status = 0
         self._dropout = (float(self.values['fault.dropout_start']), float(self.values['fault.dropout_duration']))
@@ -156,35 +155,24 @@ class CameraNode(Node):
 
     def finished(self) -> bool:
         """A start-up failure, or ``max_wall_time`` reached."""
-        limit = float(self.values['max_wall_time'])
-        if limit > 0 and not self._over and time.monotonic() - self._t_start > limit:
-            self._over = True
-            self.get_logger().info(f'max_wall_time = {limit:g} s reached: stopping')
+        if self.wall.check():
+            self.get_logger().info(f'max_wall_time = {self.wall.seconds:g} s reached: stopping')
         if not self.lockstep and self._alone_checks < 30 and time.monotonic() > self._next_alone:
             self._alone_checks += 1            # realtime: look for another run during the first 3 s
             self._next_alone = time.monotonic() + 0.1
             self._check_alone()
-        return self.failure is not None or self._over
+        return self.failure is not None or self.wall.reached
 
     def _check_alone(self) -> bool:
         """Start-up: whether another node has this node's name (another run on the domain); sets the failure."""
-        if duplicate_nodes(self):
-            self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
-                            '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
-            return True
-        return False
+        failure = another_run(self)
+        if failure is not None:
+            self.failure = failure
+        return failure is not None
 
     def run(self, executor: Any) -> int:
         """Run the loop until shutdown, a start-up failure or ``max_wall_time``; the exit status."""
-        try:
-            run_loop(executor, [self])
-        finally:
-            self.rt.stop()
-        if self.failure is not None:
-            self.get_logger().error(self.failure)
-            print(f'psd_camera: error: {self.failure}', file=sys.stderr, flush=True)
-            return 1
-        return 0
+        return run_node_loop(executor, self, 'psd_camera')
 
     def close(self) -> None:
         """End of the process: the statistics file (published counts, faults)."""

@@ -80,8 +80,8 @@ from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.messages import period_ns
 from dual_space_controller.ros.params import declare_params
-from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
-from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, spin_once_guarded
 from dual_space_controller.ros.realtime import LoopStats, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
@@ -176,7 +176,7 @@ class PlantNode(Node):
             self.inputs.append(Input(self.echo_sub, self._on_echo, wakes=False))
         self._last_cmd_time = 0.0
         self.rt = RealtimeSetup()
-        self._t_start = time.monotonic()
+        self.wall = WallLimit(float(self.values['max_wall_time']))
         self.status = StatusReporter(self, TOPIC_PLANT_STATUS, 'scara_plant: commands and safety', 'sim_plant',
                                      self._status, float(v['status_period']))
 
@@ -392,10 +392,9 @@ class PlantNode(Node):
             now = time.monotonic()
             if now >= next_check:
                 next_check = now + 0.05
-                dup = duplicate_nodes(self)
-                if dup:
-                    self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
-                                    '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+                failure = another_run(self)
+                if failure is not None:
+                    self.failure = failure
                     return False
                 missing = self._missing()
                 if not missing:
@@ -406,10 +405,6 @@ class PlantNode(Node):
                     return False
             spin_once_guarded(executor, 0.02)
         return False
-
-    def _over_time(self) -> bool:
-        limit = float(self.values['max_wall_time'])
-        return limit > 0 and time.monotonic() - self._t_start > limit
 
     def run(self, executor: Executor) -> int:
         """Wait for the graph, then step until ``duration`` (or shutdown); the exit status."""
@@ -464,7 +459,7 @@ class PlantNode(Node):
                 self.failure = f'no command for step {self.k} (t = {self.k * self.dt:.6f} s) within ' \
                                f'step_timeout = {timeout} s'
                 return True
-        if self._over_time():
+        if self.wall.check():
             self.get_logger().error(f"max_wall_time = {self.values['max_wall_time']} s reached at step {self.k}")
             self.done = True
             return True

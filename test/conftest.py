@@ -134,3 +134,29 @@ def no_peers(node: str) -> list:
     from rclpy.parameter import Parameter
 
     return [Parameter(name, value='') for name in _PEERS[node]]
+
+
+def two_point_world() -> dict:
+    """Scenario overrides for m = 2: two affine cameras of the same marker, the second's x_d the first's mapped
+    through the plane (test_experiments' convergence run, test_state_vector's layout)."""
+    import numpy as np
+
+    from dual_space_controller.core.camera_model import AffineCamera
+
+    c1 = AffineCamera(1.0, np.radians(20.0), (0.42, 0.18), (-0.57, 0.69))
+    c2 = AffineCamera(1.0, 0.0, (0.42, 0.18), (0.0, 0.0))
+    o1, v1 = np.array([-0.55, 0.71]), np.array([-0.002, -0.002])
+    o2 = c2.project(c1.inverse(o1))
+    v2 = c2.J_I @ np.linalg.solve(c1.J_I, v1)
+    cams = {'model': ['affine', 'affine'], 'beta': [1.0, 1.0], 'phi': [float(np.radians(20.0)), 0.0],
+            'r_o': [0.42, 0.18, 0.42, 0.18], 'x_o': [-0.57, 0.69, 0.0, 0.0],
+            'focal': [1.0, -1.0, 1.0, -1.0], 'principal_point': [-0.57, 0.69, 0.0, 0.0],
+            'position': [0.42, 0.18, 1.0, 0.42, 0.18, 1.0],
+            'rpy': [np.pi, 0.0, -float(np.radians(20.0)), np.pi, 0.0, 0.0], 'marker_height': [0.0, 0.0]}
+    fov = {'fov.h_min': [-0.635, -0.065], 'fov.h_max': [-0.505, 0.065], 'fov.v_min': [0.625, -0.065],
+           'fov.v_max': [0.755, 0.065]}
+    ctrl = {f'camera.{k}': v for k, v in cams.items()} | {
+        'image_region.x_hL': [-0.635, -0.065], 'image_region.x_hR': [-0.505, 0.065],
+        'image_region.x_vB': [0.625, -0.065], 'image_region.x_vT': [0.755, 0.065],
+        'trajectory.origin': [*o1, *o2], 'trajectory.velocity': [*v1, *v2]}
+    return {'psd_camera': cams | fov, 'controller': ctrl}

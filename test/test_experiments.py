@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, two_point_world
 
 from dual_space_controller.core.config import build_config
 from dual_space_controller.core.errors import ConfigError
@@ -203,25 +203,7 @@ def test_tilted_pinhole_camera_converges(name):
 
 def test_two_feature_points_from_two_cameras_converge():
     """m = 2: two cameras of the same marker; x_d of the second is the first's mapped through the plane."""
-    from dual_space_controller.core.camera_model import AffineCamera
-
-    c1 = AffineCamera(1.0, np.radians(20.0), (0.42, 0.18), (-0.57, 0.69))
-    c2 = AffineCamera(1.0, 0.0, (0.42, 0.18), (0.0, 0.0))
-    o1, v1 = np.array([-0.55, 0.71]), np.array([-0.002, -0.002])
-    o2 = c2.project(c1.inverse(o1))
-    v2 = c2.J_I @ np.linalg.solve(c1.J_I, v1)
-    cams = {'model': ['affine', 'affine'], 'beta': [1.0, 1.0], 'phi': [float(np.radians(20.0)), 0.0],
-            'r_o': [0.42, 0.18, 0.42, 0.18], 'x_o': [-0.57, 0.69, 0.0, 0.0],
-            'focal': [1.0, -1.0, 1.0, -1.0], 'principal_point': [-0.57, 0.69, 0.0, 0.0],
-            'position': [0.42, 0.18, 1.0, 0.42, 0.18, 1.0],
-            'rpy': [np.pi, 0.0, -float(np.radians(20.0)), np.pi, 0.0, 0.0], 'marker_height': [0.0, 0.0]}
-    fov = {'fov.h_min': [-0.635, -0.065], 'fov.h_max': [-0.505, 0.065], 'fov.v_min': [0.625, -0.065],
-           'fov.v_max': [0.755, 0.065]}
-    ctrl = {f'camera.{k}': v for k, v in cams.items()} | {
-        'image_region.x_hL': [-0.635, -0.065], 'image_region.x_hR': [-0.505, 0.065],
-        'image_region.x_vB': [0.625, -0.065], 'image_region.x_vT': [0.755, 0.065],
-        'trajectory.origin': [*o1, *o2], 'trajectory.velocity': [*v1, *v2]}
-    scn = load_scenario('line', overrides={'psd_camera': cams | fov, 'controller': ctrl})
+    scn = load_scenario('line', overrides=two_point_world())
     res = run_offline(scn, 12.0)
     m = res.metrics
     assert m['reached_cartesian_region'] and m['entered_image_region']

@@ -14,10 +14,9 @@ import math
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, two_point_world
 
 from dual_space_controller.bag.reader import BagReader
-from dual_space_controller.core.camera_model import AffineCamera
 from dual_space_controller.core.config import build_config
 from dual_space_controller.core.controller import DualSpaceController, Phase, StepOutput
 from dual_space_controller.core.state_vector import NODE_FIELDS, StateLayout, StateLayoutError
@@ -66,31 +65,10 @@ def _outputs(scenario: str, duration: float, overrides: dict | None = None) -> t
     return outs, np.asarray(scn.plant['initial_position'], dtype=np.float64)
 
 
-def _two_points() -> dict:
-    """m = 2: two cameras of the same marker (as test_experiments' two-point run)."""
-    c1 = AffineCamera(1.0, np.radians(20.0), (0.42, 0.18), (-0.57, 0.69))
-    c2 = AffineCamera(1.0, 0.0, (0.42, 0.18), (0.0, 0.0))
-    o1, v1 = np.array([-0.55, 0.71]), np.array([-0.002, -0.002])
-    o2 = c2.project(c1.inverse(o1))
-    v2 = c2.J_I @ np.linalg.solve(c1.J_I, v1)
-    cams = {'model': ['affine', 'affine'], 'beta': [1.0, 1.0], 'phi': [float(np.radians(20.0)), 0.0],
-            'r_o': [0.42, 0.18, 0.42, 0.18], 'x_o': [-0.57, 0.69, 0.0, 0.0],
-            'focal': [1.0, -1.0, 1.0, -1.0], 'principal_point': [-0.57, 0.69, 0.0, 0.0],
-            'position': [0.42, 0.18, 1.0, 0.42, 0.18, 1.0],
-            'rpy': [np.pi, 0.0, -float(np.radians(20.0)), np.pi, 0.0, 0.0], 'marker_height': [0.0, 0.0]}
-    fov = {'fov.h_min': [-0.635, -0.065], 'fov.h_max': [-0.505, 0.065], 'fov.v_min': [0.625, -0.065],
-           'fov.v_max': [0.755, 0.065]}
-    ctrl = {f'camera.{k}': v for k, v in cams.items()} | {
-        'image_region.x_hL': [-0.635, -0.065], 'image_region.x_hR': [-0.505, 0.065],
-        'image_region.x_vB': [0.625, -0.065], 'image_region.x_vT': [0.755, 0.065],
-        'trajectory.origin': [*o1, *o2], 'trajectory.velocity': [*v1, *v2]}
-    return {'psd_camera': cams | fov, 'controller': ctrl}
-
-
 @pytest.mark.parametrize(('scenario', 'duration', 'overrides', 'n', 'm', 'n_theta'), [
     ('line', 2.5, None, 2, 1, 3),            # all three phases (t_v 1.99 s, t_r 2.21 s)
     ('planar3', 0.3, None, 3, 1, 7),
-    ('line', 0.3, _two_points(), 2, 2, 3),
+    ('line', 0.3, two_point_world(), 2, 2, 3),
 ])
 def test_decode_inverts_encode(scenario: str, duration: float, overrides: dict | None, n: int, m: int,
                                n_theta: int) -> None:

@@ -240,10 +240,27 @@ class Recorder(Node):
         self.get_logger().info(f'recording {topic} [{type_name}] ({reliability}, {durability}, '
                                f'{len(publishers)} publisher(s))')
 
-    def _callback(self, topic: str, counters: TopicCounters) -> Any:
-        write = self._writer.write
-        logger = self.get_logger()
+    def _write(self, topic: str, raw: bytes, log_time: int, publish_time: int, sequence: int,
+               counters: TopicCounters) -> None:
+        """Write one message, counted; a failed write is counted and the first one logged.
 
+        The log time never goes back: messages of different topics are taken in an order that may differ from
+        their receive times by a few microseconds.
+        """
+        log_time = max(log_time, self._last_log_time)
+        self._last_log_time = log_time
+        try:
+            self._writer.write(topic, raw, log_time, publish_time or log_time, sequence)
+        except BagError as e:
+            counters.failed += 1
+            if counters.failed == 1:
+                self.get_logger().error(f'cannot write a message of {topic}: {e}')
+                if self._first_write_error is None:
+                    self._first_write_error = str(e)
+            return
+        counters.written += 1
+
+    def _callback(self, topic: str, counters: TopicCounters) -> Any:
         def on_message(msg: Any, info: Any = None) -> None:
             if info is None and type(msg) is tuple:
                 msg, info = msg
@@ -254,22 +271,7 @@ class Recorder(Node):
                 log_time = info.get('received_timestamp') or 0
                 publish_time = info.get('source_timestamp') or 0
                 sequence = (info.get('publication_sequence_number') or 0) & _UINT32
-            if not log_time:
-                log_time = time.time_ns()
-            # messages of different topics reach their callbacks in the order the executor takes them, which
-            # may differ from their receive times by a few microseconds: the log time never goes back
-            log_time = max(log_time, self._last_log_time)
-            self._last_log_time = log_time
-            try:
-                write(topic, msg, log_time, publish_time or log_time, sequence)
-            except BagError as e:
-                counters.failed += 1
-                if counters.failed == 1:
-                    logger.error(f'cannot write a message of {topic}: {e}')
-                    if self._first_write_error is None:
-                        self._first_write_error = str(e)
-                return
-            counters.written += 1
+            self._write(topic, msg, log_time or time.time_ns(), publish_time, sequence, counters)
 
         return on_message
 
@@ -340,20 +342,8 @@ class Recorder(Node):
                               (info.get('publication_sequence_number') or 0) & _UINT32, counters))
         batch.sort(key=lambda m: m[0])
         cut = len(batch) if final else next((i for i, m in enumerate(batch) if m[0] > start), len(batch))
-        write = self._writer.write
         for log_time, topic, raw, publish_time, sequence, counters in batch[:cut]:
-            log_time = max(log_time, self._last_log_time)
-            self._last_log_time = log_time
-            try:
-                write(topic, raw, log_time, publish_time or log_time, sequence)
-            except BagError as e:
-                counters.failed += 1
-                if counters.failed == 1:
-                    self.get_logger().error(f'cannot write a message of {topic}: {e}')
-                    if self._first_write_error is None:
-                        self._first_write_error = str(e)
-                continue
-            counters.written += 1
+            self._write(topic, raw, log_time, publish_time, sequence, counters)
         self._held = batch[cut:]
         return cut
 

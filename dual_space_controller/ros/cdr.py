@@ -98,6 +98,12 @@ class _Encoder:
         self.buf += struct.pack(f'<{len(values)}d', *values)
         return at
 
+    def strings(self, values: Sequence[str]) -> None:
+        """A sequence<string>: its length, then each string."""
+        self.u32(len(values))
+        for v in values:
+            self.string(v)
+
     def header(self, ns: int, frame: str) -> int:
         at = self.stamp(ns)
         self.string(frame)
@@ -119,9 +125,7 @@ class JointStateWriter:
         n = len(names)
         e = _Encoder()
         self._stamp = e.header(0, frame)
-        e.u32(n)
-        for s in names:
-            e.string(s)
+        e.strings(names)
         self._pos = e.double_seq([0.0] * n)
         self._vel = e.double_seq([0.0] * n)
         self._eff = e.double_seq([0.0] * n)
@@ -151,9 +155,7 @@ class NamedVectorWriter:
         n = len(names)
         e = _Encoder()
         self._stamp = e.header(0, frame)
-        e.u32(n)
-        for s in names:
-            e.string(s)
+        e.strings(names)
         self._pos = e.double_seq([0.0] * n)
         e.double_seq([])
         e.double_seq([0.0] * n)

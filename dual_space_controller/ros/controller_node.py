@@ -106,8 +106,8 @@ from dual_space_controller.ros.params import (
     declare_params,
     parameter_updates,
 )
-from dual_space_controller.ros.peers import PublisherLock, duplicate_nodes, missing_subscribers
-from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs, run_loop
+from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
+from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
 from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
@@ -205,8 +205,7 @@ class ControllerNode(Node):
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
         self._overruns_at_status = 0
         self.failure: str | None = None
-        self._over = False
-        self._t_start = time.monotonic()
+        self.wall = WallLimit(float(self.values['max_wall_time']))
         self.rt = RealtimeSetup()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.status = StatusReporter(self, TOPIC_CONTROLLER_STATUS, 'controller: inputs and commands',
@@ -230,9 +229,9 @@ class ControllerNode(Node):
         """Start-up gate: take joint states once the named peers (and ``wait_for_nodes``) have subscribed."""
         if self.js_sub is not None:
             return
-        if duplicate_nodes(self):
-            self.failure = (f'another node named {self.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
-                            '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+        failure = another_run(self)
+        if failure is not None:
+            self.failure = failure
             self._gate.cancel()
             return
         v = self.values
@@ -266,23 +265,13 @@ class ControllerNode(Node):
 
     def finished(self) -> bool:
         """A start-up failure, or ``max_wall_time`` reached."""
-        limit = float(self.values['max_wall_time'])
-        if limit > 0 and not self._over and time.monotonic() - self._t_start > limit:
-            self._over = True
-            self.get_logger().info(f'max_wall_time = {limit:g} s reached: stopping')
-        return self.failure is not None or self._over
+        if self.wall.check():
+            self.get_logger().info(f'max_wall_time = {self.wall.seconds:g} s reached: stopping')
+        return self.failure is not None or self.wall.reached
 
     def run(self, executor: Any) -> int:
         """Run the loop until shutdown, a start-up failure or ``max_wall_time``; the exit status."""
-        try:
-            run_loop(executor, [self])
-        finally:
-            self.rt.stop()
-        if self.failure is not None:
-            self.get_logger().error(self.failure)
-            print(f'controller: error: {self.failure}', file=sys.stderr, flush=True)
-            return 1
-        return 0
+        return run_node_loop(executor, self, 'controller')
 
     def close(self) -> None:
         """End of the process: the statistics file (published counts, overruns, step times)."""

@@ -54,6 +54,14 @@ def duplicate_nodes(node: Node) -> int:
     return sum(1 for n, ns in node.get_node_names_and_namespaces() if full_name(n, ns) == me) - 1
 
 
+def another_run(node: Node) -> str | None:
+    """The start-up failure when another node on the domain has this node's name (another run), else None."""
+    if duplicate_nodes(node):
+        return (f'another node named {node.get_fully_qualified_name()} is on this ROS_DOMAIN_ID '
+                '(another run?): refusing to start; give each run its own ROS_DOMAIN_ID')
+    return None
+
+
 def subscriber_nodes(node: Node, topic: str) -> list[str]:
     """Fully qualified names of the nodes subscribed to ``topic``."""
     return [full_name(i.node_name, i.node_namespace) for i in node.get_subscriptions_info_by_topic(topic)]
@@ -112,6 +120,10 @@ class PublisherLock:
         self._unknown_gids = [tuple(i.endpoint_gid) for i in infos if i.node_name == UNKNOWN_NODE]
         self.foreign = sorted(n for n, _ in named if n != self.peer)
 
+    def _ours(self) -> bool:
+        """A writer is locked and the graph names it the peer's, or nobody's yet."""
+        return self._gid is not None and (self._gid in self._peer_gids or self._gid in self._unknown_gids)
+
     def accept(self, seq: int | None) -> bool:
         """Whether the message with publication sequence number ``seq`` comes from the locked writer."""
         if not self.peer:
@@ -119,13 +131,11 @@ class PublisherLock:
         now = time.monotonic()
         self.look()
         last = self._last_seq
-        ours = self._gid is not None and (self._gid in self._peer_gids or self._gid in self._unknown_gids)
-        if ours and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
+        if self._ours() and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
             self._last_seq, self._last_accepted = seq, now
             return True
         self.look(force=True)
-        ours = self._gid is not None and (self._gid in self._peer_gids or self._gid in self._unknown_gids)
-        if ours and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
+        if self._ours() and self._all_gids == [self._gid] and (seq is None or last is None or seq > last):
             self._last_seq, self._last_accepted = seq, now   # our writer alone, after a gap (skipped messages)
             return True
         if self._peer_gids and not self.foreign:

@@ -18,6 +18,7 @@ A message taken here comes with rmw's MessageInfo (``source_timestamp``, ``recei
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -96,6 +97,39 @@ class Input:
         self.wakes = wakes
 
 
+class WallLimit:
+    """A node's ``max_wall_time`` (s; 0: none), counted from its construction."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = float(seconds)
+        self._start = time.monotonic()
+        self.reached = False           #: latched by :meth:`check`
+
+    def check(self) -> bool:
+        """True once: at the first call past the limit (``reached`` stays True from then on)."""
+        if self.seconds > 0 and not self.reached and time.monotonic() - self._start > self.seconds:
+            self.reached = True
+            return True
+        return False
+
+
+def run_node_loop(executor: Any, node: Any, prog: str) -> int:
+    """Drive one loop node until it is finished; the exit status (1 for a start-up failure).
+
+    Afterwards its realtime set-up (``node.rt``) is undone and a start-up failure (``node.failure``) is logged
+    and printed on stderr as ``PROG: error: ...``.
+    """
+    try:
+        run_loop(executor, [node])
+    finally:
+        node.rt.stop()
+    if node.failure is not None:
+        node.get_logger().error(node.failure)
+        print(f'{prog}: error: {node.failure}', file=sys.stderr, flush=True)
+        return 1
+    return 0
+
+
 def destroy_inputs(inputs: Sequence[Input]) -> None:
     """Release the polled subscriptions of a node (call before ``Node.destroy_node``)."""
     for i in inputs:
@@ -155,6 +189,15 @@ def _drain(inputs: Sequence[Input], until_ns: int) -> int:
     return n
 
 
+def _earliest_deadline(nodes: Sequence[LoopNode]) -> int | None:
+    due: int | None = None
+    for n in nodes:
+        d = n.next_deadline()
+        if d is not None and (due is None or d < due):
+            due = d
+    return due
+
+
 def _after_inputs(nodes: Sequence[LoopNode]) -> None:
     for n in nodes:
         hook = getattr(n, 'after_inputs', None)
@@ -196,20 +239,15 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
             inputs = [i for n in nodes for i in n.inputs]
             waiting = [i.sub for i in inputs if i.wakes]
             waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
-        until = next_service          # drain until the executor or the earliest deadline is due
-        for n in nodes:
-            d = n.next_deadline()
-            if d is not None and d - margin_ns < until:
-                until = d - margin_ns
-        if _drain(inputs, until):
+        due = _earliest_deadline(nodes)
+        # drain until the executor or the earliest deadline is due
+        took = _drain(inputs, next_service if due is None else min(next_service, due - margin_ns))
+        if took:
             _after_inputs(nodes)
         if owner.finished() or (idle is not None and idle()):
             return
-        due: int | None = None
-        for n in nodes:
-            d = n.next_deadline()
-            if d is not None and (due is None or d < due):
-                due = d
+        if took:
+            due = _earliest_deadline(nodes)        # a handler may have moved a deadline
         now = monotonic_ns()
         if due is not None and now >= due - margin_ns:
             sleep_until(due)

@@ -125,6 +125,21 @@ STRANGER_RATE = 200.0      #: Hz, per topic
 STRANGER_DURATION = 2.0    #: s
 
 
+def _wait_for_subscribers(prog: str, pubs: Sequence[tuple[Any, int]], timeout: float = 30.0) -> bool:
+    """Wait until each publisher has its number of subscriptions; False (error on stderr) after ``timeout`` s.
+
+    Then 0.5 s more, for the other side of the discovery.
+    """
+    end = time.monotonic() + timeout
+    while any(p.get_subscription_count() < n for p, n in pubs):
+        if time.monotonic() > end:
+            print(f'{prog}: error: the nodes did not subscribe within {timeout:g} s', file=sys.stderr)
+            return False
+        time.sleep(0.05)
+    time.sleep(0.5)
+    return True
+
+
 def stranger_main(argv: Sequence[str]) -> int:
     """The stranger process: well-formed commands and joint states from a second node; write the counts, exit 0."""
     ap = argparse.ArgumentParser(prog='faults stranger')
@@ -146,23 +161,18 @@ def stranger_main(argv: Sequence[str]) -> int:
     js_pub = node.create_publisher(JointState, ros_topics.TOPIC_JOINT_STATES, qos)
     names = args.joints.split(',')
     sent = {'commands': 0, 'joint_states': 0}
+    cmd = Float64MultiArray(data=list(STRANGER_TORQUE))
+    js = JointState(name=names, position=[0.0] * len(names), velocity=[0.0] * len(names), effort=[0.0] * len(names))
+    js.header.frame_id = ROGUE_FRAME       # well-formed; the frame only lets the case's decoder skip it
     try:
-        end = time.monotonic() + 30.0
-        while cmd_pub.get_subscription_count() < 1 or js_pub.get_subscription_count() < 1:
-            if time.monotonic() > end:
-                print('stranger: error: the nodes did not subscribe within 30 s', file=sys.stderr)
-                return 1
-            time.sleep(0.05)
-        time.sleep(0.5)                  # the other side of the discovery
+        if not _wait_for_subscribers('stranger', [(cmd_pub, 1), (js_pub, 1)]):
+            return 1
         t_start = time.time_ns()
         t0 = time.monotonic()
         k = 0
         while time.monotonic() - t0 < STRANGER_DURATION:
-            cmd_pub.publish(Float64MultiArray(data=list(STRANGER_TORQUE)))
-            js = JointState(name=names, position=[0.0] * len(names), velocity=[0.0] * len(names),
-                            effort=[0.0] * len(names))
+            cmd_pub.publish(cmd)
             js.header.stamp = ros_messages.time_msg(time.time_ns())
-            js.header.frame_id = ROGUE_FRAME       # well-formed; the frame only lets the case's decoder skip it
             js_pub.publish(js)
             sent['commands'] += 1
             sent['joint_states'] += 1
@@ -207,13 +217,8 @@ def rogue_main(argv: Sequence[str]) -> int:
     cycle = rogue_messages(args.joints.split(','), args.points)
     sent: dict[str, int] = {}
     try:
-        end = time.monotonic() + 30.0
-        while any(pubs[k].get_subscription_count() < n for k, n in need.items()):
-            if time.monotonic() > end:
-                print('rogue: error: the nodes did not subscribe within 30 s', file=sys.stderr)
-                return 1
-            time.sleep(0.05)
-        time.sleep(0.5)                  # the other side of the discovery
+        if not _wait_for_subscribers('rogue', [(pubs[k], n) for k, n in need.items()]):
+            return 1
         t_start = time.time_ns()
         period = 1.0 / args.rate
         t0 = time.monotonic()
