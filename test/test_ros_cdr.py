@@ -14,6 +14,7 @@ from array import array
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -146,6 +147,21 @@ def test_clock():
     msg = deserialize_message(raw, Clock)
     assert (msg.clock.sec, msg.clock.nanosec) == (12, 345_678_901)
     assert cdr.read_clock(serialize_message(msg)) == 12_345_678_901
+
+
+@settings(max_examples=100, deadline=None)
+@given(stamp=stamps, statuses=st.lists(st.tuples(st.integers(0, 3), frames, frames, frames,
+                                                 st.lists(st.tuples(frames, frames), max_size=6)), max_size=3))
+def test_diagnostic_array(stamp, statuses):
+    """The status encoder against rclpy's deserializer and rosbags' (which checks the whole payload is read)."""
+    raw = cdr.diagnostic_array(stamp, statuses)
+    msg = deserialize_message(raw, DiagnosticArray)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp, 10**9) and msg.header.frame_id == ''
+    got = [(s.level[0], s.name, s.message, s.hardware_id, [(kv.key, kv.value) for kv in s.values])
+           for s in msg.status]
+    assert got == [(lv, n, m, h, list(v)) for lv, n, m, h, v in statuses]
+    assert len(_rosbags(raw, 'diagnostic_msgs/msg/DiagnosticArray').status) == len(statuses)
+    assert deserialize_message(serialize_message(msg), DiagnosticArray) == msg
 
 
 def test_writers_reuse_their_buffer_without_aliasing():

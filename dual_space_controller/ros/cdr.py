@@ -248,6 +248,89 @@ def clock_message(ns: int) -> bytes:
     return HEADER + _STAMP.pack(*divmod(int(ns), 1_000_000_000))
 
 
+def diagnostic_array(stamp: int, statuses: Sequence[tuple[int, str, str, str, Sequence[tuple[str, str]]]]) -> bytes:
+    """diagnostic_msgs/DiagnosticArray of ``statuses``, each ``(level, name, message, hardware_id, [(k, v), ...])``.
+
+    The header has the ``stamp`` (ns) and no frame.
+
+    The nodes' status, published from inside their realtime loops: built as rclpy objects (a KeyValue per
+    value) and converted by rclpy it cost ~120 us for 50 values, this costs a few.
+    """
+    e = _Encoder()
+    e.header(stamp, '')
+    e.u32(len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        e.buf.append(level & 0xFF)
+        e.string(name)
+        e.string(message)
+        e.string(hardware_id)
+        e.u32(len(values))
+        for k, v in values:
+            e.string(k)
+            e.string(v)
+    return bytes(e.buf)
+
+
+class MarkerSpec(NamedTuple):
+    """What a visualization_msgs/Marker of this package sets.
+
+    Every other field is the message's default (identity orientation, zero lifetime, no colors, texture, uv
+    coordinates, text or mesh).
+    """
+
+    ns: str
+    frame: str
+    stamp: int                      #: ns
+    mid: int
+    kind: int                       #: Marker.LINE_STRIP, SPHERE_LIST, ...
+    width: float                    #: scale x = y = z
+    color: tuple[float, float, float, float]
+    points: Array                   #: (n, 3) doubles, m
+    frame_locked: bool = True
+
+
+_F32x4 = struct.Struct('<4f')
+_I32x3 = struct.Struct('<3i')
+
+
+def marker_array(markers: Sequence[MarkerSpec]) -> bytes:
+    """visualization_msgs/MarkerArray (action ADD) of ``markers``; points packed from an array, not per object.
+
+    The controller's path markers (two paths of up to ``markers.path_points`` points) cost ~2.5 ms as rclpy
+    objects (a geometry_msgs/Point each), a missed period when published from the realtime loop.
+    """
+    e = _Encoder()
+    e.u32(len(markers))
+    for m in markers:
+        e.header(m.stamp, m.frame)
+        e.string(m.ns)
+        e._pad(4)
+        e.buf += _I32x3.pack(m.mid, m.kind, 0)
+        e.doubles((0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))          # pose: position, orientation (x, y, z, w)
+        e.doubles((m.width, m.width, m.width))                  # scale
+        e._pad(4)
+        e.buf += _F32x4.pack(*m.color)
+        e.buf += _STAMP.pack(0, 0)                              # lifetime
+        e.buf.append(1 if m.frame_locked else 0)
+        pts = np.ascontiguousarray(m.points, dtype='<f8').reshape(-1, 3)
+        e.u32(pts.shape[0])
+        if pts.shape[0]:
+            e._pad(8)
+            e.buf += pts.tobytes()
+        e.u32(0)                                                # colors
+        e.string('')                                            # texture_resource
+        e.header(0, '')                                         # texture: header, format, data
+        e.string('')
+        e.u32(0)
+        e.u32(0)                                                # uv_coordinates
+        e.string('')                                            # text
+        e.string('')                                            # mesh_resource
+        e.string('')                                            # mesh_file: filename, data
+        e.u32(0)
+        e.buf.append(0)                                         # mesh_use_embedded_materials
+    return bytes(e.buf)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Decoding
 

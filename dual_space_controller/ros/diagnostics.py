@@ -15,10 +15,11 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from numpy.typing import NDArray
 from rclpy.node import Node
 
+from dual_space_controller.ros import cdr
 from dual_space_controller.ros.process import steady_clock
 from dual_space_controller.ros.topics import STATUS_QOS
 
@@ -66,14 +67,11 @@ class StatusReporter:
         self.timer = node.create_timer(period, self.publish, clock=steady_clock())
 
     def publish(self) -> None:
-        """Publish the current status."""
+        """Publish the current status (serialized here: it is published from inside the nodes' realtime loops)."""
         level, message, values = self._source()
-        arr = DiagnosticArray()
-        arr.header.stamp = self.node.get_clock().now().to_msg()
-        arr.status = [DiagnosticStatus(level=bytes([level]), name=self.name, message=message,
-                                       hardware_id=self.hardware_id,
-                                       values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])]
-        self.pub.publish(arr)
+        self.pub.publish(cdr.diagnostic_array(
+            self.node.get_clock().now().nanoseconds,
+            [(level, self.name, message, self.hardware_id, [(k, _text(v)) for k, v in values.items()])]))
         self.level = level
         self.published += 1
 

@@ -84,20 +84,40 @@ def static_markers(cfg: Any, stamp: Any, horizon_samples: int = 400) -> Any:
     return arr
 
 
-def path_markers(stamp: Any, ee_path: Sequence[Sequence[float]], image_path: Sequence[Sequence[float]],
-                 x: Sequence[float] | None, x_d: Sequence[float]) -> Any:
-    """The markers that grow with the run: end-effector and image paths, current x and x_d (point 0)."""
-    from visualization_msgs.msg import Marker, MarkerArray
+def _points3(points: Iterable[Sequence[float]]) -> np.ndarray:
+    """(n, 3) float64 of 2-D points (z = 0)."""
+    xy = np.array([[float(p[0]), float(p[1])] for p in points], dtype=float).reshape(-1, 2)
+    return np.column_stack([xy, np.zeros(xy.shape[0])])
 
-    arr = MarkerArray()
-    ms = arr.markers
-    ms.append(_marker('ee_path', BASE_FRAME, stamp, Marker.LINE_STRIP, ee_path, width=0.0015))
+
+def path_marker_specs(stamp_ns: int, ee_path: Sequence[Sequence[float]], image_path: Sequence[Sequence[float]],
+                      x: Sequence[float] | None, x_d: Sequence[float]) -> list[Any]:
+    """The markers that grow with the run (see :func:`path_markers`), as ``cdr.MarkerSpec``."""
+    from visualization_msgs.msg import Marker
+
+    from dual_space_controller.ros.cdr import MarkerSpec
+
     finite = [p for p in image_path if np.isfinite(p[0]) and np.isfinite(p[1])]
-    ms.append(_marker('image_path', IMAGE_FRAME, stamp, Marker.LINE_STRIP, finite, width=0.0006))
-    ms.append(_marker('desired_image_point', IMAGE_FRAME, stamp, Marker.SPHERE_LIST, [x_d[:2]], width=0.003))
     pts = [x[:2]] if x is not None and np.isfinite(x[0]) and np.isfinite(x[1]) else []
-    ms.append(_marker('image_point', IMAGE_FRAME, stamp, Marker.SPHERE_LIST, pts, width=0.003))
-    return arr
+    out = []
+    for ns, frame, kind, points, width in (('ee_path', BASE_FRAME, Marker.LINE_STRIP, ee_path, 0.0015),
+                                           ('image_path', IMAGE_FRAME, Marker.LINE_STRIP, finite, 0.0006),
+                                           ('desired_image_point', IMAGE_FRAME, Marker.SPHERE_LIST, [x_d[:2]], 0.003),
+                                           ('image_point', IMAGE_FRAME, Marker.SPHERE_LIST, pts, 0.003)):
+        out.append(MarkerSpec(ns, frame, int(stamp_ns), 0, kind, width, _COLORS[ns], _points3(points)))
+    return out
+
+
+def path_markers(stamp_ns: int, ee_path: Sequence[Sequence[float]], image_path: Sequence[Sequence[float]],
+                 x: Sequence[float] | None, x_d: Sequence[float]) -> bytes:
+    """The markers that grow with the run: end-effector and image paths, current x and x_d (point 0).
+
+    A serialized visualization_msgs/MarkerArray (:func:`~dual_space_controller.ros.cdr.marker_array`): the
+    controller publishes it from its realtime loop, where rclpy objects for every path point cost a period.
+    """
+    from dual_space_controller.ros.cdr import marker_array
+
+    return marker_array(path_marker_specs(stamp_ns, ee_path, image_path, x, x_d))
 
 
 #: Control time between two points of the path markers (s).
@@ -141,11 +161,9 @@ class MarkerPublisher:
         self._last = (stamp, out, x)
 
     def _publish_path(self) -> None:
-        from dual_space_controller.ros.messages import time_msg
-
         if self._last is None or not self.path_pub.get_subscription_count():
             return
         stamp, out, x = self._last
-        self.path_pub.publish(path_markers(time_msg(stamp), list(self._ee_path), list(self._image_path),
+        self.path_pub.publish(path_markers(stamp, list(self._ee_path), list(self._image_path),
                                            x.tolist(), out.x_d.tolist()))
         self.published += 1

@@ -156,6 +156,12 @@ class LoopNode(Protocol):
 
 #: How often the loop lets the executor serve services, timers and the rest (s).
 SERVICE_PERIOD_NS = 10_000_000
+#: A loop with deadlines gives the executor its turn only this long or longer before the next one (ns): the turn
+#: (a status message, path markers, parameter services) must not run into a deadline. Right after a deadline's
+#: action there is most of a period; the turn waits for that moment.
+SERVICE_SLACK_NS = 500_000
+#: ... unless the turn is this late (a period shorter than the slack would starve the services otherwise).
+SERVICE_OVERDUE_NS = 100_000_000
 #: Longest single wait (the loop looks at the context, deadlines and the executor at least this often).
 MAX_WAIT_NS = 50_000_000
 
@@ -218,7 +224,8 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     to the deadline itself, and the inputs are taken once more just before acting), or until the executor is
     due, at most
     :data:`MAX_WAIT_NS`. The executor (services, timers) is spun without waiting every
-    :data:`SERVICE_PERIOD_NS`. Nothing polls: with no input and no deadline the loop sleeps.
+    :data:`SERVICE_PERIOD_NS`, by a loop with deadlines only when the next one is :data:`SERVICE_SLACK_NS` away
+    (so in practice right after acting on one). Nothing polls: with no input and no deadline the loop sleeps.
     ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
     """
     import time as _time
@@ -259,11 +266,16 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
                 if d is not None and now >= d:
                     n.on_deadline(now)
             continue
-        if now >= next_service:
+        service_now = now >= next_service
+        if service_now and (due is None or due - margin_ns - now >= SERVICE_SLACK_NS
+                            or now - next_service >= SERVICE_OVERDUE_NS):   # periods too short for the slack
             next_service = now + SERVICE_PERIOD_NS
             spin_once_guarded(executor, 0.0)
             now = monotonic_ns()
-        timeout = min(MAX_WAIT_NS, next_service - now, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
+            service_now = False
+        # a turn that waits for the next deadline's slack does not shorten the wait (that would poll)
+        service_wait = MAX_WAIT_NS if service_now else next_service - now
+        timeout = min(MAX_WAIT_NS, service_wait, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
         if timeout <= 0:
             continue
         if waitset is not None:

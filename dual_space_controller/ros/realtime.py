@@ -261,10 +261,19 @@ def sleep_until(deadline_ns: int) -> None:
 
 
 class Histogram:
-    """Durations (ns) in 1 us bins up to ``ceiling_ns``, plus overflow count and maximum: constant memory."""
+    """Durations (ns) in 1 us bins up to ``ceiling_ns``, plus overflow count and maximum: constant memory.
+
+    The bins are counted twice, per 1 us and per :data:`BLOCK` us, so a percentile reads ~100 block counts and one
+    block instead of every bin: a node's status asks for percentiles from inside its realtime loop, and a cumulative
+    sum over the 100,000 bins of a 100 ms ceiling took ~1 ms there (a missed period).
+    """
+
+    BLOCK = 1000
 
     def __init__(self, ceiling_ns: int = 100_000_000) -> None:
-        self.bins = np.zeros(ceiling_ns // 1000 + 1, dtype=np.int64)
+        n = ceiling_ns // 1000 + 1
+        self.bins = np.zeros(n, dtype=np.int64)
+        self.blocks = np.zeros(-(-n // self.BLOCK), dtype=np.int64)
         self.count = 0
         self.overflow = 0
         self.max_ns = 0
@@ -276,6 +285,7 @@ class Histogram:
         i = ns // 1000
         if i < self.bins.shape[0]:
             self.bins[i] += 1
+            self.blocks[i // self.BLOCK] += 1
         else:
             self.overflow += 1
         self.count += 1
@@ -288,10 +298,14 @@ class Histogram:
         if not self.count:
             return None
         rank = q / 100.0 * (self.count - 1)
-        c = np.cumsum(self.bins)
-        i = int(np.searchsorted(c, rank, side='right'))
-        if i >= self.bins.shape[0]:
+        cb = np.cumsum(self.blocks)
+        b = int(np.searchsorted(cb, rank, side='right'))
+        if b >= self.blocks.shape[0]:
             return self.max_ns * 1e-6
+        before = int(cb[b - 1]) if b else 0
+        lo = b * self.BLOCK
+        c = np.cumsum(self.bins[lo:lo + self.BLOCK])
+        i = lo + int(np.searchsorted(c, rank - before, side='right'))
         return min((i + 0.5) * 1e-3, self.max_ns * 1e-6)
 
     def share_above(self, ns: int) -> float | None:
@@ -299,8 +313,11 @@ class Histogram:
         if not self.count:
             return None
         i = ns // 1000 + 1
-        return float((self.bins[i:].sum() + self.overflow) / self.count) if i < self.bins.shape[0] else \
-            self.overflow / self.count
+        if i >= self.bins.shape[0]:
+            return self.overflow / self.count
+        b = -(-i // self.BLOCK)                       # first whole block at or after bin i
+        head = int(self.bins[i:min(b * self.BLOCK, self.bins.shape[0])].sum())
+        return float((head + int(self.blocks[b:].sum()) + self.overflow) / self.count)
 
 
 class LoopStats:
