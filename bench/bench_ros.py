@@ -7,6 +7,9 @@ Usage::
 
 Prints, measured side by side in one run (the machine is shared: compare ratios, not single figures):
 
+* the platform's floor: how late a process that only sleeps to 1 kHz deadlines wakes up (the plant's wait, CPU
+  and priority, no ROS; median, p99, the share of periods more than 0.5 ms late -- on a virtual machine this
+  is the hypervisor's timer and scheduling, and no graph can miss fewer periods than this floor);
 * the bare baseline: round trip of a 2-element Float64MultiArray between two processes (EventsExecutor,
   reliable depth 100), median and p99;
 * real time at 1 kHz over ``N`` periods (default 10,000), the three nodes as processes exactly as
@@ -21,7 +24,8 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   recorder, and the three nodes in one process, timed by the plant from its first published state to its last
   (start-up excluded); and, per hop of one in-process lockstep step, where the time goes (``--hops``).
 
-``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "realtime": [{"priority", "recorder",
+``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "timer_wake": {"median_ms", "p99_ms",
+"over_0_5ms_share", ...}, "realtime": [{"priority", "recorder", "steal_share",
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
 {"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s"}}``.
 
@@ -53,7 +57,7 @@ if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
 
 from dual_space_controller.tools.bag_tools import recording_completeness  # noqa: E402
 from dual_space_controller.tools.experiment import recorder_spec, run_experiment  # noqa: E402
-from dual_space_controller.tools.graph import REALTIME_PRIORITY  # noqa: E402
+from dual_space_controller.tools.graph import PRIORITY_OFFSET, REALTIME_PRIORITY, cpu_layout  # noqa: E402
 from dual_space_controller.tools.harness import child_env  # noqa: E402
 from dual_space_controller.tools.scenario import load_scenario  # noqa: E402
 
@@ -118,6 +122,45 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
 
+_TIMER = r'''
+import sys, time
+from dual_space_controller.ros.realtime import set_affinity, set_fifo, sleep_until
+n, prio, cpus = int(sys.argv[1]), int(sys.argv[2]), [int(c) for c in sys.argv[3].split(',') if c]
+set_affinity(cpus)
+refused = set_fifo(prio) if prio else None
+late = []
+t = time.monotonic_ns()
+for _ in range(n):
+    t += 1_000_000
+    sleep_until(t)
+    late.append(time.monotonic_ns() - t)
+print(refused or '', file=sys.stderr)
+print(' '.join(map(str, late)))
+'''
+
+
+def timer_wakes(n: int, priority: int, env: dict[str, str]) -> dict[str, Any]:
+    """The platform's own floor: a process that only sleeps to 1 kHz deadlines, as the plant does (same wait,
+    priority and CPU), and how late it wakes (ms). No ROS: what this machine gives any realtime loop."""
+    loop_cpus, _ = cpu_layout()
+    prio = priority + PRIORITY_OFFSET['scara_plant'] if priority else 0
+    r = subprocess.run([sys.executable, '-c', _TIMER, str(n), str(prio), ','.join(map(str, loop_cpus))],
+                       env=env, capture_output=True, text=True, timeout=n / 1000 + 60, check=True)
+    late = sorted(int(x) * 1e-6 for x in r.stdout.split())
+    return {'periods': n, 'priority': prio, 'cpus': loop_cpus, 'refused': r.stderr.strip() or None,
+            'median_ms': statistics.median(late), 'p99_ms': late[int(0.99 * (len(late) - 1))],
+            'p999_ms': late[int(0.999 * (len(late) - 1))], 'max_ms': late[-1],
+            'over_0_5ms_share': sum(x > 0.5 for x in late) / len(late),
+            'over_1ms_share': sum(x > 1.0 for x in late) / len(late)}
+
+
+def _cpu_ticks() -> tuple[int, int]:
+    """(all, steal) jiffies of the machine so far (/proc/stat): the hypervisor's share shows as steal."""
+    f = Path('/proc/stat').read_text().split('\n')[0].split()[1:]
+    ticks = [int(x) for x in f]
+    return sum(ticks[:8]), ticks[7]
+
+
 @contextlib.contextmanager
 def stress(n: int) -> Iterator[None]:
     """``n`` busy processes at normal priority (no affinity) while inside."""
@@ -136,11 +179,14 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
     run_dir.mkdir(parents=True, exist_ok=True)
     bag = run_dir / 'bag'
     extra = [recorder_spec(bag)] if recorder else []
+    ticks0 = _cpu_ticks()
     with stress(stressed):
         res = run_experiment(scn, 'realtime', periods / 1000.0, run_dir, priority=priority, extra=extra,
                              collect=False, log=lambda text: print(f'  {text}', file=sys.stderr))
+    ticks1 = _cpu_ticks()
     plant = res.nodes.get('scara_plant') or {}
     out: dict[str, Any] = {
+        'steal_share': (ticks1[1] - ticks0[1]) / max(1, ticks1[0] - ticks0[0]),
         'priority': priority, 'recorder': recorder, 'stress': stressed, 'status': res.status,
         'periods': plant.get('periods'), 'latency_median_ms': plant.get('latency_median_ms'),
         'latency_p99_ms': plant.get('latency_p99_ms'), 'latency_p999_ms': plant.get('latency_p999_ms'),
@@ -189,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--realtime-periods', type=int, default=10_000, help='1 kHz periods of each realtime run')
     ap.add_argument('--repeat', type=int, default=1, help='repeat the lockstep runs, report the median')
     ap.add_argument('--bare-round-trips', type=int, default=2000)
+    ap.add_argument('--timer-periods', type=int, default=10_000, help='1 kHz periods of the platform-floor loop')
     ap.add_argument('--skip-lockstep', action='store_true')
     ap.add_argument('--skip-realtime', action='store_true')
     ap.add_argument('--priorities', type=int, nargs='+', default=[REALTIME_PRIORITY, 0],
@@ -203,6 +250,13 @@ def main(argv: list[str] | None = None) -> int:
     med, p99 = bare_round_trip(args.bare_round_trips, env)
     out: dict[str, Any] = {'bare_rtt_median_ms': med, 'bare_rtt_p99_ms': p99, 'realtime': [], 'lockstep': {}}
     print(f'bare round trip, 2 processes, EventsExecutor: median {med:.3f} ms, p99 {p99:.3f} ms')
+    if not args.skip_realtime:
+        tw = timer_wakes(args.timer_periods, REALTIME_PRIORITY, env)
+        out['timer_wake'] = tw
+        print(f"platform floor, a loop that only sleeps to 1 kHz deadlines (SCHED_FIFO {tw['priority']} on CPUs "
+              f"{tw['cpus']}{', refused: ' + tw['refused'] if tw['refused'] else ''}): wakes late by median "
+              f"{_ms(tw['median_ms'])}, p99 {_ms(tw['p99_ms'])}, p99.9 {_ms(tw['p999_ms'])}, max {_ms(tw['max_ms'])}; "
+              f"> 0.5 ms late in {_pct(tw['over_0_5ms_share'])} of the periods, > 1 ms in {_pct(tw['over_1ms_share'])}")
     if not args.skip_realtime:
         configs = [(p, True, 0) for p in args.priorities]
         if not args.no_extra_runs:
@@ -224,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{'ok' if dl_ok else 'MISSED'}"
                   + (f"; recorded {_pct(d.get('recorded_share'))} of the published messages" if rec else '')
                   + (f"; errors {d['errors']}" if d['errors'] else ''))
-            print(f"  peak CPU share per node {d['cpu_share']}; controller step p99 "
+            print(f"  CPU stolen by the hypervisor during the run {_pct(d['steal_share'])}; "
+                  f"peak CPU share per node {d['cpu_share']}; controller step p99 "
                   f"{_ms(d['controller_step_p99_ms'])}; supervisor trips {d['supervisor_trips']}"
                   + (f"; CPU guard trips {d['guard_trips']}" if d['guard_trips'] else ''))
     if not args.skip_lockstep:

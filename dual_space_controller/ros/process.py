@@ -8,7 +8,9 @@ idle. :func:`run_node` is the ros2/examples pattern (init, construct, spin insid
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -20,8 +22,10 @@ import rclpy.logging
 from numpy.typing import NDArray
 from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
+from rclpy.duration import Duration
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import ok, try_shutdown
 
 from dual_space_controller.core.errors import DscError
@@ -152,6 +156,61 @@ def _profiler(prog: str) -> Callable[[], None] | None:
     return stop
 
 
+#: Longest wait for the readers' acknowledgements of what a node published, when it stops (s; below the
+#: runner's SIGINT-to-SIGTERM time, ``tools/harness.STOP_TIMEOUT``).
+FLUSH_TIMEOUT = 2.0
+
+
+def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
+    """Wait until every reliable reader has acknowledged everything ``node`` published (at most ``timeout`` s).
+
+    A reliable writer that goes away takes its unacknowledged messages with it: a recorder that fell behind
+    during a realtime run (starved of CPU, its receive thread descheduled) lost the end of the run when the
+    nodes exited right after it (issue 9). True if everything was acknowledged.
+    """
+    deadline = time.monotonic() + timeout
+    done = True
+    for pub in list(node.publishers):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return False
+        try:
+            done = bool(pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))) and done
+        except Exception:   # a publisher or context already gone: nothing more to deliver
+            done = False
+    return done
+
+
+class _Stop:
+    """SIGINT/SIGTERM of a node process: the readers acknowledge what it published, then rclpy shuts down.
+
+    Then the node's loop ends, it is destroyed and the status is 0; a second signal stops at once.
+
+    rclpy's own handler (``SignalHandlerOptions.ALL``) shuts the context down first, after which no writer can
+    finish delivering; so the node executables install this one instead.
+    """
+
+    def __init__(self, node: Callable[[], Node | None]) -> None:
+        self._node = node
+        self.requested = False
+        self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if not self.requested:
+            self.requested = True
+            node = self._node()
+            if node is not None and ok():
+                with contextlib.suppress(Exception):
+                    flush_publishers(node)
+        try_shutdown()
+
+    def restore(self) -> None:
+        """The handlers from before (a process that runs more than one node, e.g. tests)."""
+        for sig, h in self._previous.items():
+            with contextlib.suppress(ValueError, TypeError):
+                signal.signal(sig, h)
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
              executor_kind: str = 'events') -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
@@ -161,7 +220,9 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
     and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A ConfigError (or
     another DscError) from the constructor: error log naming the parameter, the same text on stderr, status 1.
 
-    Ending: SIGINT (Ctrl-C) and SIGTERM shut rclpy's context down; the loop ends, the node is destroyed and the
+    Ending: SIGINT (Ctrl-C) and SIGTERM first wait (at most :data:`FLUSH_TIMEOUT`) until every reliable reader
+    has acknowledged what the node published, as does a run that ends on its own, then shut rclpy's context
+    down; the loop ends, the node is destroyed and the
     status is 0, without a traceback (an rclpy error raised *because* the context went away while a publish or
     a take was under way is part of stopping, not a failure). When the environment has ``DSC_PARENT_PID``
     (set by the experiment runner), the kernel sends SIGTERM when that parent dies (PR_SET_PDEATHSIG), and a
@@ -176,11 +237,12 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
                   flush=True)
             return 1
     try:
-        rclpy.init(args=list(args) if args is not None else None)
+        rclpy.init(args=list(args) if args is not None else None, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as e:   # rcl refuses the arguments (e.g. a parameter file it cannot parse)
         print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
         return 1
     node: Node | None = None
+    stop = _Stop(lambda: node)
     executor: Executor | None = None
     profile: Callable[[], None] | None = None
     status = 0
@@ -210,6 +272,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
                 status = int(runner(executor))
             else:
                 spin_until_shutdown(executor)
+            if ok():
+                flush_publishers(node)      # a run that ended on its own: what it published reaches its readers
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except DscError as e:
@@ -222,6 +286,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
     except KeyboardInterrupt:
         pass
     finally:
+        stop.restore()
         if profile is not None:
             profile()
         closer = getattr(node, 'close', None)

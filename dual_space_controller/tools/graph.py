@@ -6,13 +6,17 @@ camera and the controller), their per-run parameter overrides (:func:`node_param
 realtime run (:func:`cpu_layout`). The processes themselves are started and stopped by
 :mod:`dual_space_controller.tools.harness`.
 
-CPU layout and priorities (realtime, measured in ``bench/bench_ros.py``)
-    On a machine with two or more CPUs, the two nodes of the loop's critical path, plant and controller, run on
-    the last CPU at SCHED_FIFO, the plant one priority above the controller (the plant is the hardware: at its
-    deadline it must preempt a controller step still running, or it misses the period); their own CPU guards
-    cap each at :data:`LOOP_CPU_BUDGET` of that core. The camera (SCHED_FIFO ``priority``), the recorder (nice -10),
-    the runner and every other process run on the other CPUs, so a runaway realtime thread can take at most one
-    CPU and the camera does not compete with the critical path. On one CPU there is no pinning.
+CPU layout and priorities (realtime, measured with ``experiment --mode realtime``, issue 9)
+    On a machine with two or more CPUs, the plant -- the hardware of the loop: its deadlines are the loop's --
+    runs alone on the last CPU at SCHED_FIFO ``priority + 2``, capped by its CPU guard at :data:`LOOP_CPU_BUDGET`
+    of that core; the controller (``priority + 1``), the camera (``priority``), the recorder (nice -10), the
+    runner and every other process run on the other CPUs, the controller's guard at :data:`SHARED_CPU_BUDGET`.
+    So a runaway realtime thread takes at most one CPU, and the controller computes while the plant publishes
+    and receives instead of waiting for it to block. Measured side by side on this 2-core machine (four runs
+    each, interleaved, 5 s of the line scenario, recorded): plant and controller sharing the last CPU missed
+    0.6-8.5 % of the periods and lacked a command at 1.6-11 % of the deadlines, the controller's step (arrival to
+    command) p99 0.33-1.46 ms; the plant alone 0.8-2.9 % and 1.2-4.0 %, step p99 0.24-0.41 ms; plant and camera
+    together lost recorded messages in two of four runs. On one CPU there is no pinning.
 """
 
 from __future__ import annotations
@@ -48,10 +52,13 @@ def time_limit(mode: str, duration: float) -> float:
 #: SCHED_FIFO priority of each node relative to the run's ``priority`` (the plant preempts the controller).
 PRIORITY_OFFSET = {'scara_plant': 2, 'controller': 1, 'psd_camera': 0}
 #: The nodes on the loop's CPU (the others run on the other CPUs).
-LOOP_NODES = ('scara_plant', 'controller')
-#: CPU budget (share of a core, see ros/realtime.py) of a loop node on its own CPU: the CPU is theirs, the budget
-#: only stops one of them from taking all of it; a node on a shared CPU keeps the parameter's default (0.6).
+LOOP_NODES = ('scara_plant',)
+#: CPU budget (share of a core, see ros/realtime.py) of a loop node on its own CPU: the CPU is its own, the budget
+#: only stops it from taking all of it.
 LOOP_CPU_BUDGET = 0.9
+#: The controller's budget on the shared CPUs (it uses 40-60 % of a core at 1 kHz; the parameter's default, 0.6,
+#: was exceeded in a run on a loaded machine); the camera keeps the default.
+SHARED_CPU_BUDGET = {'controller': 0.8}
 
 
 def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
@@ -115,6 +122,8 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
             p['realtime.cpus'] = list(cpus)
         if loop_cpus and name in LOOP_NODES:
             p['realtime.cpu_budget'] = LOOP_CPU_BUDGET
+        elif loop_cpus and name in SHARED_CPU_BUDGET:
+            p['realtime.cpu_budget'] = SHARED_CPU_BUDGET[name]
         if executor != 'events':
             p['executor'] = executor
         if stats_dir is not None:
