@@ -49,7 +49,7 @@ Modes (parameter ``mode``)
     t = time since the first joint state. The image's capture time (its stamp, in the same time base) goes to
     the core, which treats an image older than ``image_timeout`` as not visible and, with
     ``latency_compensation``, moves it to the present. The state vector is published every ``state_publish_every``-th
-    step.
+    step, the desired image points every ``desired_publish_every``-th (default 10: x_d is in the state vector).
 
 Start-up: the joint-state subscription is created only when the command topic has ``wait_for_subscribers``
 matched subscriptions (and the state topic ``wait_for_state_subscribers``), so no command is lost.
@@ -156,6 +156,7 @@ class ControllerNode(Node):
         self._max_x = float(v['input_limits.image'])
         self._js_timeout_ns = 0 if self.lockstep else round(float(v['joint_state_timeout']) * 1e9)
         self._lead_ns = 0 if self.lockstep else round(float(v['max_stamp_lead']) * 1e9)
+        self._desired_every = 1 if self.lockstep else int(v['desired_publish_every'])
 
         # outputs: serialized with ros/cdr.py (the types are the standard ones)
         self._cmd_writer = cdr.CommandWriter(cfg.n)
@@ -445,7 +446,8 @@ class ControllerNode(Node):
                 x, x_ns = self._latest_img
                 x_stamp = None if x_ns is None else (x_ns - self._t0_ns) * 1e-9
                 self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, x, x_stamp,
-                            publish_state=self.steps % every == 0)
+                            publish_state=self.steps % every == 0,
+                            publish_desired=self.steps % self._desired_every == 0)
 
     def _withhold(self, reason: str, text: str) -> None:
         """No torque command for this step (the state does not advance); counted, logged, on the status."""
@@ -462,7 +464,7 @@ class ControllerNode(Node):
         self.status.event(LEVEL_ERROR)
 
     def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, x_stamp: float | None,
-               *, publish_state: bool) -> None:
+               *, publish_state: bool, publish_desired: bool = True) -> None:
         """One control cycle: parameters, core step (``x_stamp``: capture time of x, s), outputs."""
         if self._pending_cfg is not None:
             self.core.set_config(self._pending_cfg)
@@ -497,7 +499,7 @@ class ControllerNode(Node):
                 self.state_pub.publish(self._state_writer.fill(stamp, self.layout.encode(
                     t, x, state, new_state, out, counters, age)))
                 self.published[TOPIC_CONTROLLER_STATE] += 1
-            if self.desired_pub.get_subscription_count():
+            if publish_desired and self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
                 self.published[TOPIC_DESIRED_POINTS] += 1
         self.markers.sample(self.steps, stamp, out, x)

@@ -131,6 +131,9 @@ CONTROLLER_NODE_PARAMS = [
               'must have before the controller takes joint states', min=0, read_only=True),
     ParamSpec('state_publish_every', 'integer', 1, 'realtime: publish controller_state and the desired image '
               'points every N-th control step (lockstep: every step)', min=1, read_only=True),
+    ParamSpec('desired_publish_every', 'integer', 10, 'realtime: publish the desired image points every N-th '
+              'control step (lockstep: every step); x_d is in every controller_state too. Each 1 kHz topic costs '
+              'every node on its path a delivery per period', min=1, read_only=True),
     ParamSpec('joint_state_timeout', 'double', 0.05, 'realtime: a joint state older than this (system clock '
               'minus its stamp) when its step runs gets no torque command; 0: no check', 's', min=0.0, max=10.0,
               read_only=True),

@@ -139,7 +139,8 @@ TOPICS: tuple[TopicSpec, ...] = (
               'V_hat, theta_hat, s, tau, input counters, ...; layout in core/state_vector.py); stamp = '
               'the step\'s joint-state stamp; realtime: every state_publish_every-th step'),
     TopicSpec(TOPIC_DESIRED_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
-              (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V'),
+              (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V; lockstep: every step, '
+              'realtime: every desired_publish_every-th step'),
     TopicSpec(TOPIC_CLOCK, 'rosgraph_msgs/msg/Clock',
               (Endpoint('scara_plant', 'CLOCK_QOS', 'lockstep'), Endpoint('replay', 'REPLAY_CLOCK_QOS', '--clock')),
               (Endpoint('controller', 'TIME_SOURCE_QOS', 'with use_sim_time:=true (e.g. against replay --clock)'),),
