@@ -213,6 +213,7 @@ class ControllerNode(Node):
                                      'dual_space_controller', self._status, float(v['status_period']))
         self.markers = MarkerPublisher(self, self.core.cfg, float(v['markers.period']), int(v['markers.path_points']))
         if not self.lockstep:
+            self._warm_up()
             self._enter_realtime()
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
         self._check_ready()
@@ -223,6 +224,29 @@ class ControllerNode(Node):
         super().destroy_node()
 
     # -- start-up -------------------------------------------------------------------------------------------
+    def _warm_up(self, steps: int = 20) -> None:
+        """Realtime: throwaway steps and encodings before the first joint state.
+
+        The first calls cost milliseconds (first use of code paths, numpy and pinocchio caches, the state
+        layout): measured 3.5, 1.1 and 0.9 ms for the first three steps of a run, each a period not answered
+        in time. The core is a function of the state passed in (``self.state`` is not touched); nothing is
+        published.
+        """
+        cfg = self.core.cfg
+        state = self.core.initial_state()
+        q, v = np.zeros(cfg.n), np.zeros(cfg.n)
+        for k in range(steps):
+            t = k * cfg.control_period
+            try:
+                tau, state, out = self.core.step(state, t, q, v, self._nan_x, None)
+            except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
+                return          # the real steps report it
+            self._cmd_writer.fill(tau)
+            layout = StateLayout.from_step(self._nan_x, state.theta_hat, out)
+            cdr.NamedVectorWriter(layout.names).fill(0, layout.encode(t, self._nan_x, state, state, out,
+                                                                       (0, 0, 0, 0, 0), 0.0))
+            self._desired_writer.fill(0, out.x_d)
+
     def _enter_realtime(self) -> None:
         self.rt = enter_for_node(self.values, self.get_logger())
 

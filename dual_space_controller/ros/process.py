@@ -12,6 +12,7 @@ import contextlib
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
@@ -196,12 +197,20 @@ class _Stop:
         self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        if not self.requested:
-            self.requested = True
-            node = self._node()
-            if node is not None and ok():
-                with contextlib.suppress(Exception):
-                    flush_publishers(node)
+        # never shut rclpy down from the handler itself: it runs in the main thread between two bytecodes, maybe
+        # inside an rclpy call that holds the executor's or the context's lock (a camera hung there until
+        # SIGKILL); a thread waits for the acknowledgements and shuts down while the node's loop goes on
+        if self.requested:
+            threading.Thread(target=try_shutdown, name='dsc-stop-now', daemon=True).start()
+            return
+        self.requested = True
+        threading.Thread(target=self._flush_then_shutdown, name='dsc-stop', daemon=True).start()
+
+    def _flush_then_shutdown(self) -> None:
+        node = self._node()
+        if node is not None and ok():
+            with contextlib.suppress(Exception):
+                flush_publishers(node)
         try_shutdown()
 
     def restore(self) -> None:
