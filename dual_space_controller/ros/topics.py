@@ -55,7 +55,10 @@ LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Re
 #: message waiting and acts on the newest; the depth bounds what a loop that fell behind has to take.
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+#: The plant's /clock (lockstep): reliable and as deep as the loop topics -- with depth 1 a recorder that fell
+#: behind lost clock messages (the writer keeps only what it has not replaced); a time-source subscriber
+#: (TIME_SOURCE_QOS, best effort, depth 1) still sees only the newest.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 #: Status topics and the static markers: reliable, transient local, depth 1 (a late subscriber, e.g. RViz or
 #: Foxglove started after the run, gets the latest message at once).
