@@ -83,7 +83,7 @@ from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, spin_once_guarded
-from dual_space_controller.ros.realtime import LoopStats, RealtimeSetup, enter_for_node
+from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
     FRAME_BASE,
@@ -129,6 +129,8 @@ class PlantNode(Node):
         self.names = list(self.plant.joint_names)
         self.n = self.plant.n
         self.stats = LoopStats(round(v['realtime.late_threshold'] * 1e9))
+        # hops of the loop (realtime): deadline -> state published; the controller's publish -> this middleware
+        self.hop_publish, self.hop_command = Histogram(10_000_000), Histogram(10_000_000)
 
         self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
         self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
@@ -173,7 +175,7 @@ class PlantNode(Node):
         self.echo_sub: PolledSubscription | None = None
         if not self.lockstep and v['realtime.measure_latency']:
             self.echo_sub = PolledSubscription(self, JointState, TOPIC_CONTROLLER_STATE, INPUT_QOS)
-            self.inputs.append(Input(self.echo_sub, self._on_echo, wakes=False))
+            self.inputs.append(Input(self.echo_sub, self._on_echo, wakes=False, deferred=True))
         self._last_cmd_time = 0.0
         self.rt = RealtimeSetup()
         self.wall = WallLimit(float(self.values['max_wall_time']))
@@ -265,6 +267,9 @@ class PlantNode(Node):
         else:
             self._cmd_since_pub = True
             self.supervisor.command(time.monotonic_ns(), saturated)
+            rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
+            if rcv and src:
+                self.hop_command.add(rcv - src)
             if self.echo_sub is not None:
                 self._cmds.append((int(info.get('source_timestamp') or 0), int(info.get('received_timestamp') or 0)))
                 del self._cmds[:-64]
@@ -519,7 +524,9 @@ class PlantNode(Node):
             self._pub_times[k] = time.time_ns()
             self._pub_times.pop(k - 200, None)    # never answered: forget it
         self._publish_state(self._stamp0 + k * dt_ns)
-        self.supervisor.published(time.monotonic_ns())
+        published = time.monotonic_ns()
+        self.hop_publish.add(published - deadline)
+        self.supervisor.published(published)
         self.k = k
         if self._end_k >= 0 and k >= self._end_k:
             self.done = True
@@ -547,6 +554,8 @@ class PlantNode(Node):
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
+        d['hops_ms'] = {name: [h.percentile(50), h.percentile(99)] for name, h in
+                        (('deadline_to_state_published', self.hop_publish), ('command_transport', self.hop_command))}
         self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
         self._write_stats(d)
 

@@ -204,6 +204,9 @@ class ControllerNode(Node):
         self.overruns = {'unanswered_states': 0, 'late_inputs': 0}
         self.step_time = Histogram(10_000_000)          # ns from the joint state's arrival to the command's publish
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
+        # hops of the loop (realtime, system clock): the plant's publish -> this process's middleware, -> taken
+        self.hop_transport = Histogram(10_000_000)
+        self.hop_wait = Histogram(10_000_000)
         self._overruns_at_status = 0
         self.failure: str | None = None
         self.wall = WallLimit(float(self.values['max_wall_time']))
@@ -310,6 +313,9 @@ class ControllerNode(Node):
              'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
              'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
+             'hops_ms': {'state_transport': [self.hop_transport.percentile(50), self.hop_transport.percentile(99)],
+                         'state_wait': [self.hop_wait.percentile(50), self.hop_wait.percentile(99)],
+                         'step': [self.step_time.percentile(50), self.step_time.percentile(99)]},
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))
@@ -371,6 +377,12 @@ class ControllerNode(Node):
             self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
                                      f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
             return
+        if not self.lockstep:
+            now = time.time_ns()
+            rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
+            if src and rcv:
+                self.hop_transport.add(rcv - src)
+                self.hop_wait.add(now - rcv)
         self._take_joint_state(raw, time.monotonic_ns())
 
     def _take_joint_state(self, raw: bytes, t_arrival: int) -> None:

@@ -87,14 +87,19 @@ class WaitSet:
 
 
 class Input:
-    """A polled input of a node: its subscription, the handler of each message, whether it wakes the loop."""
+    """A polled input of a node: its subscription, the handler of each message, whether it wakes the loop.
 
-    __slots__ = ('handler', 'sub', 'wakes')
+    ``deferred``: not taken in the last stretch before a deadline (an input the deadline's action does not
+    need, e.g. the plant's latency probe: taking it there delayed every published state).
+    """
 
-    def __init__(self, sub: PolledSubscription, handler: Any, *, wakes: bool) -> None:
+    __slots__ = ('deferred', 'handler', 'sub', 'wakes')
+
+    def __init__(self, sub: PolledSubscription, handler: Any, *, wakes: bool, deferred: bool = False) -> None:
         self.sub = sub
         self.handler = handler
         self.wakes = wakes
+        self.deferred = deferred
 
 
 class WallLimit:
@@ -238,12 +243,14 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     owner = nodes[0]
     lists: list[int] = []
     inputs: list[Input] = []
+    needed: list[Input] = []
     waitset: WaitSet | None = None
     next_service = 0
     while ctx.ok():
         if [id(n.inputs) for n in nodes] != lists:       # a node's inputs changed (a subscription made late)
             lists = [id(n.inputs) for n in nodes]
             inputs = [i for n in nodes for i in n.inputs]
+            needed = [i for i in inputs if not i.deferred]
             waiting = [i.sub for i in inputs if i.wakes]
             waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
         due = _earliest_deadline(nodes)
@@ -258,7 +265,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         now = monotonic_ns()
         if due is not None and now >= due - margin_ns:
             sleep_until(due)
-            if _drain(inputs, due + margin_ns):   # what arrived in the last stretch: before acting on the deadline
+            if _drain(needed, due + margin_ns):   # what arrived in the last stretch: before acting on the deadline
                 _after_inputs(nodes)
             now = monotonic_ns()
             for n in nodes:

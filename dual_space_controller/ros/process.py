@@ -12,7 +12,6 @@ import contextlib
 import os
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
@@ -183,12 +182,14 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
 
 
 class _Stop:
-    """SIGINT/SIGTERM of a node process: the readers acknowledge what it published, then rclpy shuts down.
+    """SIGINT/SIGTERM of a node process: the readers acknowledge what it published, then the node stops.
 
-    Then the node's loop ends, it is destroyed and the status is 0; a second signal stops at once.
-
-    rclpy's own handler (``SignalHandlerOptions.ALL``) shuts the context down first, after which no writer can
-    finish delivering; so the node executables install this one instead.
+    The handler (main thread) waits for the acknowledgements (:func:`flush_publishers`), then raises
+    KeyboardInterrupt there, as rclpy's default handling does; :func:`run_node` ends the loop, destroys the node
+    and shuts rclpy down (status 0). A second signal skips the wait. rclpy's own handler
+    (``SignalHandlerOptions.ALL``) shuts the context down first, after which no writer can finish delivering;
+    shutting the context down from here (inside whatever rclpy call the main thread was in) or from another
+    thread while the loop is in rclpy hung nodes until SIGKILL.
     """
 
     def __init__(self, node: Callable[[], Node | None]) -> None:
@@ -197,21 +198,13 @@ class _Stop:
         self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        # never shut rclpy down from the handler itself: it runs in the main thread between two bytecodes, maybe
-        # inside an rclpy call that holds the executor's or the context's lock (a camera hung there until
-        # SIGKILL); a thread waits for the acknowledgements and shuts down while the node's loop goes on
-        if self.requested:
-            threading.Thread(target=try_shutdown, name='dsc-stop-now', daemon=True).start()
-            return
-        self.requested = True
-        threading.Thread(target=self._flush_then_shutdown, name='dsc-stop', daemon=True).start()
-
-    def _flush_then_shutdown(self) -> None:
-        node = self._node()
-        if node is not None and ok():
-            with contextlib.suppress(Exception):
-                flush_publishers(node)
-        try_shutdown()
+        if not self.requested:
+            self.requested = True
+            node = self._node()
+            if node is not None and ok():
+                with contextlib.suppress(Exception):
+                    flush_publishers(node)
+        raise KeyboardInterrupt
 
     def restore(self) -> None:
         """The handlers from before (a process that runs more than one node, e.g. tests)."""
