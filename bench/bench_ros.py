@@ -12,6 +12,9 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   is the hypervisor's timer and scheduling, and no graph can miss fewer periods than this floor);
 * the bare baseline: round trip of a 2-element Float64MultiArray between two processes (EventsExecutor,
   reliable depth 100), median and p99;
+* per realtime run, where the time goes hop by hop (median and p99): the plant's deadline to its state
+  published, the state's transport to the controller's middleware, its wait until the controller's loop takes
+  it, the controller's step (take to command published), the command's transport to the plant;
 * real time at 1 kHz over ``N`` periods (default 10,000), the three nodes as processes exactly as
   ``experiment --mode realtime`` starts them (CPU layout, SCHED_FIFO priority, their CPU guards, the
   recorder process at nice -10 when recording), one run per configuration: at the default priority with the
@@ -197,6 +200,8 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
                         if (d.get('realtime') or {}).get('guard_tripped')},
         'supervisor_trips': plant.get('trips'), 'errors': res.errors,
         'controller_step_p99_ms': (res.nodes.get('controller') or {}).get('step_time_p99_ms'),
+        # where the time goes, hop by hop: [median, p99] ms (the nodes' own histograms, system clock)
+        'hops_ms': {**(plant.get('hops_ms') or {}), **((res.nodes.get('controller') or {}).get('hops_ms') or {})},
     }
     if recorder and bag.exists():
         try:
@@ -282,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"peak CPU share per node {d['cpu_share']}; controller step p99 "
                   f"{_ms(d['controller_step_p99_ms'])}; supervisor trips {d['supervisor_trips']}"
                   + (f"; CPU guard trips {d['guard_trips']}" if d['guard_trips'] else ''))
+            hops = d['hops_ms']
+            order = ('deadline_to_state_published', 'state_transport', 'state_wait', 'step', 'command_transport')
+            print('  hops, median / p99: ' + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0])} / {_ms(hops[h][1])}'
+                                                      for h in order if h in hops))
     if not args.skip_lockstep:
         def median_of(**kw: Any) -> float:
             return statistics.median(lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
