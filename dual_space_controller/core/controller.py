@@ -24,12 +24,9 @@ law (:mod:`.laws`: the paper's law on arrays or on floats, or the cartesian_only
 
 from __future__ import annotations
 
-import bisect
 import math
 import warnings
-from dataclasses import dataclass
-from enum import IntEnum
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,10 +42,25 @@ from dual_space_controller.core.laws import (
     ReferenceLaw,
     RegionTerms,
 )
-from dual_space_controller.core.models import AdaptiveDynamics, Kin, TaskModel, select_models
+from dual_space_controller.core.models import (
+    AdaptiveDynamics,
+    Kin,
+    Planar2LinkDynamics,
+    PlanarAffineModel,
+    TaskModel,
+    select_models,
+)
 from dual_space_controller.core.params import resolve_config_path
+from dual_space_controller.core.planar_step import PlanarAffineStep
 from dual_space_controller.core.regions import cartesian_terms_floats, image_terms_floats
 from dual_space_controller.core.regressor import Regressor
+from dual_space_controller.core.step_types import (
+    ControllerState,
+    EncoderHistory,
+    Phase,
+    StepConstants,
+    StepOutput,
+)
 from dual_space_controller.core.trajectory import TrajectoryClock
 
 Array = NDArray[np.float64]
@@ -57,145 +69,14 @@ __all__ = ['ControllerState', 'DualSpaceController', 'EncoderHistory', 'Phase', 
            'planar_inertia_positive']
 
 
-class Phase(IntEnum):
-    """Diagnostic phase of the dual-space law."""
-
-    REACHING = 0     #: feature outside the image region (Cartesian term only)
-    TRANSITION = 1   #: inside the image region, outside the Cartesian region (both terms)
-    TRACKING = 2     #: inside both: Δε_r = 0, the trajectory clock runs, vision-only tracking
-
-
-class EncoderHistory(NamedTuple):
-    """Recent end-effector positions from the controller's kinematics, for latency compensation (immutable).
-
-    ``t`` (s) increasing, ``r`` the positions h(q(t)) (m).
-    """
-
-    t: tuple[float, ...] = ()
-    r: tuple[tuple[float, ...], ...] = ()
-
-    def record(self, t: float, r: list[float], length: float) -> EncoderHistory:
-        """This history with (t, r) appended and entries older than ``t - length`` dropped."""
-        i = bisect.bisect_left(self.t, t - length)
-        return EncoderHistory((*self.t[i:], t), (*self.r[i:], tuple(r)))
-
-    def at(self, t: float) -> tuple[float, ...] | None:
-        """R at time ``t`` by linear interpolation; None outside the history (or with fewer than 2 entries)."""
-        ts = self.t
-        if len(ts) < 2 or not ts[0] <= t <= ts[-1]:
-            return None
-        i = bisect.bisect_left(ts, t)
-        if i == 0:
-            return self.r[0]
-        t0, t1 = ts[i - 1], ts[i]
-        a = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
-        r0, r1 = self.r[i - 1], self.r[i]
-        return tuple(p + a * (q - p) for p, q in zip(r0, r1, strict=True))
-
-
-class ControllerState(NamedTuple):
-    """Everything the controller carries from one step to the next (immutable).
-
-    A NamedTuple: one is built every control period, and a frozen dataclass costs three times as much.
-    """
-
-    theta_hat: Array
-    clock: TrajectoryClock
-    t_v: float | None = None     #: first time the feature was inside the image region (s)
-    steps: int = 0
-    history: EncoderHistory = EncoderHistory()   #: only recorded with latency_compensation
-
-
-@dataclass(slots=True)
-class StepOutput:
-    """Everything one step computed (for the command, diagnostics and tests); treat as read-only.
-
-    Not frozen: a frozen dataclass of 27 fields costs ~4 us to build, a tenth of a control step. The fields
-    and their order are the layout of the published controller state: do not reorder.
-    """
-
-    tau: Array          #: commanded torque (N m), after the optional limit
-    tau_raw: Array      #: torque of (24) before the limit (N m)
-    phase: Phase
-    visible: bool       #: every feature point measured
-    in_image_region: bool
-    running: bool       #: the trajectory clock advances after this step (22)
-    r: Array            #: end-effector position from the controller's kinematics (m)
-    x_d: Array
-    x_d_dot: Array
-    x_a_dot: Array
-    dxi_h: Array
-    dxi_l: Array
-    deps_r: Array
-    f_h: Array
-    s: Array
-    q_dot_r: Array
-    q_ddot_r: Array
-    Y_d: Array
-    theta_dot: Array
-    P_c: float          #: image potential (13), including k_p α_x
-    P_r: float          #: Cartesian potential (19), including k_p α_r
-    V_hat: float        #: 1/2 s^T M(θ_hat) s + P_c + P_r (28 without the unknown Δθ term)
-    image_error: float  #: ||x - x_d|| (V); NaN when not visible
-    damping: float = 0.0      #: λ of the singularity guard (m); 0 away from singular configurations
-    theta_held: bool = False  #: the update was refused: it would have made M(θ_hat) indefinite
-    x_used: Array | None = None  #: the measurement after the timeout and latency handling
-
-
-def _read_only(a: Array) -> Array:
-    a.flags.writeable = False
-    return a
-
-
-class _Constants:
-    """The floats of one configuration that the step reads (rebuilt by set_config)."""
-
-    def __init__(self, cfg: ControllerConfig) -> None:
-        ir, cr, ad = cfg.image_region, cfg.cartesian_region, cfg.adaptation
-        self.m2 = 2 * cfg.m
-        self.x_d_of = cfg.desired_trajectory.evaluate_lists     #: x_d(τ) and its rates, lists
-        self.lower: tuple[float, ...] = tuple(ir.lower.tolist())
-        self.upper: tuple[float, ...] = tuple(ir.upper.tolist())
-        self.N_h, self.N_l, self.a_h, self.a_l = ir.N_h, ir.N_l, ir.a_h, ir.a_l
-        self.r_c: tuple[float, ...] = tuple(cr.center.tolist())
-        self.r_w: tuple[float, ...] = tuple(cr.half_width.tolist())
-        self.k_pa_x = cfg.gains.k_p * cfg.gains.alpha_x
-        self.k_pa_r = cfg.gains.k_p * cfg.gains.alpha_r
-        self.P_c_plateau = self.k_pa_x * 0.5 * cfg.m * (ir.a_h + ir.a_l)   # P_c with every f_h, f_l >= 0
-        self.K_v: list[float] = cfg.gains.K_v.tolist()
-        L_d = ad.L_d.tolist()
-        self.L_d: list[float] = L_d * cfg.n_theta if len(L_d) == 1 else L_d
-        self.adapt = ad.enabled
-        self.tau_max: list[float] | None = None if cfg.torque_limit is None else cfg.torque_limit.tolist()
-        self.theta_min: list[float] | None = None if ad.theta_min is None else ad.theta_min.tolist()
-        self.theta_max: list[float] | None = None if ad.theta_max is None else ad.theta_max.tolist()
-        self.hold = ad.keep_inertia_positive and ad.parameterization == 'planar_2link'
-        self.sigma0 = cfg.singularity.sigma_threshold
-        self.lambda_max = cfg.singularity.damping_max
-        self.dt = cfg.control_period
-        self.image_timeout = cfg.image_timeout
-        self.latency_comp = cfg.latency_compensation
-        self.history = cfg.encoder_history
-        self.nan_x: list[float] = [math.nan] * self.m2
-        self.nan_x_arr = _read_only(np.full(self.m2, math.nan))
-        self.zero_x: list[float] = [0.0] * self.m2
-        self.zero_p: list[float] = [0.0] * cfg.p
-        self.inf_m: list[float] = [math.inf] * cfg.m
-        self.zero_theta: list[float] = [0.0] * cfg.n_theta
-        # the output's vectors in one flat array (see step): slices in the order of the fields
-        sizes = (cfg.n, cfg.n, cfg.p, self.m2, self.m2, self.m2, self.m2, self.m2, cfg.p, cfg.m, cfg.n, cfg.n,
-                 cfg.n, cfg.n_theta, cfg.n_theta)
-        ends = np.cumsum(sizes).tolist()
-        self.field_slices: tuple[slice, ...] = tuple(slice(e - k, e) for e, k in zip(ends, sizes, strict=True))
-
-
 class DualSpaceController:
     """The paper's controller with its own kinematic model, camera calibration and dynamic estimates.
 
-    ``fast=False`` forces the general models and law (the tests compare both paths).
+    ``fast=False`` forces the general models and law (the tests compare both paths); ``fused=False`` keeps
+    the fast seams but not the fused step of the default world (:mod:`.planar_step`; the tests compare them).
     """
 
-    def __init__(self, cfg: ControllerConfig, *, fast: bool = True) -> None:
+    def __init__(self, cfg: ControllerConfig, *, fast: bool = True, fused: bool = True) -> None:
         model = load_urdf_model(resolve_config_path(cfg.urdf_file), cfg.joint_names)
         if cfg.kinematic_scale != 1.0:
             scale_link_lengths(model, cfg.kinematic_scale)
@@ -203,6 +84,7 @@ class DualSpaceController:
         self.reg = Regressor(model, cfg.adaptation.parameterization)
         self.n_theta = self.reg.size     #: size of θ_hat in the chosen parameterization
         self._allow_fast = fast
+        self._allow_fused = fast and fused
         for text in cfg.warnings:
             warnings.warn(text, ConfigWarning, stacklevel=2)
         self.cfg = cfg
@@ -223,12 +105,23 @@ class DualSpaceController:
         self.model: TaskModel = model
         self.law: ReferenceLaw = law
         self.dyn: AdaptiveDynamics = dyn
-        self._c = _Constants(cfg)
+        self._c = StepConstants(cfg)
+        self._fused: PlanarAffineStep | None = None
+        if self._allow_fused and isinstance(model, PlanarAffineModel) and isinstance(law, DualSpaceLaw2x2) \
+                and isinstance(dyn, Planar2LinkDynamics):
+            self._fused = PlanarAffineStep(self._c, model.kin, model.J_I, model.J_I_pinv,
+                                           (g.k_p, g.alpha_x, g.alpha_r), use_cartesian=law.uses_cartesian_region,
+                                           compensate=self._compensate_floats)
 
     @property
     def fast_path(self) -> bool:
         """Whether the float models and law are in use (the default world's case)."""
         return self.model.floats
+
+    @property
+    def fused_path(self) -> bool:
+        """Whether :meth:`step` runs the fused step of :mod:`.planar_step` (the default world's case)."""
+        return self._fused is not None
 
     def set_config(self, cfg: ControllerConfig) -> None:
         """Apply a new configuration (gains); call between steps, at the top of a cycle."""
@@ -252,6 +145,8 @@ class DualSpaceController:
         treated as not visible (holding an old image point is dangerous), and with ``latency_compensation``
         it is moved to the present, ``x += J_I (h(q_now) - h(q_capture))``, from the encoder history.
         """
+        if self._fused is not None:     # the default world's case: the same step, fused (planar_step)
+            return self._fused.step(state, t, q, q_dot, x, x_stamp)
         c = self._c
         n = self.cfg.n
         if q.shape != (n,) or q_dot.shape != (n,):
@@ -263,7 +158,7 @@ class DualSpaceController:
         # singularity guard: λ = 0 away from singular configurations
         lam = 0.0 if kin.sigma >= c.sigma0 else damping(kin.sigma, c.sigma0, c.lambda_max)
         history = state.history.record(t, kin.r, c.history) if c.latency_comp else state.history
-        x_used, xl = self._measurement(t, kin, x, x_stamp, history)
+        x_used, xl = self._measurement(t, kin.r, kin.J_I, x, x_stamp, history)
         rt = self._regions(kin, xl, state.clock.tau)                              # (8)-(22)
         ref = self.law.reference(kin, lam, qdl, rt)                               # (23)
         Y, tau_raw, tau, T_hat = self._torque(ql, qdl, ref, theta)                # (24)
@@ -310,9 +205,9 @@ class DualSpaceController:
                            it.dxi_h, it.dxi_l, it.f_h, c.k_pa_x * it.potential, P_r, True, it.inside, in_cartesian,
                            running, math.dist(xl, x_d))
 
-    def _measurement(self, t: float, kin: Kin, x: Array, x_stamp: float | None, history: EncoderHistory
-                     ) -> tuple[Array, list[float]]:
-        """Stale measurements -> not visible; latency compensation from the encoder history."""
+    def _measurement(self, t: float, r: list[float], J_I: Any, x: Array, x_stamp: float | None,
+                     history: EncoderHistory) -> tuple[Array, list[float]]:
+        """Stale measurements -> not visible; latency compensation from the encoder history (r = h(q_now))."""
         c = self._c
         if x_stamp is None:
             return x, x.tolist()
@@ -324,10 +219,16 @@ class DualSpaceController:
         r_cap = history.at(x_stamp)
         if r_cap is None:
             return x, x.tolist()
-        dr = np.array([a - b for a, b in zip(kin.r, r_cap, strict=True)])
-        J_I = np.reshape(kin.J_I, (c.m2, len(dr))) if self.model.floats else kin.J_I
+        dr = np.array([a - b for a, b in zip(r, r_cap, strict=True)])
+        if self.model.floats:
+            J_I = np.reshape(J_I, (c.m2, len(dr)))
         out: Array = x + J_I @ dr
         return out, out.tolist()
+
+    def _compensate_floats(self, t: float, r: list[float], x: Array, x_stamp: float, history: EncoderHistory
+                           ) -> tuple[Array, list[float]]:
+        """:meth:`_measurement` for the fused step (float model: J_I row-major)."""
+        return self._measurement(t, r, self.model.J_I, x, x_stamp, history)   # type: ignore[attr-defined]
 
     def _torque(self, q: list[float], q_dot: list[float], ref: Reference, theta: list[float]
                 ) -> tuple[Any, list[float], list[float], float]:

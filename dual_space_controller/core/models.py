@@ -109,14 +109,15 @@ class PlanarAffineModel:
     def __init__(self, kin: PlanarKinematics, camera: AffineCamera) -> None:
         self.kin = kin
         J_I = camera.J_I
-        self._J_I: tuple[float, float, float, float] = tuple(J_I.ravel().tolist())  # type: ignore[assignment]
-        self._J_I_pinv: tuple[float, float, float, float] = tuple(left_pinv(J_I).ravel().tolist())  # type: ignore[assignment]
+        #: J_I and its left pseudo-inverse, row-major floats (V/m, m/V)
+        self.J_I: tuple[float, float, float, float] = tuple(J_I.ravel().tolist())  # type: ignore[assignment]
+        self.J_I_pinv: tuple[float, float, float, float] = tuple(left_pinv(J_I).ravel().tolist())  # type: ignore[assignment]
 
     def evaluate(self, q: list[float], q_dot: list[float]) -> Kin:
         """r, J_m, J_m_dot and σ_min(J_m) in closed form."""
         rx, ry, rdx, rdy, J, J_dot, sigma = self.kin.floats(q[0], q[1], q_dot[0], q_dot[1])
-        i00, i01, i10, i11 = self._J_I
-        return Kin([rx, ry], [rdx, rdy], J, J_dot, sigma, self._J_I, self._J_I_pinv, None,
+        i00, i01, i10, i11 = self.J_I
+        return Kin([rx, ry], [rdx, rdy], J, J_dot, sigma, self.J_I, self.J_I_pinv, None,
                    [i00 * rdx + i01 * rdy, i10 * rdx + i11 * rdy])
 
     def position(self, q: Array) -> Array:
