@@ -221,7 +221,7 @@ class ScaraPlant:
         if ns < 1:
             raise ValueError(f'substeps must be >= 1, got {ns}')
         if self._planar is not None:
-            self._step_planar(tau, dt, ns)
+            self._step_planar(self._planar, tau, dt, ns)
             return
         tau_sat = np.minimum(np.maximum(tau, self._neg_tau_max), self.torque_limit)
         if not np.isfinite(tau_sat).all():  # NaN survives minimum/maximum
@@ -247,8 +247,15 @@ class ScaraPlant:
         self.t += dt
         self.applied_effort = tau_sat
 
-    def _step_planar(self, tau: FloatArray, dt: float, ns: int) -> None:
-        """:meth:`step` for the planar 2R arm: the same RK4 stages on floats, closed-form dynamics."""
+    def _step_planar(self, pl: PlanarInertia, tau: FloatArray, dt: float, ns: int) -> None:
+        """:meth:`step` for the planar 2R arm: the same RK4 stages on floats, closed-form dynamics.
+
+        The four stages evaluate :meth:`PlanarInertia.acceleration <dual_space_controller.core.planar.
+        PlanarInertia.acceleration>` written out in place (the same operations in the same order; four calls
+        and their attribute reads were a third of the step): with a = ψ2 + q2, g = A cos a + B sin a,
+        g' = B cos a - A sin a, ``M = [[K1 + 2 g, I2 + g], [I2 + g, I2]]``, ``h = τ - B v - C(q, v) v``,
+        ``q_ddot = M^-1 h`` by Cramer's rule.
+        """
         L1, L2 = self._tau_max_floats
         u1, u2 = tau.tolist()
         s1, s2 = min(max(u1, -L1), L1), min(max(u2, -L2), L2)
@@ -257,22 +264,52 @@ class ScaraPlant:
         h = dt / ns
         h2 = 0.5 * h
         h6 = h / 6.0
-        acc = self._planar.acceleration  # type: ignore[union-attr]
+        K1, I2, A, B, psi2 = pl.K1, pl.I2, pl.A, pl.B, pl.psi2
+        cos, sin = math.cos, math.sin
         b1, b2 = self._friction_floats
         fr = self._has_friction
         q1, q2 = self.q.tolist()
         v1, v2 = self.v.tolist()
         for _ in range(ns):
-            a11, a12 = acc(q2, v1, v2, s1 - b1 * v1, s2 - b2 * v2) if fr else acc(q2, v1, v2, s1, s2)
+            # stage 1 at (q2, v1, v2)
+            t1, t2 = (s1 - b1 * v1, s2 - b2 * v2) if fr else (s1, s2)
+            a = psi2 + q2
+            c, s = cos(a), sin(a)
+            g, gp = A * c + B * s, B * c - A * s
+            m11, m12 = K1 + 2.0 * g, I2 + g
+            e1, e2 = t1 - gp * (2.0 * v1 * v2 + v2 * v2), t2 + gp * v1 * v1
+            det = m11 * I2 - m12 * m12
+            a11, a12 = (I2 * e1 - m12 * e2) / det, (m11 * e2 - m12 * e1) / det
+            # stage 2 at (q2 + h/2 v2, w2)
             w21, w22 = v1 + h2 * a11, v2 + h2 * a12
-            p2 = q2 + h2 * v2
-            a21, a22 = acc(p2, w21, w22, s1 - b1 * w21, s2 - b2 * w22) if fr else acc(p2, w21, w22, s1, s2)
+            t1, t2 = (s1 - b1 * w21, s2 - b2 * w22) if fr else (s1, s2)
+            a = psi2 + (q2 + h2 * v2)
+            c, s = cos(a), sin(a)
+            g, gp = A * c + B * s, B * c - A * s
+            m11, m12 = K1 + 2.0 * g, I2 + g
+            e1, e2 = t1 - gp * (2.0 * w21 * w22 + w22 * w22), t2 + gp * w21 * w21
+            det = m11 * I2 - m12 * m12
+            a21, a22 = (I2 * e1 - m12 * e2) / det, (m11 * e2 - m12 * e1) / det
+            # stage 3 at (q2 + h/2 w22, w3)
             w31, w32 = v1 + h2 * a21, v2 + h2 * a22
-            p3 = q2 + h2 * w22
-            a31, a32 = acc(p3, w31, w32, s1 - b1 * w31, s2 - b2 * w32) if fr else acc(p3, w31, w32, s1, s2)
+            t1, t2 = (s1 - b1 * w31, s2 - b2 * w32) if fr else (s1, s2)
+            a = psi2 + (q2 + h2 * w22)
+            c, s = cos(a), sin(a)
+            g, gp = A * c + B * s, B * c - A * s
+            m11, m12 = K1 + 2.0 * g, I2 + g
+            e1, e2 = t1 - gp * (2.0 * w31 * w32 + w32 * w32), t2 + gp * w31 * w31
+            det = m11 * I2 - m12 * m12
+            a31, a32 = (I2 * e1 - m12 * e2) / det, (m11 * e2 - m12 * e1) / det
+            # stage 4 at (q2 + h w32, w4)
             w41, w42 = v1 + h * a31, v2 + h * a32
-            p4 = q2 + h * w32
-            a41, a42 = acc(p4, w41, w42, s1 - b1 * w41, s2 - b2 * w42) if fr else acc(p4, w41, w42, s1, s2)
+            t1, t2 = (s1 - b1 * w41, s2 - b2 * w42) if fr else (s1, s2)
+            a = psi2 + (q2 + h * w32)
+            c, s = cos(a), sin(a)
+            g, gp = A * c + B * s, B * c - A * s
+            m11, m12 = K1 + 2.0 * g, I2 + g
+            e1, e2 = t1 - gp * (2.0 * w41 * w42 + w42 * w42), t2 + gp * w41 * w41
+            det = m11 * I2 - m12 * m12
+            a41, a42 = (I2 * e1 - m12 * e2) / det, (m11 * e2 - m12 * e1) / det
             q1 = q1 + h6 * (v1 + 2.0 * (w21 + w31) + w41)
             q2 = q2 + h6 * (v2 + 2.0 * (w22 + w32) + w42)
             v1 = v1 + h6 * (a11 + 2.0 * (a21 + a31) + a41)

@@ -200,7 +200,7 @@ def test_torque_limit_saturates():
 def test_float_path_equals_the_array_path(dx, dy, v0, v1, tau, visible):
     """The float specialisation (2 joints, one affine camera) computes what the general array path does."""
     fast, general = _PAIRS['ellipse']
-    assert fast.fast_path and not general.fast_path
+    assert fast.fused_path and not general.fast_path
     r = np.array([0.42 + dx, 0.18 + dy])
     # On the Cartesian region's boundary the rate of Δε_r (18)-(21) jumps (f = (r-c)²/w² - 1 changes sign: the
     # rate is g² v outside, 0 inside), so the last bit of r -- closed form against pinocchio's kinematics -- can
@@ -295,7 +295,7 @@ def test_fast_path_equals_the_general_path_over_states_of_real_runs(run_states):
     for name, params, states in run_states:
         fast = DualSpaceController(build_config(params))
         general = DualSpaceController(build_config(params), fast=False)
-        assert fast.fast_path and not general.fast_path
+        assert fast.fast_path and fast.fused_path and not general.fast_path and not general.fused_path
         phases = set()
         for k, state, t, q, v, x, stamp in states:
             _, s_fast, o_fast = fast.step(state, t, q, v, x, stamp)
@@ -345,17 +345,115 @@ def test_fast_path_equals_the_general_path_under_the_singularity_guard(q2, q1, v
     _assert_outputs_equal(o_fast, o_gen, s_fast, s_gen, tol=GUARD_TOL)
 
 
-@pytest.mark.parametrize('over, fast', [
-    ({}, True),
-    ({'controller_type': 'image_only'}, True),
-    ({'controller_type': 'cartesian_only'}, False),      # the baseline law reads arrays
-    ({'camera.model': ['pinhole']}, False),              # J_I depends on r
+# ---------------------------------------------------------------------------------------------------------
+# The fused step (planar_step.py) against the seams it fuses: the same expressions in the same order, so the
+# same bits -- what keeps the reference bags and the lockstep graph (which step through it) reproducible.
+
+_STEP_FIELDS = VECTOR_FIELDS + SCALAR_FIELDS + FLAG_FIELDS
+
+
+def _assert_identical(o_a, o_b, s_a, s_b, where=''):
+    """Every output field and the new state equal bit for bit (signs of zeros and NaNs included)."""
+    for name in _STEP_FIELDS:
+        a, b = getattr(o_a, name), getattr(o_b, name)
+        if isinstance(a, np.ndarray):
+            assert a.shape == b.shape and a.tobytes() == b.tobytes(), f'{name} {where}: {a} != {b}'
+        else:
+            assert type(a) is type(b) and (a == b or (a != a and b != b)), f'{name} {where}: {a!r} != {b!r}'
+    assert (o_a.tau_raw is o_a.tau) == (o_b.tau_raw is o_b.tau), where
+    assert s_a.theta_hat.tobytes() == s_b.theta_hat.tobytes(), f'theta_hat {where}'
+    assert (s_a.clock, s_a.t_v, s_a.steps, s_a.history) == (s_b.clock, s_b.t_v, s_b.steps, s_b.history), where
+
+
+def test_fused_step_equals_the_seams_bit_for_bit_over_states_of_real_runs(run_states):
+    for name, params, states in run_states:
+        fused = DualSpaceController(build_config(params))
+        seams = DualSpaceController(build_config(params), fused=False)
+        assert fused.fused_path and seams.fast_path and not seams.fused_path
+        for k, state, t, q, v, x, stamp in states:
+            tau_a, s_a, o_a = fused.step(state, t, q, v, x, stamp)
+            tau_b, s_b, o_b = seams.step(state, t, q, v, x, stamp)
+            assert tau_a.tobytes() == tau_b.tobytes()
+            _assert_identical(o_a, o_b, s_a, s_b, f'{name} step {k}')
+
+
+#: Configurations that take other branches of the fused step (each still fused).
+_FUSED_VARIANTS = {
+    'default': {},
+    'image_only': {'controller_type': 'image_only'},
+    'torque_limit': {'torque_limit': [2.0, 1.0]},
+    'theta_box': {'adaptation.theta_min': [0.2, 0.05, 0.05], 'adaptation.theta_max': [0.3, 0.1, 0.07]},
+    'no_hold': {'adaptation.keep_inertia_positive': False},
+    'adaptation_off': {'adaptation.enabled': False},
+    'latency': {'latency_compensation': True, 'image_timeout': 0.004},
+    'line_N_l_4': {'trajectory.type': 'line', 'image_region.N_l': 4},
+}
+_VARIANT_PAIRS = {k: (DualSpaceController(build_config(v)), DualSpaceController(build_config(v), fused=False))
+                  for k, v in _FUSED_VARIANTS.items()}
+
+
+@settings(max_examples=250, deadline=None)
+@given(st.sampled_from(sorted(_FUSED_VARIANTS)), st.floats(-0.08, 0.08), st.floats(-0.08, 0.08),
+       st.floats(-2.0, 2.0), st.floats(-2.0, 2.0), st.floats(0.0, 3.0), st.sampled_from(['seen', 'nan', 'stale']),
+       st.floats(-1e-3, 1e-3), st.floats(-0.3, 0.3), st.integers(0, 8))
+def test_fused_step_equals_the_seams_bit_for_bit_everywhere(variant, dx, dy, v0, v1, tau, seen, noise, dth,
+                                                            history):
+    """Random states in and out of both regions, visible or not, stale or late frames, every variant's branch."""
+    fused, seams = _VARIANT_PAIRS[variant]
+    assert fused.fused_path and not seams.fused_path
+    q = _ik(fused, np.array([0.42 + dx, 0.18 + dy]))
+    q_dot = np.array([v0, v1])
+    x = fused.cfg.cameras.project(fused.kin.position(q)) + noise
+    if seen == 'nan':
+        x = np.array([np.nan, np.nan])
+    st0 = fused.initial_state()
+    st0 = st0._replace(theta_hat=st0.theta_hat * (1.0 + dth), clock=TrajectoryClock(tau, 0.0))
+    t = 0.01
+    for k in range(history):   # an encoder history (latency compensation) and a few steps' worth of state
+        _, st0, _ = seams.step(st0, k * 1e-3, q - 1e-3 * (history - k), q_dot, x, k * 1e-3)
+    stamp = t - (0.02 if seen == 'stale' else 0.002)
+    _, s_a, o_a = fused.step(st0, t, q, q_dot, x, stamp)
+    _, s_b, o_b = seams.step(st0, t, q, q_dot, x, stamp)
+    _assert_identical(o_a, o_b, s_a, s_b, variant)
+    _, s_a, o_a = fused.step(st0, t, q, q_dot, x)          # no stamp
+    _, s_b, o_b = seams.step(st0, t, q, q_dot, x)
+    _assert_identical(o_a, o_b, s_a, s_b, f'{variant} without a stamp')
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(1e-6, 0.02), st.floats(-1.0, 1.0), st.floats(-0.5, 0.5), st.floats(-1.0, 1.0), st.booleans())
+def test_fused_step_equals_the_seams_under_the_singularity_guard(q2, q1, v0, v1, visible):
+    fused, seams = _PAIRS['line'][0], DualSpaceController(_PAIRS['line'][0].cfg, fused=False)
+    q, q_dot = np.array([q1, q2]), np.array([v0, v1])
+    x = fused.cfg.cameras.project(fused.kin.position(q)) if visible else np.array([np.nan, np.nan])
+    st0 = fused.initial_state()
+    _, s_a, o_a = fused.step(st0, 0.0, q, q_dot, x)
+    _, s_b, o_b = seams.step(st0, 0.0, q, q_dot, x)
+    assert o_a.damping > 0.0
+    _assert_identical(o_a, o_b, s_a, s_b)
+
+
+def test_fused_step_rejects_bad_measurements_as_the_seams_do():
+    fused, seams = _PAIRS['line'][0], DualSpaceController(_PAIRS['line'][0].cfg, fused=False)
+    st0 = fused.initial_state()
+    for q, v, x in ((np.zeros(3), np.zeros(2), np.zeros(2)), (np.zeros(2), np.zeros(2), np.zeros(4))):
+        for ctrl in (fused, seams):
+            with pytest.raises(MeasurementError):
+                ctrl.step(st0, 0.0, q, v, x)
+
+
+@pytest.mark.parametrize('over, fast, fused', [
+    ({}, True, True),
+    ({'controller_type': 'image_only'}, True, True),
+    ({'controller_type': 'cartesian_only'}, False, False),      # the baseline law reads arrays
+    ({'camera.model': ['pinhole']}, False, False),              # J_I depends on r
     ({'adaptation.parameterization': 'base', 'adaptation.theta_hat0': [],
-      'adaptation.L_d': [0.5]}, True),                    # float law, pinocchio regressor
+      'adaptation.L_d': [0.5]}, True, False),                    # float law, pinocchio regressor
 ])
-def test_the_fast_path_is_chosen_automatically(over, fast):
+def test_the_fast_path_is_chosen_automatically(over, fast, fused):
     ctrl = _controller(**over)
-    assert ctrl.fast_path == fast
+    assert ctrl.fast_path == fast and ctrl.fused_path == fused
+    assert not DualSpaceController(ctrl.cfg, fused=False).fused_path
     planar = over.get('adaptation.parameterization', 'planar_2link') == 'planar_2link'
     assert (type(ctrl.dyn).__name__ == 'Planar2LinkDynamics') == planar
 
@@ -363,7 +461,7 @@ def test_the_fast_path_is_chosen_automatically(over, fast):
 def test_the_three_joint_arm_takes_the_general_path():
     scn = load_scenario('planar3')
     ctrl = DualSpaceController(build_config(scn.controller))
-    assert not ctrl.fast_path and type(ctrl.dyn).__name__ == 'PinocchioDynamics'
+    assert not ctrl.fast_path and not ctrl.fused_path and type(ctrl.dyn).__name__ == 'PinocchioDynamics'
     res = run_offline(scn, 0.5)
     assert np.all(np.isfinite(res.table['tau1']))
 

@@ -427,6 +427,44 @@ def test_fast_dynamics_equal_aba_over_states_of_real_runs(run_states: list[Any],
         _scale_close(fast.marker_position(), general.marker_position(), 'marker position (2-D)')
 
 
+def _rk4_over_planar_acceleration(plant: ScaraPlant, q: np.ndarray, v: np.ndarray, tau: np.ndarray, h: float
+                                  ) -> tuple[list[float], list[float]]:
+    """One RK4 step of h written with :meth:`PlanarInertia.acceleration` calls (the plant inlines them)."""
+    acc = plant._planar.acceleration      # type: ignore[union-attr]
+    b1, b2 = plant.viscous_friction.tolist()
+    L1, L2 = plant.torque_limit.tolist()
+    s1, s2 = min(max(float(tau[0]), -L1), L1), min(max(float(tau[1]), -L2), L2)
+    (q1, q2), (v1, v2) = q.tolist(), v.tolist()
+    fr = b1 > 0.0 or b2 > 0.0
+
+    def f(p2: float, w1: float, w2: float) -> tuple[float, float]:
+        return acc(p2, w1, w2, s1 - b1 * w1, s2 - b2 * w2) if fr else acc(p2, w1, w2, s1, s2)
+
+    h2, h6 = 0.5 * h, h / 6.0
+    a11, a12 = f(q2, v1, v2)
+    w21, w22 = v1 + h2 * a11, v2 + h2 * a12
+    a21, a22 = f(q2 + h2 * v2, w21, w22)
+    w31, w32 = v1 + h2 * a21, v2 + h2 * a22
+    a31, a32 = f(q2 + h2 * w22, w31, w32)
+    w41, w42 = v1 + h * a31, v2 + h * a32
+    a41, a42 = f(q2 + h * w32, w41, w42)
+    return ([q1 + h6 * (v1 + 2.0 * (w21 + w31) + w41), q2 + h6 * (v2 + 2.0 * (w22 + w32) + w42)],
+            [v1 + h6 * (a11 + 2.0 * (a21 + a31) + a41), v2 + h6 * (a12 + 2.0 * (a22 + a32) + a42)])
+
+
+@pytest.mark.parametrize('friction', [[0.0, 0.0], [0.3, 0.1]])
+def test_inlined_rk4_equals_rk4_over_the_closed_form_bit_for_bit(run_states: list[Any], friction: list[float]
+                                                                  ) -> None:
+    """The plant's RK4 stages write PlanarInertia.acceleration out in place: the same bits as calling it."""
+    plant = default_plant(viscous_friction=friction)
+    for q, v, tau in run_states:
+        for t_scale in (1.0, 40.0):             # saturated torques too
+            plant.reset(q, v)
+            plant.step(tau * t_scale)
+            q_ref, v_ref = _rk4_over_planar_acceleration(plant, q, v, tau * t_scale, plant.control_period)
+            assert plant.q.tolist() == q_ref and plant.v.tolist() == v_ref
+
+
 def test_fast_path_saturates_and_rejects_like_the_general_one() -> None:
     for fast in (True, False):
         p = ScaraPlant.from_params(PLANT_PARAMS.validate({}), fast=fast)

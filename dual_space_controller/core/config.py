@@ -418,12 +418,11 @@ def check_proof_conditions(cfg: ControllerConfig) -> None:
     cr = cfg.cartesian_region
     rs = cr.center + unit * cr.half_width
     img = np.array([cfg.cameras.project(r) for r in rs])          # (B, 2m)
-    worst = -np.inf
-    for x_d in xs[:: max(1, len(xs) // 400)]:
-        geo = image_geometry(img, np.broadcast_to(x_d, img.shape), ir.lower, ir.upper)
-        u = geo.u.reshape(len(rs), cfg.m, 2)
-        f = (u[..., 0] ** ir.N_h + u[..., 1] ** ir.N_h - 1.0).max()
-        worst = max(worst, float(f))
+    x_ds = xs[:: max(1, len(xs) // 400)]                             # (K, 2m)
+    # f_h of every boundary point for every x_d at once: (K, B, 2m) -> (K, B, m)
+    geo = image_geometry(img[np.newaxis], x_ds[:, np.newaxis], ir.lower, ir.upper)
+    u = geo.u.reshape(len(x_ds), len(rs), cfg.m, 2)
+    worst = float((u[..., 0] ** ir.N_h + u[..., 1] ** ir.N_h - 1.0).max())
     if worst >= 0.0:
         raise ConfigError('cartesian_region.half_width', cr.half_width.tolist(),
                           'the Cartesian region (centre cartesian_region.center) must lie inside the image region '

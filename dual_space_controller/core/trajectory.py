@@ -157,4 +157,5 @@ class TrajectoryClock(NamedTuple):
 def sample(traj: Trajectory, horizon: float, step: float = 0.005) -> Array:
     """``x_d`` at clock times 0, step, ..., horizon (for start-up checks), shape (K, 2m)."""
     n = max(1, math.ceil(horizon / step)) + 1
-    return np.array([traj.evaluate(i * horizon / (n - 1))[0] for i in range(n)])
+    evaluate = traj.evaluate_lists     # the same numbers as evaluate, without three arrays per sample
+    return np.array([evaluate(i * horizon / (n - 1))[0] for i in range(n)])
