@@ -33,7 +33,6 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from dual_space_controller.core.config import planar_inertia_positive
 from dual_space_controller.core.errors import MeasurementError
 from dual_space_controller.core.kinematics import damping
 from dual_space_controller.core.planar import PlanarKinematics
@@ -44,6 +43,7 @@ from dual_space_controller.core.step_types import (
     StepConstants,
     StepOutput,
 )
+from dual_space_controller.core.trajectory import TrajectoryClock
 
 Array = NDArray[np.float64]
 
@@ -68,6 +68,8 @@ class PlanarAffineStep:
         self._compensate = compensate
         self._cart = use_cartesian
         self._fs = c.field_slices
+        if self._fs[-1].stop != 31:
+            raise ValueError('the fused step writes 31 output values (n = 2, m = 1, p = 2, n_theta = 3)')
         self._nan_x = c.nan_x_arr
         self._geo = (g.psi1, g.psi2, *g.t1, *g.t2, *g.t_f)
         self._cam = (*J_I, *J_I_pinv)
@@ -270,22 +272,23 @@ class PlanarAffineStep:
             if c.theta_max is not None:
                 hi_1, hi_2, hi_3 = c.theta_max
                 n1, n2, n3 = min(n1, hi_1), min(n2, hi_2), min(n3, hi_3)
-            if c.hold and not planar_inertia_positive((n1, n2, n3)):
+            if c.hold and not (n2 > 0.0 and n2 * (n1 - n2) > n3 * n3):   # config.planar_inertia_positive
                 n1, n2, n3 = th1, th2, th3
                 held = True
 
         # -- the output, as DualSpaceController.step builds it: one array, views in the order of the fields
         flat = np.array((tu0, tu1, tr0, tr1, rx, ry, xd0, xd1, vd0, vd1, xa0, xa1, h0, h1, l0, l1, e0, e1, fh,
-                         s0, s1, qr0, qr1, qa0, qa1, td1, td2, td3, n1, n2, n3))
-        fs = self._fs
-        tau_arr = flat[fs[0]]
-        t_v = state.t_v
-        new_state = ControllerState(flat[fs[14]], state.clock.advance(t, dt, running),
-                                    t_v if t_v is not None or not in_image else t, state.steps + 1, history)
+                         s0, s1, qr0, qr1, qa0, qa1, td1, td2, td3, n1, n2, n3, y0, y1, y2, y3, y4, y5))
+        o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14 = self._fs
+        tau_arr = flat[o0]
+        clock, t_v = state.clock, state.t_v
+        if running:     # TrajectoryClock.advance
+            clock = TrajectoryClock(clock.tau + dt, clock.t_r if clock.t_r is not None else t)
+        new_state = ControllerState(flat[o14], clock, t_v if t_v is not None or not in_image else t,
+                                    state.steps + 1, history)
         phase = (_TRACKING if in_cartesian else _TRANSITION) if in_image else _REACHING
         out = StepOutput(
-            tau_arr, tau_arr if c.tau_max is None else flat[fs[1]], phase, visible, in_image, running,
-            flat[fs[2]], flat[fs[3]], flat[fs[4]], flat[fs[5]], flat[fs[6]], flat[fs[7]], flat[fs[8]], flat[fs[9]],
-            flat[fs[10]], flat[fs[11]], flat[fs[12]], np.array(((y0, y1, y2), (y3, y4, y5))), flat[fs[13]], P_c,
-            P_r, T_hat + P_c + P_r, image_error, lam, held, x_used)
+            tau_arr, tau_arr if c.tau_max is None else flat[o1], phase, visible, in_image, running, flat[o2],
+            flat[o3], flat[o4], flat[o5], flat[o6], flat[o7], flat[o8], flat[o9], flat[o10], flat[o11], flat[o12],
+            flat[31:37].reshape(2, 3), flat[o13], P_c, P_r, T_hat + P_c + P_r, image_error, lam, held, x_used)
         return tau_arr, new_state, out

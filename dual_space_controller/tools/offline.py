@@ -64,7 +64,7 @@ def run_offline(scn: Scenario, duration: float | None = None,
     theta_true = true_theta(ctrl.reg, plant)
     steps = round(T / dt) + 1
     cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
-    rows: list[list[float]] = []
+    data = np.empty((steps, len(cols)))      # row k written in place (no list of rows for the GC to walk)
     nan_x = np.full(2 * cfg.m, np.nan)
     project = camera.cameras.project
     truth_model, truth_data = plant.model, plant.model.createData()   # the loop's own data for the true V
@@ -84,12 +84,11 @@ def run_offline(scn: Scenario, duration: float | None = None,
         dtheta = [a - b for a, b in zip(state.theta_hat.tolist(), theta_true_l, strict=True)]
         V = lyapunov(kinetic, out.P_c, out.P_r, dtheta, L_d)
         plant.step(tau)
-        rows.append(row_from_step(t, q, q_dot, project(r_true), x, r_true, plant.applied_effort, state.theta_hat,
-                                  out, V))
+        data[k] = row_from_step(t, q, q_dot, project(r_true), x, r_true, plant.applied_effort, state.theta_hat,
+                                out, V)
         if on_step is not None:
             on_step(k, out)
         state = new_state
-    data = np.array(rows, dtype=np.float64)
     table = {c: data[:, j] for j, c in enumerate(cols)}
     meta = run_meta(scn, theta_true)
     return RunResult(table=table, metrics=compute_metrics(table, meta), meta=meta)

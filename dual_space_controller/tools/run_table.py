@@ -86,17 +86,15 @@ def timeseries_columns(n: int, m: int, n_theta: int) -> list[str]:
 def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array, r_true: Array,
                   effort: Array, theta_hat: Array, out: StepOutput, V: float) -> list[float]:
     """One time-series row in the order of :func:`timeseries_columns` (every source writes it)."""
-    row = [t, *q.tolist(), *q_dot.tolist()]
     xt, xm, xd = x_true.tolist(), x_meas.tolist(), out.x_d.tolist()
-    for i in range(0, len(xd), 2):
-        row += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
-    row += [*r_true.tolist()[:2], *out.r.tolist()[:2], *out.tau.tolist(), *effort.tolist(), *out.s.tolist(),
-            *theta_hat.tolist()]
-    eps = out.deps_r.tolist()
-    row += [eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r, float(out.phase), float(out.in_image_region),
-            float(not out.deps_r.any()), float(out.running), float(out.visible), out.image_error,
-            float(out.theta_held), out.damping]
-    return row
+    points = [xt[0], xt[1], xm[0], xm[1], xd[0], xd[1]]
+    for i in range(2, len(xd), 2):
+        points += [xt[i], xt[i + 1], xm[i], xm[i + 1], xd[i], xd[i + 1]]
+    rt, rh, eps = r_true.tolist(), out.r.tolist(), out.deps_r.tolist()
+    return [t, *q.tolist(), *q_dot.tolist(), *points, rt[0], rt[1], rh[0], rh[1], *out.tau.tolist(),
+            *effort.tolist(), *out.s.tolist(), *theta_hat.tolist(), eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r,
+            float(out.phase), float(out.in_image_region), float(not any(eps)), float(out.running),
+            float(out.visible), out.image_error, float(out.theta_held), out.damping]
 
 
 # ---------------------------------------------------------------------------------------------------------
