@@ -167,6 +167,20 @@ def test_stacked_cameras_shapes_and_blocks() -> None:
         s.inverse(x[:4])
 
 
+def test_project_rows_equals_project_row_by_row_bit_for_bit() -> None:
+    """The run table's true image points come from project_rows: the same numbers as project, NaN rows too."""
+    rng = np.random.default_rng(3)
+    R = np.vstack([rng.uniform(-0.8, 0.8, (200, 2)), np.full((1, 2), np.nan)])
+    for cams in ([affine()], [tilted()], [affine(), tilted(), PinholeCamera.looking_down(affine())]):
+        s = StackedCameras(cams)
+        X = s.project_rows(R)
+        assert X.shape == (len(R), 2 * len(cams))
+        for r, x in zip(R, X, strict=True):
+            assert x.tobytes() == s.project(r).tobytes()
+    with pytest.raises(MeasurementError):
+        StackedCameras([affine()]).project_rows(R[:, :1])
+
+
 def test_single_stacked_camera_delegates() -> None:
     a = affine()
     s = StackedCameras([a])

@@ -8,7 +8,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dual_space_controller.core.config import build_config
-from dual_space_controller.core.controller import DualSpaceController, Phase
+from dual_space_controller.core.controller import DualSpaceController, Phase, lyapunov, lyapunov_rows
 from dual_space_controller.core.errors import MeasurementError
 from dual_space_controller.core.regions import (
     cartesian_potential,
@@ -486,6 +486,20 @@ def test_step_is_a_function_of_its_arguments():
     np.testing.assert_array_equal(st1.theta_hat, st2.theta_hat)
     assert st1.clock == st2.clock and st1.history == st2.history and st1.steps == st2.steps
     assert len(st1.history.t) == 31 and not np.array_equal(o1.x_used, x), 'the measurement was compensated'
+
+
+def test_lyapunov_rows_equals_lyapunov_row_by_row_bit_for_bit():
+    """The run table's V comes from lyapunov_rows (one pass over the table): the same numbers as lyapunov."""
+    rng = np.random.default_rng(5)
+    K = 300
+    kinetic, P_c, P_r = rng.uniform(0, 2, K), rng.uniform(0, 1e-3, K), rng.uniform(0, 1e-6, K)
+    dtheta = rng.normal(0.0, 0.1, (K, 3))
+    for L_d in ([0.5], [0.5, 0.2, 0.1], np.array([0.3, 0.3, 0.7])):
+        V = lyapunov_rows(kinetic, P_c, P_r, dtheta, L_d)
+        for k in range(K):
+            assert V[k] == lyapunov(float(kinetic[k]), float(P_c[k]), float(P_r[k]), dtheta[k].tolist(), L_d)
+    with pytest.raises(ValueError):
+        lyapunov_rows(kinetic, P_c, P_r, dtheta, [0.5, 0.5])
 
 
 def test_config_view_is_named_like_the_parameters():

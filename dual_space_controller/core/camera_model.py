@@ -172,6 +172,12 @@ class AffineCamera:
         j00, j01, j10, j11 = self._j
         return j00 * r0 + j01 * r1 + self._b[0], j10 * r0 + j11 * r1 + self._b[1]
 
+    def project_rows(self, R: FloatArray) -> FloatArray:
+        """:meth:`project` of every row of ``R`` (K, 2), shape (K, 2): the same operations, elementwise."""
+        j00, j01, j10, j11 = self._j
+        r0, r1 = R[:, 0], R[:, 1]
+        return np.column_stack((j00 * r0 + j01 * r1 + self._b[0], j10 * r0 + j11 * r1 + self._b[1]))
+
     def jacobian(self, r: FloatArray) -> FloatArray:
         """J_I = beta R(phi) (V/m), eq. (3); constant, returned as a shared read-only array."""
         _check_r(r)
@@ -382,6 +388,15 @@ class StackedCameras:
         if self._single is not None:
             return self._single.project(r)
         return np.concatenate([c.project(r) for c in self.cameras])
+
+    def project_rows(self, R: FloatArray) -> FloatArray:
+        """:meth:`project` of every row of ``R`` (K, 2), shape (K, 2m), the same numbers row by row."""
+        if R.ndim != 2 or R.shape[1] != 2:
+            raise MeasurementError(f'R must have shape (K, 2), got {R.shape}')
+        cols = [c.project_rows(R) if isinstance(c, AffineCamera)
+                else np.array([c.project(r) for r in R], dtype=np.float64).reshape(len(R), 2)
+                for c in self.cameras]
+        return cols[0] if len(cols) == 1 else np.concatenate(cols, axis=1)
 
     def jacobian(self, r: FloatArray) -> FloatArray:
         """J_I(r) (V/m), shape (2m, 2), eq. (3)."""

@@ -66,7 +66,7 @@ from dual_space_controller.core.trajectory import TrajectoryClock
 Array = NDArray[np.float64]
 
 __all__ = ['ControllerState', 'DualSpaceController', 'EncoderHistory', 'Phase', 'StepOutput', 'lyapunov',
-           'planar_inertia_positive']
+           'lyapunov_rows', 'planar_inertia_positive']
 
 
 class DualSpaceController:
@@ -271,3 +271,22 @@ def lyapunov(kinetic: float, P_c: float, P_r: float, dtheta: Array | list[float]
     for di, li in zip(d, ls, strict=True):
         quad += di * (di / li)
     return float(kinetic + P_c + P_r + 0.5 * quad)
+
+
+def lyapunov_rows(kinetic: Array, P_c: Array, P_r: Array, dtheta: Array, L_d: Array | list[float]) -> Array:
+    """:func:`lyapunov` of K steps at once: ``kinetic``, ``P_c``, ``P_r`` (K,), ``dtheta`` (K, n_theta).
+
+    The same operations in the same order, element by element (numpy's elementwise arithmetic rounds as
+    Python floats do), so each entry equals :func:`lyapunov` of its row bit for bit.
+    """
+    ls = L_d.tolist() if isinstance(L_d, np.ndarray) else list(L_d)
+    if len(ls) == 1:
+        ls = ls * dtheta.shape[1]
+    if len(ls) != dtheta.shape[1]:
+        raise ValueError(f'L_d has {len(ls)} values, dtheta {dtheta.shape[1]} columns')
+    quad = np.zeros(dtheta.shape[0])
+    for j, li in enumerate(ls):
+        d = dtheta[:, j]
+        quad = quad + d * (d / li)
+    out: Array = kinetic + P_c + P_r + 0.5 * quad
+    return out

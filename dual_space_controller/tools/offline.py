@@ -4,8 +4,10 @@ Step k at ``t = k dt``: the plant's state (q_k, q_dot_k) and the camera's latest
 inputs; its torque is held over [t_k, t_k+1) (zero-order hold) while the plant integrates. This is exactly
 the order of the ROS 2 graph in lockstep mode, so both hosts produce the same numbers.
 
-The loop knows the truth and the controller does not: the true Lyapunov function (28) is computed here from
-the plant's M(q) and the true parameters mapped into the controller's parameterization.
+The loop knows the truth and the controller does not: the true Lyapunov function (28), from the plant's M(q)
+and the true parameters mapped into the controller's parameterization, and the true image point are computed
+after the loop for every row at once (:func:`~dual_space_controller.tools.run_table.fill_truth_columns`, as
+for a recording).
 """
 
 from __future__ import annotations
@@ -16,14 +18,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import NDArray
 
 from dual_space_controller.core.config import build_config
-from dual_space_controller.core.controller import DualSpaceController, StepOutput, lyapunov
+from dual_space_controller.core.controller import DualSpaceController, StepOutput
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.tools.metrics import compute_metrics, run_meta
-from dual_space_controller.tools.run_table import row_from_step, timeseries_columns, true_theta
+from dual_space_controller.tools.run_table import fill_truth_columns, row_from_step, timeseries_columns, true_theta
 from dual_space_controller.tools.scenario import Scenario
 
 Array = NDArray[np.float64]
@@ -66,11 +67,6 @@ def run_offline(scn: Scenario, duration: float | None = None,
     cols = timeseries_columns(cfg.n, cfg.m, ctrl.n_theta)
     data = np.empty((steps, len(cols)))      # row k written in place (no list of rows for the GC to walk)
     nan_x = np.full(2 * cfg.m, np.nan)
-    project = camera.cameras.project
-    truth_model, truth_data = plant.model, plant.model.createData()   # the loop's own data for the true V
-    kinetic_energy = pin.computeKineticEnergy
-    L_d = cfg.adaptation.L_d.tolist()
-    theta_true_l = theta_true.tolist()
     state = ctrl.initial_state()
     for k in range(steps):
         t = k * dt
@@ -80,15 +76,14 @@ def run_offline(scn: Scenario, duration: float | None = None,
         frame = camera.latest(t)
         x = nan_x if frame is None else frame.values
         tau, new_state, out = ctrl.step(state, t, q, q_dot, x, None if frame is None else frame.capture_time)
-        kinetic = kinetic_energy(truth_model, truth_data, q, out.s)   # 1/2 s^T M(q) s, true M
-        dtheta = [a - b for a, b in zip(state.theta_hat.tolist(), theta_true_l, strict=True)]
-        V = lyapunov(kinetic, out.P_c, out.P_r, dtheta, L_d)
         plant.step(tau)
-        data[k] = row_from_step(t, q, q_dot, project(r_true), x, r_true, plant.applied_effort, state.theta_hat,
-                                out, V)
+        # the true image point and V: filled below for every row at once (fill_truth_columns)
+        data[k] = row_from_step(t, q, q_dot, nan_x, x, r_true, plant.applied_effort, state.theta_hat, out, math.nan)
         if on_step is not None:
             on_step(k, out)
         state = new_state
     table = {c: data[:, j] for j, c in enumerate(cols)}
+    fill_truth_columns(table, cfg.n, cfg.m, ctrl.n_theta, cameras=camera.cameras, model=plant.model,
+                       truth=theta_true, L_d=cfg.adaptation.L_d)
     meta = run_meta(scn, theta_true)
     return RunResult(table=table, metrics=compute_metrics(table, meta), meta=meta)

@@ -37,8 +37,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from dual_space_controller.core.camera_model import camera_from_params
-from dual_space_controller.core.controller import StepOutput, lyapunov
+from dual_space_controller.core.camera_model import StackedCameras, camera_from_params
+from dual_space_controller.core.controller import StepOutput, lyapunov_rows
 from dual_space_controller.core.errors import DscError
 from dual_space_controller.core.kinematics import load_urdf_model, scale_link_lengths
 from dual_space_controller.core.params import resolve_config_path
@@ -95,6 +95,33 @@ def row_from_step(t: float, q: Array, q_dot: Array, x_true: Array, x_meas: Array
             *effort.tolist(), *out.s.tolist(), *theta_hat.tolist(), eps[0], eps[1], V, out.V_hat, out.P_c, out.P_r,
             float(out.phase), float(out.in_image_region), float(not any(eps)), float(out.running),
             float(out.visible), out.image_error, float(out.theta_held), out.damping]
+
+
+def fill_truth_columns(table: dict[str, Array], n: int, m: int, n_theta: int, *,
+                       cameras: StackedCameras | None, model: Any | None, truth: Array, L_d: Array | list[float]
+                       ) -> None:
+    """The columns that need the simulator's truth, from the table's other columns (in place, every row at once).
+
+    ``x_h``, ``x_v`` (the true image points) = h_I(r_x, r_y) of the true ``cameras`` (left as written when
+    None), and ``V`` (28) = 1/2 s^T M(q) s (true M: pinocchio's kinetic energy of ``model``) + P_c + P_r +
+    1/2 (θ_hat - θ_true)^T L_d^-1 (θ_hat - θ_true) (left as written when ``model`` is None). Every source of a
+    run table calls it (the offline loop, a recording), so their rows agree bit for bit; per step it would
+    cost the offline loop a tenth of its time.
+    """
+    rows = table['t'].shape[0]
+    if cameras is not None:
+        x_true = cameras.project_rows(np.column_stack((table['r_x'], table['r_y'])))
+        for i in range(m):
+            sfx = '' if i == 0 else f'_{i + 1}'
+            table[f'x_h{sfx}'], table[f'x_v{sfx}'] = x_true[:, 2 * i].copy(), x_true[:, 2 * i + 1].copy()
+    if model is not None:
+        q = np.column_stack([table[f'q{j + 1}'] for j in range(n)])
+        s = np.column_stack([table[f's{j + 1}'] for j in range(n)])
+        theta_hat = np.column_stack([table[f'theta_hat{j + 1}'] for j in range(n_theta)]).reshape(rows, n_theta)
+        data = model.createData()
+        kinetic = np.array([pin.computeKineticEnergy(model, data, qk, sk) for qk, sk in zip(q, s, strict=True)],
+                           dtype=np.float64).reshape(rows)
+        table['V'] = lyapunov_rows(kinetic, table['P_c'], table['P_r'], theta_hat - truth, L_d)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -171,13 +198,13 @@ def build_table(rec: Recording, mode: str, *, controller_params: Mapping[str, An
     dt_ns = period_ns(dt)
 
     truth = np.full(n_theta, math.nan)
-    model = data = None
+    model = None
     L_d = np.full(n_theta, math.nan)
     if controller_params is not None and plant_params is not None:
         plant = ScaraPlant.from_params(plant_params)
         truth = true_theta(controller_regressor(controller_params), plant)
         L_d = np.asarray(controller_params['adaptation.L_d'], dtype=np.float64)
-        model, data = plant.model, plant.model.createData()
+        model = plant.model
     have_markers = bool(rec.markers)
     cams = camera_from_params(dict(true_camera), '') if true_camera and have_markers else None
     nan_r = np.full(2, math.nan)
@@ -196,18 +223,16 @@ def build_table(rec: Recording, mode: str, *, controller_params: Mapping[str, An
         theta_hat = np.asarray(vec[th_at], dtype=np.float64)
         x_meas = np.asarray(vec[x_at], dtype=np.float64)
         r_true = rec.markers[stamp] if have_markers else nan_r
-        x_true = cams.project(r_true) if cams is not None else x_meas
-        V = math.nan
-        if model is not None:
-            kinetic = pin.computeKineticEnergy(model, data, q, out.s)
-            V = lyapunov(kinetic, out.P_c, out.P_r, theta_hat - truth, L_d)
         t = round(stamp / dt_ns) * dt if mode == 'lockstep' else (stamp - t0) * 1e-9
-        rows.append(row_from_step(t, q, v, x_true, x_meas, r_true, effort, theta_hat, out, V))
+        # x_true is x_meas until fill_truth_columns projects the markers; V is filled there too
+        rows.append(row_from_step(t, q, v, x_meas, x_meas, r_true, effort, theta_hat, out, math.nan))
     if not rows:
         raise RunTableError('no complete control step was recorded (a controller_state with its joint state and '
                             'the next joint state' + (' and the marker' if have_markers else '') + ')')
     arr = np.array(rows, dtype=np.float64)
-    return {c: arr[:, j] for j, c in enumerate(cols)}, truth
+    table = {c: arr[:, j] for j, c in enumerate(cols)}
+    fill_truth_columns(table, n, m, n_theta, cameras=cams, model=model, truth=truth, L_d=L_d)
+    return table, truth
 
 
 def scenario_table(rec: Recording, scn: Scenario, mode: str, progress: Progress | None = None
