@@ -221,8 +221,9 @@ class PsdCamera:
         if t + TIME_EPS < self._next_k / self.frame_rate:
             return
         values, visible = self.measure(r)
-        values.flags.writeable = False
-        visible.flags.writeable = False
+        values.setflags(write=False)     # (setflags: half the cost of .flags.writeable, every frame)
+        if self.m > 1:                   # a single point's visibility arrays are shared and read-only already
+            visible.setflags(write=False)
         self._pending.append(Frame(float(t), values, visible))
         self.frames_captured += 1
         # next due frame: the first k with k / frame_rate > t
