@@ -108,7 +108,8 @@ class EllipseTrajectory:
     omega: float
     phase: float
     k: float
-    _pairs: tuple[tuple[float, float], ...] = field(init=False, repr=False, compare=False, default=())
+    _points: tuple[tuple[tuple[float, float], tuple[float, float]], ...] = field(init=False, repr=False,
+                                                                                  compare=False, default=())
 
     def evaluate(self, tau: float) -> tuple[Array, Array, Array]:
         """Position, velocity and acceleration of the ramped ellipse (h: cos, v: sin, for every point)."""
@@ -120,22 +121,22 @@ class EllipseTrajectory:
         E, dE, ddE = 1.0 - e, self.k * e, -self.k * self.k * e
         w = self.omega
         c, s = math.cos(w * tau + self.phase), math.sin(w * tau + self.phase)
-        # per coordinate: g = A trig, g' and g'' (h: cos, v: sin), on floats (2m values)
+        ww = -w * w
+        # per point: g = A trig, g' and g'' = -ω² g of h (cos) and v (sin), on floats (2m values)
         pos, vel, acc = [], [], []
-        for k, (ck, ak) in enumerate(self._pairs):
-            if k % 2 == 0:
-                g, g1 = ak * c, -ak * w * s
-            else:
-                g, g1 = ak * s, ak * w * c
-            g2 = -w * w * g
-            pos.append(ck + g * E)
-            vel.append(g1 * E + g * dE)
-            acc.append(g2 * E + 2.0 * g1 * dE + g * ddE)
+        for (ch, ah), (cv, av) in self._points:
+            g, g1 = ah * c, -ah * w * s
+            gv, gv1 = av * s, av * w * c
+            g2, gv2 = ww * g, ww * gv
+            pos += (ch + g * E, cv + gv * E)
+            vel += (g1 * E + g * dE, gv1 * E + gv * dE)
+            acc += (g2 * E + 2.0 * g1 * dE + g * ddE, gv2 * E + 2.0 * gv1 * dE + gv * ddE)
         return pos, vel, acc
 
     def __post_init__(self) -> None:
         # (centre, amplitude) per coordinate as floats, once (the step evaluates this every period)
-        object.__setattr__(self, '_pairs', tuple(zip(self.center.tolist(), self.amplitude.tolist(), strict=True)))
+        pairs = tuple(zip(self.center.tolist(), self.amplitude.tolist(), strict=True))
+        object.__setattr__(self, '_points', tuple(zip(pairs[0::2], pairs[1::2], strict=True)))
 
 
 class TrajectoryClock(NamedTuple):
