@@ -123,7 +123,9 @@ class EllipseTrajectory:
         c, s = math.cos(w * tau + self.phase), math.sin(w * tau + self.phase)
         ww = -w * w
         # per point: g = A trig, g' and g'' = -ω² g of h (cos) and v (sin), on floats (2m values)
-        pos, vel, acc = [], [], []
+        pos: list[float] = []
+        vel: list[float] = []
+        acc: list[float] = []
         for (ch, ah), (cv, av) in self._points:
             g, g1 = ah * c, -ah * w * s
             gv, gv1 = av * s, av * w * c
