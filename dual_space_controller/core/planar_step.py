@@ -51,6 +51,7 @@ Array = NDArray[np.float64]
 Compensate = Callable[[float, list[float], Array, float, EncoderHistory], tuple[Array, list[float]]]
 
 _REACHING, _TRANSITION, _TRACKING = Phase.REACHING, Phase.TRANSITION, Phase.TRACKING
+_fromiter, _FLOAT = np.fromiter, np.float64
 
 
 class PlanarAffineStep:
@@ -277,8 +278,9 @@ class PlanarAffineStep:
                 held = True
 
         # -- the output, as DualSpaceController.step builds it: one array, views in the order of the fields
-        flat = np.array((tu0, tu1, tr0, tr1, rx, ry, xd0, xd1, vd0, vd1, xa0, xa1, h0, h1, l0, l1, e0, e1, fh,
-                         s0, s1, qr0, qr1, qa0, qa1, td1, td2, td3, n1, n2, n3, y0, y1, y2, y3, y4, y5))
+        flat = _fromiter((tu0, tu1, tr0, tr1, rx, ry, xd0, xd1, vd0, vd1, xa0, xa1, h0, h1, l0, l1, e0, e1, fh,
+                          s0, s1, qr0, qr1, qa0, qa1, td1, td2, td3, n1, n2, n3, y0, y1, y2, y3, y4, y5),
+                         _FLOAT, 37)   # (np.fromiter: the same float64 array, a quarter cheaper than np.array)
         o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14 = self._fs
         tau_arr = flat[o0]
         clock, t_v = state.clock, state.t_v
