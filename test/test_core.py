@@ -433,6 +433,22 @@ def test_fused_step_equals_the_seams_under_the_singularity_guard(q2, q1, v0, v1,
     _assert_identical(o_a, o_b, s_a, s_b)
 
 
+def test_set_config_rebuilds_the_fused_step_with_the_new_gains():
+    """A run-time gain change (the node's set_config) reaches the fused step: it steps as a fresh controller."""
+    ctrl = _controller()
+    q = _ik(ctrl, np.array([0.43, 0.19]))
+    q_dot, x = np.array([0.2, -0.1]), ctrl.cfg.cameras.project(ctrl.kin.position(q)) + 1e-3
+    st0 = ctrl.initial_state()
+    _, _, before = ctrl.step(st0, 0.0, q, q_dot, x)
+    new = build_config({'gains.k_p': 35.0, 'gains.K_v': [6.0, 2.0], 'adaptation.L_d': [0.2, 0.3, 0.4]})
+    ctrl.set_config(new)
+    assert ctrl.fused_path
+    _, s_a, o_a = ctrl.step(st0, 0.0, q, q_dot, x)
+    _, s_b, o_b = DualSpaceController(new, fused=False).step(st0, 0.0, q, q_dot, x)
+    _assert_identical(o_a, o_b, s_a, s_b)
+    assert not np.array_equal(o_a.tau, before.tau) and not np.array_equal(o_a.theta_dot, before.theta_dot)
+
+
 def test_fused_step_rejects_bad_measurements_as_the_seams_do():
     fused, seams = _PAIRS['line'][0], DualSpaceController(_PAIRS['line'][0].cfg, fused=False)
     st0 = fused.initial_state()
