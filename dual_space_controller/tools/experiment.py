@@ -39,6 +39,7 @@ Exit status 0 on success, 1 on any error, 2 on bad usage.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -76,7 +77,9 @@ from dual_space_controller.tools.harness import (
     stop_all,
     supervise,
 )
+from dual_space_controller.tools.hosts import HOSTS, HostsError, LinkCounters, NetnsHosts
 from dual_space_controller.tools.metrics import compute_metrics
+from dual_space_controller.tools.netem_relay import parse_spec
 from dual_space_controller.tools.progress import Progress
 from dual_space_controller.tools.recording import Recording
 from dual_space_controller.tools.report import write_report
@@ -177,12 +180,14 @@ class ExperimentResult:
     wall_time: float
     interrupted: str | None = None                 #: the signal that stopped the run, if one did
     nodes: dict[str, Any] = field(default_factory=dict)   #: each node's stats file (published counts, loop)
+    hosts: dict[str, Any] = field(default_factory=dict)   #: --hosts netns: what crossed each link (see _link_report)
 
 
 def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, in_process: bool = False,
                    extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
                    priority: int = REALTIME_PRIORITY, log: Any = None, collect: bool = True,
-                   interruption: Interruption | None = None) -> ExperimentResult:
+                   interruption: Interruption | None = None, hosts: NetnsHosts | None = None,
+                   netem: str = '') -> ExperimentResult:
     """Run the three nodes (processes, or in-process) with ``extra`` children; return what was recorded.
 
     ``collect``: an in-process collector records what the nodes publish and the table is built from it (else
@@ -190,7 +195,11 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     process does not run rclpy at all, so in realtime it supervises under SCHED_FIFO above the nodes, where
     nothing can starve it). ``priority``: SCHED_FIFO priority of the node processes in realtime mode (0: normal
     scheduling; not in-process, where it would apply to this process). ``interruption``: SIGINT/SIGTERM of the
-    caller end the run early (the children are stopped; ``interrupted`` says which signal).
+    caller end the run early (the children are stopped; ``interrupted`` says which signal). ``hosts``: the
+    run's network namespaces (:mod:`~dual_space_controller.tools.hosts`, entered by the caller): each node
+    process runs in its host's, the collector in this thread joined to the base namespace; ``netem``: the spec
+    of the relay on the controller's link (``hosts`` made with ``relay=True``); the link counters and the
+    relay's counts are in ``metrics['hosts']``.
     """
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -203,7 +212,12 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     errors: list[str] = []
     statuses: dict[str, int] = {}
     collector: Any = None
+    link: dict[str, Any] = {}
+    before: dict[str, LinkCounters] = {}
+    shm: dict[str, list[str]] = {}
     if in_process:
+        if hosts is not None:
+            raise DscError('--hosts netns runs the nodes as processes: not with --in-process')
         collector, statuses, errors = _run_in_process(scn, mode, duration, run_dir, extra)
     else:
         loop_cpus, other_cpus = cpu_layout() if realtime else ([], [])
@@ -220,12 +234,25 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         children: list[Child] = []
         ctx: Any = None
         executor: Any = None
-        if collect:
-            ctx, executor, collector = _start_collector(mode)
+        relay: Child | None = None
+        joined = contextlib.ExitStack()
+        if collect and hosts is not None:
+            joined.enter_context(hosts.joined('base'))
         try:
             environment = child_env(env)
+            if hosts is not None:
+                say(f'hosts: {hosts.describe()}')
+                before = {h: hosts.counters(h) for h in HOSTS}
+                if hosts.relay:
+                    events = run_dir / 'netem_relay.events'
+                    events.unlink(missing_ok=True)
+                    relay = start_child(ChildSpec('netem_relay', hosts.relay_argv(netem, events)), run_dir,
+                                        environment)
+                    _wait_relay(relay, run_dir)
+            if collect:
+                ctx, executor, collector = _start_collector(mode)
             for spec in specs:
-                children.append(start_child(spec, run_dir, environment))
+                children.append(start_child(spec, run_dir, environment, hosts))
             between = None if executor is None else (lambda: _spin_for(executor, 0.05))
             # realtime and not collecting: supervise above the nodes, off their CPU (this thread only sleeps and
             # waits); both undone after the run
@@ -234,6 +261,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 errors += supervise(children, children[-1], limit, interruption, between=between)
                 if executor is not None:
                     _drain(executor, collector.rec)
+                shm = {c.name: _shared_memory_maps(c.proc.pid) for c in children if c.proc.poll() is None}
                 statuses = stop_all(children)       # the nodes, then the recorders: before dropping priority
             for c in children:
                 if c.signals[1:]:
@@ -244,6 +272,14 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                     statuses[c.name] = c.stop()
             if executor is not None:
                 _stop_collector(ctx, executor, collector)
+            joined.close()
+            if relay is not None:
+                rc = relay.stop()
+                if rc != 0:
+                    errors.append(f'netem_relay exited with status {rc} (see {run_dir / "netem_relay.log"})')
+            if hosts is not None:
+                link = _link_report(hosts, before, run_dir / 'netem_relay.events' if relay else None, netem)
+                link['shared_memory'] = shm
     wall = time.monotonic() - t_start
     interrupted = interruption.signal if interruption is not None else None
     for name, rc in statuses.items():
@@ -270,10 +306,56 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         metrics['steps_per_second'] = metrics['steps'] / wall
         if 'scara_plant' in nodes:
             metrics['plant_loop'] = nodes['scara_plant']
+        if link:
+            metrics['hosts'] = link
     for text in errors:
         say(f'error: {text}')
     return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall, interrupted,
-                            nodes)
+                            nodes, link)
+
+
+def _shared_memory_maps(pid: int) -> list[str]:
+    """The Fast DDS shared-memory segments (``/dev/shm/fast*``) process ``pid`` has mapped (none across hosts)."""
+    try:
+        lines = Path(f'/proc/{pid}/maps').read_text().splitlines()
+    except OSError:
+        return []
+    return sorted({x.split()[-1] for x in lines if '/dev/shm/fast' in x})
+
+
+def _wait_relay(relay: Child, run_dir: Path, timeout: float = 20.0) -> None:
+    """Wait until the relay forwards (its first line in its log); HostsError if it died or did not start."""
+    end = time.monotonic() + timeout
+    log = run_dir / 'netem_relay.log'
+    while time.monotonic() < end:
+        if relay.proc.poll() is not None:
+            raise HostsError(f'the netem relay exited with status {relay.proc.returncode}: '
+                             f'{log.read_text(errors="replace").strip()}')
+        if log.is_file() and 'netem_relay: ' in log.read_text(errors='replace'):
+            return
+        time.sleep(0.05)
+    raise HostsError(f'the netem relay did not start within {timeout:g} s (see {log})')
+
+
+def _link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: Path | None,
+                 netem: str) -> dict[str, Any]:
+    """Packets through each host's veth during the run and, with a relay, its counts and partitions."""
+    out: dict[str, Any] = {'namespaces': {h: hosts.ns(h) for h in HOSTS}, 'links': {}}
+    for h in HOSTS:
+        try:
+            now = hosts.counters(h)
+        except HostsError:
+            continue
+        b = before[h]
+        out['links'][h] = {'rx_packets': now.rx_packets - b.rx_packets, 'tx_packets': now.tx_packets - b.tx_packets,
+                           'rx_bytes': now.rx_bytes - b.rx_bytes, 'tx_bytes': now.tx_bytes - b.tx_bytes}
+    if events is not None:
+        out['netem'] = netem
+        lines = [json.loads(x) for x in events.read_text().splitlines() if x.strip()] if events.is_file() else []
+        out['partitions'] = [[e['start_ns'], e['end_ns']] for e in lines if e.get('event') == 'partition']
+        counts = [e['counts'] for e in lines if e.get('event') == 'counts']
+        out['relay'] = counts[-1] if counts else None
+    return out
 
 
 def _start_collector(mode: str) -> tuple[Any, Any, Any]:
@@ -412,6 +494,12 @@ def build_parser() -> argparse.ArgumentParser:
                          'bags/<scenario>-<mode>-<timestamp>); the report is computed from the bag')
     ap.add_argument('--no-record', action='store_true',
                     help='do not record (the report then comes from the in-process collector)')
+    ap.add_argument('--hosts', choices=('local', 'netns'), default='local',
+                    help='netns: the robot side (plant, camera), the controller and the recorder/collector each in '
+                         'a network namespace of the run, DDS over veth links on a private subnet (needs root)')
+    ap.add_argument('--netem', default='', metavar='SPEC',
+                    help='with --hosts netns: a link fault on the controller\'s link, netem\'s words: "delay 2ms '
+                         '0.5ms loss 1%%", "partition 0.5s at 4s" (a user-space relay: see README)')
     ap.add_argument('--accept-incomplete', action='store_true',
                     help='exit 0 even when the bag lacks messages the nodes published (the report says so)')
     return ap
@@ -449,6 +537,19 @@ def main(argv: list[str] | None = None) -> int:
     except (DscError, ValueError, OSError) as e:
         print(f'experiment: error: {e}', file=sys.stderr)
         return 1
+    if args.netem:
+        try:
+            parse_spec(args.netem)
+        except ValueError as e:
+            print(f'experiment: error: --netem: {e}', file=sys.stderr)
+            return 1
+        if args.hosts != 'netns':
+            print('experiment: error: --netem needs --hosts netns (the fault is on the controller\'s link)',
+                  file=sys.stderr)
+            return 1
+    if args.hosts == 'netns' and args.in_process:
+        print('experiment: error: --hosts netns runs the nodes as processes: not with --in-process', file=sys.stderr)
+        return 1
     duration = float(scn.experiment['duration'])
     out = Path(args.out) if args.out else Path('out') / f'{scn.name}-{args.mode}'
     record = not args.no_record and not args.in_process
@@ -466,9 +567,13 @@ def main(argv: list[str] | None = None) -> int:
         extra.append(recorder_spec(bag))
     with Interruption() as interruption:
         try:
-            res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
-                                 priority=args.priority, extra=extra, collect=not record,
-                                 interruption=interruption)
+            with NetnsHosts(relay=bool(args.netem)) if args.hosts == 'netns' else contextlib.nullcontext() as hosts:
+                res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
+                                     priority=args.priority, extra=extra, collect=not record,
+                                     interruption=interruption, hosts=hosts, netem=args.netem)
+        except HostsError as e:
+            print(f'experiment: error: --hosts netns: {e}', file=sys.stderr)
+            return 1
         except (DscError, ValueError, OSError) as e:
             print(f'experiment: error: {e}', file=sys.stderr)
             return 1
@@ -497,11 +602,21 @@ def main(argv: list[str] | None = None) -> int:
         rt_info = (f", state-to-command latency median {_ms(rt.get('latency_median_ms'))}, p99 "
                    f"{_ms(rt.get('latency_p99_ms'))}, missed periods {_share(rt.get('missed_share'))}, commands "
                    f"missing at a deadline {_share(rt.get('missing_command_share'))}")
+    link = m.get('hosts')
+    if link:
+        c = link['links'].get('ctrl', {})
+        rt_info += (f", across hosts: the controller's veth {c.get('rx_packets', 0)} packets in, "
+                    f"{c.get('tx_packets', 0)} out")
+        if link.get('relay'):
+            drops = sum(d['dropped_loss'] + d['dropped_partition'] for d in link['relay'].values())
+            fwd = sum(d['forwarded'] for d in link['relay'].values())
+            rt_info += f", relay ({link['netem']}) forwarded {fwd} frames, dropped {drops}"
     rec_info = ''
     complete = m.get('recording')
     if complete is not None:
         rec_info = ', ' + complete['summary']
-    print(f"experiment: {scn.name} ({args.mode}{', in-process' if args.in_process else ''}): t_v = {m['t_v']} s, "
+    where = (', in-process' if args.in_process else '') + (', hosts netns' if args.hosts == 'netns' else '')
+    print(f"experiment: {scn.name} ({args.mode}{where}): t_v = {m['t_v']} s, "
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
           f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){rt_info}"
           f"{rec_info} -> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
@@ -546,6 +661,8 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     if 'scara_plant' in res.nodes:
         metrics['plant_loop'] = res.nodes['scara_plant']
     metrics['nodes'] = res.nodes
+    if res.hosts:
+        metrics['hosts'] = res.hosts
     metrics['bag'] = str(bag)
     if res.table is not None and res.metrics is not None:
         metrics['messages_collected'] = res.metrics.get('messages')

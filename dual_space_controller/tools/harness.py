@@ -33,6 +33,8 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
+from dual_space_controller.tools.hosts import NetnsHosts, host_of
+
 #: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
 STOP_TIMEOUT = 5.0
 #: Environment variable of the runner's pid (see :func:`dual_space_controller.ros.process.run_node`).
@@ -101,12 +103,20 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str]) -> Child:
-    """Start one child (own session) with stdout and stderr into ``run_dir/<name>.log``."""
+def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str], hosts: NetnsHosts | None = None) -> Child:
+    """Start one child (own session) with stdout and stderr into ``run_dir/<name>.log``.
+
+    ``hosts``: the run's network namespaces; the child runs inside its host's (``ip netns exec``, which execs
+    the child: the pid is the child's own) with that namespace's DDS environment (:meth:`NetnsHosts.env`).
+    """
     log = open(run_dir / f'{spec.name}.log', 'wb')
     environment = dict(env)
     environment[PARENT_PID_ENV] = str(os.getpid())
-    proc = subprocess.Popen(spec.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+    argv = spec.argv
+    if hosts is not None:
+        host = host_of(spec.name)
+        argv, environment = hosts.argv(host, argv), hosts.env(environment)
+    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             env=environment, start_new_session=True)
     # the child is still starting Python: its middleware threads, made later, inherit these
     if spec.nice is not None:
