@@ -77,7 +77,7 @@ from dual_space_controller.tools.harness import (
     stop_all,
     supervise,
 )
-from dual_space_controller.tools.hosts import HOSTS, HostsError, LinkCounters, NetnsHosts
+from dual_space_controller.tools.hosts import HEARTBEAT_PERIOD, HOSTS, HostsError, LinkCounters, NetnsHosts
 from dual_space_controller.tools.metrics import compute_metrics
 from dual_space_controller.tools.netem_relay import parse_spec
 from dual_space_controller.tools.progress import Progress
@@ -500,6 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--netem', default='', metavar='SPEC',
                     help='with --hosts netns: a link fault on the controller\'s link, netem\'s words: "delay 2ms '
                          '0.5ms loss 1%%", "partition 0.5s at 4s" (a user-space relay: see README)')
+    ap.add_argument('--dds-heartbeat', type=float, default=HEARTBEAT_PERIOD, metavar='S',
+                    help='with --hosts netns: heartbeat period of the reliable writers (default '
+                         f'{HEARTBEAT_PERIOD:g} s; 0: Fast DDS\'s default, 3 s: see README)')
     ap.add_argument('--accept-incomplete', action='store_true',
                     help='exit 0 even when the bag lacks messages the nodes published (the report says so)')
     return ap
@@ -567,7 +570,8 @@ def main(argv: list[str] | None = None) -> int:
         extra.append(recorder_spec(bag))
     with Interruption() as interruption:
         try:
-            with NetnsHosts(relay=bool(args.netem)) if args.hosts == 'netns' else contextlib.nullcontext() as hosts:
+            with (NetnsHosts(relay=bool(args.netem), heartbeat=args.dds_heartbeat) if args.hosts == 'netns'
+                  else contextlib.nullcontext()) as hosts:
                 res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
                                      priority=args.priority, extra=extra, collect=not record,
                                      interruption=interruption, hosts=hosts, netem=args.netem)

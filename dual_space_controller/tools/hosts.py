@@ -35,6 +35,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -61,6 +62,37 @@ RELAY_HOST_SIDE, RELAY_BRIDGE_SIDE, RELAY_BRIDGE_PORT = 'p-ctrl', 'rly0', 'rly1'
 _PREFIX = 'dsc'
 _NAME = re.compile(rf'^{_PREFIX}(\d+)-(lan|robot|ctrl|base)$')
 _CLONE_NEWNET = 0x40000000
+#: Heartbeat period (s) of the reliable writers across hosts (see :func:`fastdds_profile`; 0: Fast DDS's 3 s).
+HEARTBEAT_PERIOD = 0.01
+
+
+def fastdds_profile(heartbeat: float) -> str:
+    """The Fast DDS XML profile of the processes across hosts: reliable writers' heartbeat every ``heartbeat`` s.
+
+    Why: a reliable reader delivers in order, so one lost sample holds back every later one until the writer's
+    next heartbeat brings the repair; Fast DDS's default heartbeat period is 3 s. Measured here with 1 % loss
+    on the controller's link (``experiment --mode realtime --hosts netns --netem "delay 2ms 0.5ms loss 1%"
+    --dds-heartbeat 0``): the controller stepped 17 times in 6 s. With a 10 ms heartbeat and immediate NACK
+    and repair, a loss costs about a heartbeat plus a round trip. Only timing fields: transports, QoS and
+    everything else stay as rmw_fastrtps sets them.
+    """
+    ns = round(heartbeat * 1e9)
+    sec, nsec = divmod(ns, 1_000_000_000)
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_writer profile_name="dsc_across_hosts_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>{sec}</sec><nanosec>{nsec}</nanosec></heartbeatPeriod>
+      <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
+    </times>
+  </data_writer>
+  <data_reader profile_name="dsc_across_hosts_reader" is_default_profile="true">
+    <times>
+      <heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay>
+    </times>
+  </data_reader>
+</profiles>
+"""
 
 
 class HostsError(DscError):
@@ -161,11 +193,13 @@ class NetnsHosts:
     ``relay``: the controller's port goes through a relay (the caller starts it: :meth:`relay_argv`).
     """
 
-    def __init__(self, *, relay: bool = False) -> None:
+    def __init__(self, *, relay: bool = False, heartbeat: float = HEARTBEAT_PERIOD) -> None:
         self.relay = relay
+        self.heartbeat = heartbeat
         self.prefix = f'{_PREFIX}{os.getpid()}'
         self.made: list[str] = []
         self.stale: list[str] = []
+        self.profile: Path | None = None
         self._old_term: Any = None
 
     def ns(self, host: str) -> str:
@@ -183,6 +217,11 @@ class NetnsHosts:
             for name in [n for n in namespaces() if n.startswith(self.prefix + '-')]:
                 _ip('netns', 'delete', name, check=False)      # this pid's own, left by an earlier failure
             self._make()
+            if self.heartbeat > 0:
+                fd, name = tempfile.mkstemp(prefix=f'{self.prefix}-fastdds-', suffix='.xml')
+                with os.fdopen(fd, 'w') as f:
+                    f.write(fastdds_profile(self.heartbeat))
+                self.profile = Path(name)
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -221,6 +260,9 @@ class NetnsHosts:
         for name in reversed(self.made):
             _ip('netns', 'delete', name, check=False)
         self.made = []
+        if self.profile is not None:
+            self.profile.unlink(missing_ok=True)
+            self.profile = None
         if self._old_term is not None:
             signal.signal(signal.SIGTERM, self._old_term)
             self._old_term = None
@@ -238,6 +280,8 @@ class NetnsHosts:
         env.pop('ROS_STATIC_PEERS', None)
         env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
         env.pop('FASTDDS_DEFAULT_PROFILES_FILE', None)
+        if self.profile is not None:
+            env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(self.profile)
         return env
 
     def relay_argv(self, spec: str, events: Path, seed: int = 0) -> list[str]:
