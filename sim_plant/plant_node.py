@@ -490,9 +490,11 @@ class PlantNode(Node):
         self._rt_k = 0
         self.started = True
         self.supervisor.start(self._t0)
-        run_loop(executor, self._loop_nodes(executor), idle=self._idle,
-                 margin_ns=round(float(self.values['realtime.wake_margin']) * 1e9))
-        self._report_stats()
+        try:
+            run_loop(executor, self._loop_nodes(executor), idle=self._idle,
+                     margin_ns=round(float(self.values['realtime.wake_margin']) * 1e9))
+        finally:              # also when stopped by SIGINT (a run without duration): the stats of what ran
+            self._report_stats()
         return 0
 
     def on_deadline(self, now: int) -> None:

@@ -60,6 +60,7 @@ from dual_space_controller.tools.graph import (
     COLLECT_REALTIME,
     REALTIME_PRIORITY,
     RECORDER_NICE,
+    RELAY_PRIORITY,
     cpu_layout,
     node_params,
     node_specs,
@@ -77,7 +78,15 @@ from dual_space_controller.tools.harness import (
     stop_all,
     supervise,
 )
-from dual_space_controller.tools.hosts import HEARTBEAT_PERIOD, HOSTS, HostsError, LinkCounters, NetnsHosts
+from dual_space_controller.tools.hosts import (
+    HEARTBEAT_PERIOD,
+    HOSTS,
+    HostsError,
+    LinkCounters,
+    NetnsHosts,
+    shared_memory_maps,
+    wait_relay,
+)
 from dual_space_controller.tools.metrics import compute_metrics
 from dual_space_controller.tools.netem_relay import parse_spec
 from dual_space_controller.tools.progress import Progress
@@ -246,9 +255,10 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 if hosts.relay:
                     events = run_dir / 'netem_relay.events'
                     events.unlink(missing_ok=True)
-                    relay = start_child(ChildSpec('netem_relay', hosts.relay_argv(netem, events)), run_dir,
-                                        environment)
-                    _wait_relay(relay, run_dir)
+                    relay = start_child(ChildSpec('netem_relay', hosts.relay_argv(
+                        netem, events, priority=RELAY_PRIORITY if realtime and priority else 0), cpus=other_cpus),
+                        run_dir, environment)
+                    wait_relay(relay.proc, run_dir / 'netem_relay.log')
             if collect:
                 ctx, executor, collector = _start_collector(mode)
             for spec in specs:
@@ -261,7 +271,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 errors += supervise(children, children[-1], limit, interruption, between=between)
                 if executor is not None:
                     _drain(executor, collector.rec)
-                shm = {c.name: _shared_memory_maps(c.proc.pid) for c in children if c.proc.poll() is None}
+                shm = {c.name: shared_memory_maps(c.proc.pid) for c in children if c.proc.poll() is None}
                 statuses = stop_all(children)       # the nodes, then the recorders: before dropping priority
             for c in children:
                 if c.signals[1:]:
@@ -312,29 +322,6 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         say(f'error: {text}')
     return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall, interrupted,
                             nodes, link)
-
-
-def _shared_memory_maps(pid: int) -> list[str]:
-    """The Fast DDS shared-memory segments (``/dev/shm/fast*``) process ``pid`` has mapped (none across hosts)."""
-    try:
-        lines = Path(f'/proc/{pid}/maps').read_text().splitlines()
-    except OSError:
-        return []
-    return sorted({x.split()[-1] for x in lines if '/dev/shm/fast' in x})
-
-
-def _wait_relay(relay: Child, run_dir: Path, timeout: float = 20.0) -> None:
-    """Wait until the relay forwards (its first line in its log); HostsError if it died or did not start."""
-    end = time.monotonic() + timeout
-    log = run_dir / 'netem_relay.log'
-    while time.monotonic() < end:
-        if relay.proc.poll() is not None:
-            raise HostsError(f'the netem relay exited with status {relay.proc.returncode}: '
-                             f'{log.read_text(errors="replace").strip()}')
-        if log.is_file() and 'netem_relay: ' in log.read_text(errors='replace'):
-            return
-        time.sleep(0.05)
-    raise HostsError(f'the netem relay did not start within {timeout:g} s (see {log})')
 
 
 def _link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: Path | None,

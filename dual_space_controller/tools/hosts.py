@@ -37,6 +37,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,6 +178,28 @@ def _setns(path: str | int) -> None:
             os.close(fd)
 
 
+def shared_memory_maps(pid: int) -> list[str]:
+    """The Fast DDS shared-memory segments (``/dev/shm/fast*``) process ``pid`` has mapped (none across hosts)."""
+    try:
+        lines = Path(f'/proc/{pid}/maps').read_text().splitlines()
+    except OSError:
+        return []
+    return sorted({x.split()[-1] for x in lines if '/dev/shm/fast' in x})
+
+
+def wait_relay(proc: subprocess.Popen[bytes], log: Path, timeout: float = 20.0) -> None:
+    """Wait until the relay process forwards (its first line in ``log``); HostsError if it died or hung."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            text = log.read_text(errors='replace').strip() if log.is_file() else ''
+            raise HostsError(f'the netem relay exited with status {proc.returncode}: {text}')
+        if log.is_file() and 'netem_relay: ' in log.read_text(errors='replace'):
+            return
+        time.sleep(0.05)
+    raise HostsError(f'the netem relay did not start within {timeout:g} s (see {log})')
+
+
 @dataclass(frozen=True)
 class LinkCounters:
     """Packets and bytes through one host's veth (``ip -s link``)."""
@@ -284,11 +307,15 @@ class NetnsHosts:
             env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(self.profile)
         return env
 
-    def relay_argv(self, spec: str, events: Path, seed: int = 0) -> list[str]:
-        """The relay process (in the lan namespace) between the controller's port and the bridge."""
+    def relay_argv(self, spec: str, events: Path, seed: int = 0, priority: int = 0) -> list[str]:
+        """The relay process (in the lan namespace) between the controller's port and the bridge.
+
+        ``priority``: its SCHED_FIFO priority in a realtime run (above the nodes': it stands for the wire and
+        the kernel, which no node waits for; it blocks in ``select`` between frames).
+        """
         return self.argv('lan', [sys.executable, '-m', 'dual_space_controller.tools.netem_relay',
                                  '--a', RELAY_HOST_SIDE, '--b', RELAY_BRIDGE_SIDE, '--spec', spec,
-                                 '--events', str(events), '--seed', str(seed)])
+                                 '--events', str(events), '--seed', str(seed), '--priority', str(priority)])
 
     @contextlib.contextmanager
     def joined(self, host: str = 'base') -> Iterator[None]:

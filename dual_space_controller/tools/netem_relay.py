@@ -254,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--spec', required=True, help='netem words: delay D [J], loss P%%, partition D [at T]')
     ap.add_argument('--events', default=None, help='append events (JSON lines) here')
     ap.add_argument('--seed', type=int, default=0, help='seed of the loss and jitter draws')
+    ap.add_argument('--priority', type=int, default=0,
+                    help='SCHED_FIFO priority (0: normal): the relay is the wire, it must not wait for the CPU')
     args = ap.parse_args(argv)
     try:
         spec = parse_spec(args.spec)
@@ -265,6 +267,12 @@ def main(argv: list[str] | None = None) -> int:
         from dual_space_controller.ros.realtime import die_with_parent
         if not die_with_parent(int(parent)):
             return 1
+    if args.priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(args.priority, 98)))
+        except OSError as e:
+            print(f'netem_relay: warning: SCHED_FIFO {args.priority} refused ({e}): normal scheduling',
+                  file=sys.stderr, flush=True)
     events = open(Path(args.events), 'a') if args.events else None
     try:
         relay = Relay(args.a, args.b, spec, events, args.seed)

@@ -19,6 +19,7 @@ import numpy as np
 from dual_space_controller.core.state_vector import StateLayout
 from dual_space_controller.ros import polling, realtime
 from dual_space_controller.tools import graph, harness
+from dual_space_controller.tools import hosts as hosts_mod
 from dual_space_controller.tools.faults.base import ROGUE_FRAME, TRACKING_SHARE, CaseResult, _fault_file, _torque_text
 from dual_space_controller.tools.scenario import load_scenario
 
@@ -43,7 +44,7 @@ class Graph:
     """
 
     def __init__(self, scenario: str, run_dir: Path, nodes: Mapping[str, Mapping[str, Any]] | None = None,
-                 duration: float = 120.0) -> None:
+                 duration: float = 120.0, *, netem: str | None = None) -> None:
         self.run_dir = run_dir
         files = [_fault_file(run_dir, nodes)] if nodes else []
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -53,6 +54,13 @@ class Graph:
         self.finished: list[tuple[str, int]] = []      # (log name, exit status) of processes stopped or killed
         self.status: dict[str, list[tuple[float, int, str, dict[str, str]]]] = {}
         self._restarts: dict[str, int] = {}
+        #: ``netem``: the graph across hosts (tools/hosts.py), the controller's link through the relay with this
+        #: spec; this process's collector and monitor in the base namespace
+        self.netem = netem
+        self.hosts: hosts_mod.NetnsHosts | None = None
+        self.relay: harness.Child | None = None
+        self._joined: Any = None
+        self.shm: dict[str, list[str]] = {}     #: Fast DDS shared-memory segments each node mapped (at stop)
 
     # -- lifetime -------------------------------------------------------------------------------------------
     def __enter__(self) -> Graph:
@@ -67,6 +75,21 @@ class Graph:
         from dual_space_controller.tools import experiment as ex
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self._rec: Any = None
+        if self.netem is not None:
+            self.hosts = hosts_mod.NetnsHosts(relay=True)
+            self.hosts.__enter__()
+            try:
+                self._joined = self.hosts.joined('base')
+                self._joined.__enter__()
+                relay_argv = self.hosts.relay_argv(self.netem, self.run_dir / 'netem_relay.events',
+                                                   priority=graph.RELAY_PRIORITY)
+                self.relay = harness.start_child(harness.ChildSpec('netem_relay', relay_argv,
+                                                                   cpus=graph.cpu_layout()[1]),
+                                                 self.run_dir, harness.child_env())
+                hosts_mod.wait_relay(self.relay.proc, self.run_dir / 'netem_relay.log')
+            except BaseException:
+                self._leave_hosts()
+                raise
         self._decoded = {'js': 0, 'mk': 0, 'st': 0}
         self.js: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
         self.markers: dict[int, np.ndarray] = {}
@@ -105,7 +128,7 @@ class Graph:
                                                                 max_wall_time=self.duration + 60.0)}
             self.specs['scara_plant'].argv += ['-p', f'stats_file:={stats}']
             for name in ('controller', 'psd_camera', 'scara_plant'):   # the plant last: it starts the loop
-                self.children[name] = harness.start_child(self.specs[name], self.run_dir, self.env)
+                self.children[name] = harness.start_child(self.specs[name], self.run_dir, self.env, self.hosts)
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -130,6 +153,32 @@ class Graph:
         if pinned is not None:
             pinned.__exit__(None, None, None)
             self._pinned = None
+        self._leave_hosts()
+
+    def _leave_hosts(self) -> None:
+        """Back to this process's namespace, the relay stopped, the namespaces deleted (across hosts only)."""
+        if self._joined is not None:
+            self._joined.__exit__(None, None, None)
+            self._joined = None
+        if self.relay is not None:
+            self.finished.append((self.relay.name, self.relay.stop()))
+            self.relay = None
+        if self.hosts is not None:
+            self.hosts.__exit__(None, None, None)
+            self.hosts = None
+
+    def relay_events(self) -> list[dict[str, Any]]:
+        """The relay's events so far (start, partitions, its final counts; see tools/netem_relay.py)."""
+        path = self.run_dir / 'netem_relay.events'
+        if not path.is_file():
+            return []
+        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+    def partition(self) -> None:
+        """Start a partition of the controller's link now (SIGUSR1 to the relay: ``partition D`` of its spec)."""
+        if self.relay is None:
+            raise RuntimeError('partition(): this graph has no relay (Graph(..., netem=...))')
+        self.relay.proc.send_signal(signal.SIGUSR1)
 
     # -- serving and decoding -------------------------------------------------------------------------------
     def spin(self, seconds: float) -> None:
@@ -258,19 +307,26 @@ class Graph:
         k = self._restarts[name] = self._restarts.get(name, 0) + 1
         spec = dataclasses.replace(self.specs[name], name=f'{name}-restart{k}')
         t = time.time_ns()
-        self.children[name] = harness.start_child(spec, self.run_dir, self.env)
+        self.children[name] = harness.start_child(spec, self.run_dir, self.env, self.hosts)
         return t
 
     def stop(self) -> dict[str, int]:
         """Stop every node still running (plant first); their exit statuses by log name."""
         out: dict[str, int] = {}
         self.t_stop = time.time_ns()
+        self.shm = {c.name: hosts_mod.shared_memory_maps(c.proc.pid) for c in self.children.values()
+                    if c.proc.poll() is None}
         for name in ('scara_plant', 'psd_camera', 'controller'):
             child = self.children.pop(name, None)
             if child is not None:
                 rc = child.stop()
                 self.finished.append((child.name, rc))
                 out[child.name] = rc
+        if self.relay is not None:         # after the nodes (their last messages cross it); its counts are written
+            rc = self.relay.stop()
+            self.finished.append((self.relay.name, rc))
+            out[self.relay.name] = rc
+            self.relay = None
         self.spin(0.2)
         self._decode()
         self.save(self.run_dir / 'trace.npz')

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from dual_space_controller.tools.faults.base import CaseResult, FaultCase
 from dual_space_controller.tools.faults.intruders import rogue_main, rogue_publisher, stranger_main, stranger_publisher
+from dual_space_controller.tools.faults.links import link_delay_loss, link_partition
 from dual_space_controller.tools.faults.lockstep import (
     camera_dropout_long,
     camera_dropout_short,
@@ -45,6 +46,8 @@ CASES: list[FaultCase] = [
     _case('controller killed and restarted', controller_kill_restart),
     _case('rogue publisher', rogue_publisher),
     _case('a second publisher of commands', stranger_publisher),
+    _case('controller link: delay, jitter, 1 % loss', link_delay_loss),
+    _case('controller link cut for 0.5 s', link_partition),
     _case('bad parameter files', parameter_files),
 ]
 CASE_BY_NAME = {c.name: c for c in CASES}
