@@ -15,6 +15,7 @@ reason), which the rogue flood can only bound where the realtime inputs are kept
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -35,7 +36,7 @@ from dual_space_controller.ros import diagnostics as ros_diagnostics
 from dual_space_controller.ros import messages as ros_messages
 from dual_space_controller.ros import process as ros_process
 from dual_space_controller.ros import topics as ros_topics
-from dual_space_controller.tools import faults
+from dual_space_controller.tools import faults, hosts
 from dual_space_controller.tools.scenario import scenario_files
 
 pytestmark = pytest.mark.ros
@@ -118,6 +119,31 @@ def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ro
     log = (max(tmp_path.glob('controller_kill_restart*')) / 'scara_plant.log').read_text()   # the last attempt
     assert 'watchdog: no valid command' in log and 'watchdog: cleared after' in log
     assert 'zero torque' in res.figures['recovery time']
+
+
+_NETNS = hosts.netns_unavailable()
+needs_netns = pytest.mark.skipif(_NETNS is not None, reason=f'network namespaces not permitted here: {_NETNS}')
+
+
+@needs_netns
+@pytest.mark.slow
+def test_delay_jitter_and_loss_on_the_controllers_link(ros_domain, no_leftover_processes, tmp_path):
+    """Injected: across hosts (network namespaces), delay 2 ms +-0.5 ms and 1 % loss on the controller's link.
+    Holds: reaches, sees, tracks (below 5 mV throughout, 1.3 mV over the last second); watchdog trips cleared
+    within 0.5 s; the relay dropped 1 % (+-0.3 %); latency >= 3 ms; no shared memory mapped."""
+    _run('link_delay_loss', tmp_path, REALTIME_ATTEMPTS)
+    assert not [n for n in hosts.namespaces() if n.startswith(f'dsc{os.getpid()}-')]
+
+
+@needs_netns
+@pytest.mark.slow
+def test_a_half_second_partition_of_the_controllers_link(ros_domain, no_leftover_processes, tmp_path):
+    """Injected: across hosts, the controller's link cut for 0.5 s while tracking.
+    Holds: zero torque within watchdog.timeout + 20 ms, kept while cut; trip and recovery logged; commands and
+    tracking (below 1.3 mV) again within 8 s of the link's return."""
+    res = _run('link_partition', tmp_path, REALTIME_ATTEMPTS)
+    assert 'zero torque' in res.figures['recovery time']
+    assert not [n for n in hosts.namespaces() if n.startswith(f'dsc{os.getpid()}-')]
 
 
 @pytest.mark.slow
