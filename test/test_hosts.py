@@ -234,3 +234,47 @@ def test_a_failing_run_across_hosts_still_removes_its_namespaces(ros_domain, tmp
     assert rc == 1 and time.monotonic() - t0 < 120
     assert 'k_p' in capsys.readouterr().err
     assert _ours() == []
+
+
+def _dds_threads() -> list[str]:
+    return sorted(Path(f'/proc/self/task/{t}/comm').read_text().strip() for t in os.listdir('/proc/self/task'))
+
+
+def _participant(seconds: float, netns: str | None = None) -> tuple[list[str], list[str]]:
+    """An rclpy context and node for ``seconds`` here; the Fast DDS threads it had and this process's UDP sockets."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('hosts_probe', context=ctx)
+    try:
+        time.sleep(seconds)
+        ss = subprocess.run(['ip', 'netns', 'exec', netns, 'ss', '-uapn'] if netns else ['ss', '-uapn'],
+                            capture_output=True, text=True, check=True).stdout
+        mine = [line.split()[3] for line in ss.splitlines() if f'pid={os.getpid()},' in line]
+        return [t for t in _dds_threads() if t.startswith('dds.')], mine
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+@needs_netns
+def test_the_runners_participant_in_a_namespace_after_one_outside_uses_the_link(ros_domain):
+    """Fast DDS caches the interfaces per process: joined() refreshes them both ways (see refresh_dds_interfaces).
+
+    Without it a participant made in the namespace after one outside sent nothing on the veth (measured: 0 packets).
+    """
+    _participant(0.2)                                       # one outside first (loopback, as every other test)
+    with hosts.NetnsHosts() as h:
+        before = h.counters('base')
+        with h.joined('base'):
+            threads, sockets = _participant(1.0, h.ns('base'))
+        after = h.counters('base')
+        assert any(x.startswith(f'{hosts.HOSTS["base"][0]}:') for x in sockets), sockets  # on its own address
+        assert after.tx_packets > before.tx_packets         # discovery went out on the veth
+        assert not [t for t in threads if t.startswith('dds.shm.') and t != 'dds.shm.wdog'], threads  # UDPv4 only
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST' and 'FASTDDS_BUILTIN_TRANSPORTS' not in os.environ
+    _, outside = _participant(0.2)                          # and outside again: the root namespace's interfaces
+    assert not any(x.startswith('10.231.') for x in outside), outside
+    assert any(not x.startswith(('0.0.0.0:', '*:')) for x in outside), outside   # bound to an address of its own

@@ -200,6 +200,47 @@ def wait_relay(proc: subprocess.Popen[bytes], log: Path, timeout: float = 20.0) 
     raise HostsError(f'the netem relay did not start within {timeout:g} s (see {log})')
 
 
+#: Fast DDS 2.14's ``eprosima::SystemInfo::update_interfaces()`` (exported; see :func:`refresh_dds_interfaces`).
+_UPDATE_INTERFACES = '_ZN8eprosima10SystemInfo17update_interfacesEv'
+
+
+def _fastdds_library() -> str | None:
+    """The path of the Fast DDS library this process has loaded (None: not loaded yet)."""
+    try:
+        maps = Path('/proc/self/maps').read_text().splitlines()
+    except OSError:
+        return None
+    paths = {x.split()[-1] for x in maps if '/libfastrtps.so' in x or '/libfastdds.so' in x}
+    return min(paths) if paths else None
+
+
+def refresh_dds_interfaces() -> None:
+    """Make Fast DDS in this process see the network interfaces of the calling thread's namespace now.
+
+    Fast DDS caches the interface list process-wide at its first participant (``SystemInfo``): a participant
+    made later inside a namespace would bind its sockets to the addresses of the namespace the process started
+    in and never send on the namespace's veth (measured: 0 packets out). This asks Fast DDS to read them again;
+    nothing to do while the library is not loaded (the first participant reads them itself). HostsError when the
+    library is loaded but has no such function and a participant already ran here.
+    """
+    path = _fastdds_library()
+    if path is None:
+        return
+    try:
+        fn = getattr(ctypes.CDLL(path), _UPDATE_INTERFACES)
+    except (OSError, AttributeError):
+        fn = None
+    if fn is not None:
+        fn.restype = ctypes.c_bool
+        fn()
+        return
+    threads = [Path(f'/proc/self/task/{t}/comm').read_text().strip() for t in os.listdir('/proc/self/task')]
+    if any(t.startswith('dds.') for t in threads):
+        raise HostsError(f'{path} has no SystemInfo::update_interfaces and this process already ran Fast DDS '
+                         'outside the namespaces: its cached interfaces would keep the collector off the link; '
+                         'run across hosts in a fresh process')
+
+
 @dataclass(frozen=True)
 class LinkCounters:
     """Packets and bytes through one host's veth (``ip -s link``)."""
@@ -328,12 +369,18 @@ class NetnsHosts:
         own = os.open(f'/proc/self/task/{threading.get_native_id()}/ns/net', os.O_RDONLY)
         try:
             _setns(f'/run/netns/{self.ns(host)}')
+            try:
+                refresh_dds_interfaces()
+            except BaseException:
+                _setns(own)
+                raise
             os.environ.update({k: v for k, v in self.env({}).items() if k in keys})
             os.environ.pop('ROS_STATIC_PEERS', None)
             try:
                 yield
             finally:
                 _setns(own)
+                refresh_dds_interfaces()        # the next participant outside sees this namespace's again
                 for k, v in old_env.items():
                     if v is None:
                         os.environ.pop(k, None)
