@@ -50,11 +50,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dual_space_controller.core.errors import DscError
 from dual_space_controller.ros.realtime import pinned as realtime_pinned
 from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS, bag_to_run, recording_completeness, write_run_meta
+from dual_space_controller.tools.collector import (
+    drain,
+    make_collector,
+    spin_for,
+    start_collector,
+    stop_collector,
+)
 from dual_space_controller.tools.graph import (
     COLLECT_LOCKSTEP,
     COLLECT_REALTIME,
@@ -109,66 +115,6 @@ def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PA
             '-p', f'discovery_period:={float(discovery_period)!r}',
             '-p', f'max_chunk_duration:={float(max_chunk_duration)!r}']
     return ChildSpec(name, argv, subscribes=True, node=f'/{name}')
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Collector and the time series
-
-
-
-
-#: The collector's subscriptions: reliable and deep (10 s at 1 kHz), so a briefly starved collector catches up.
-COLLECTOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10_000, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.VOLATILE)
-
-
-def make_collector(context: Any = None, topics: Sequence[str] = COLLECT_LOCKSTEP) -> Any:
-    """The collector node (``experiment_collector``): raw subscriptions that only store the bytes."""
-    from geometry_msgs.msg import PointStamped, PoseArray
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
-
-    from dual_space_controller.ros import topics as ros_topics
-    known = {'joint_states': (JointState, ros_topics.TOPIC_JOINT_STATES),
-             'marker': (PointStamped, ros_topics.TOPIC_MARKER),
-             'image_points': (PoseArray, ros_topics.TOPIC_IMAGE_POINTS),
-             'controller_state': (JointState, ros_topics.TOPIC_CONTROLLER_STATE),
-             'commands': (Float64MultiArray, ros_topics.TOPIC_COMMANDS)}
-
-    from dual_space_controller.ros.polling import Input, PolledSubscription, destroy_inputs
-
-    class Collector(Node):
-        """Stores the serialized messages the nodes publish (decoded after the run).
-
-        Its subscriptions are polled (ros/polling.py): taken by whatever loop drives the process's loop nodes
-        (in-process: the plant's; otherwise ``polling.spin_once``), every message, in order.
-        """
-
-        def __init__(self) -> None:
-            super().__init__('experiment_collector', context=context)
-            self.rec = Recording()
-            self.inputs: list[Input] = []
-            for key in topics:
-                typ, topic = known[key]
-                store = self.rec.raw.setdefault(topic, [])
-                self.inputs.append(Input(PolledSubscription(self, typ, topic, COLLECTOR_QOS),
-                                         lambda raw, info, store=store: store.append(raw), wakes=False))
-
-        def next_deadline(self) -> int | None:
-            return None
-
-        def on_deadline(self, now: int) -> None:
-            """No deadlines."""
-
-        def finished(self) -> bool:
-            return False
-
-        def destroy_node(self) -> None:
-            destroy_inputs(self.inputs)
-            super().destroy_node()
-
-    return Collector()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -260,17 +206,17 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                         run_dir, environment)
                     wait_relay(relay.proc, run_dir / 'netem_relay.log')
             if collect:
-                ctx, executor, collector = _start_collector(mode)
+                ctx, executor, collector = start_collector(mode)
             for spec in specs:
                 children.append(start_child(spec, run_dir, environment, hosts))
-            between = None if executor is None else (lambda: _spin_for(executor, 0.05))
+            between = None if executor is None else (lambda: spin_for(executor, 0.05))
             # realtime and not collecting: supervise above the nodes, off their CPU (this thread only sleeps and
             # waits); both undone after the run
             with realtime_pinned(other_cpus if not collect else ()), \
                     fifo(min(priority + 10, 98) if realtime and priority and not collect else 0):
                 errors += supervise(children, children[-1], limit, interruption, between=between)
                 if executor is not None:
-                    _drain(executor, collector.rec)
+                    drain(executor, collector.rec)
                 shm = {c.name: shared_memory_maps(c.proc.pid) for c in children if c.proc.poll() is None}
                 statuses = stop_all(children)       # the nodes, then the recorders: before dropping priority
             for c in children:
@@ -281,7 +227,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 if c.proc.poll() is None:
                     statuses[c.name] = c.stop()
             if executor is not None:
-                _stop_collector(ctx, executor, collector)
+                stop_collector(ctx, executor, collector)
             joined.close()
             if relay is not None:
                 rc = relay.stop()
@@ -345,55 +291,6 @@ def _link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: 
     return out
 
 
-def _start_collector(mode: str) -> tuple[Any, Any, Any]:
-    """An rclpy context, executor and collector node in this process."""
-    import rclpy
-    from rclpy.context import Context
-
-    from dual_space_controller.ros.process import make_executor
-
-    ctx = Context()
-    rclpy.init(args=['experiment'], context=ctx)
-    executor = make_executor('events', context=ctx)
-    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
-    executor.add_node(collector)
-    return ctx, executor, collector
-
-
-def _stop_collector(ctx: Any, executor: Any, collector: Any) -> None:
-    from rclpy.utilities import try_shutdown
-
-    executor.remove_node(collector)
-    collector.destroy_node()
-    executor.shutdown()
-    try_shutdown(context=ctx)
-
-
-def _spin_for(executor: Any, seconds: float) -> None:
-    """Serve messages in a burst of ``seconds`` (the supervision loop looks at the children in between)."""
-    from dual_space_controller.ros import polling
-
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        polling.spin_once(executor, max(0.0, min(0.01, end - time.monotonic())))
-
-
-def _drain(executor: Any, rec: Recording, quiet: float = 0.3, limit: float = 5.0) -> None:
-    """Spin until no message arrived for ``quiet`` s (the last states and commands in flight).
-
-    In-process, the nodes sharing the executor take their inputs too (their loop has ended with the plant's).
-    """
-    from dual_space_controller.ros import polling
-
-    count = rec.count
-    end = time.monotonic() + limit
-    last, last_t = count(), time.monotonic()
-    while time.monotonic() < end and time.monotonic() - last_t < quiet:
-        polling.spin_once(executor, 0.02)
-        if count() != last:
-            last, last_t = count(), time.monotonic()
-
-
 def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
                     extra: Sequence[ChildSpec]) -> tuple[Any, dict[str, int], list[str]]:
     """Controller, camera and plant on one executor in this process, with the collector."""
@@ -420,7 +317,7 @@ def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
         status = plant.run(executor)
         if status != 0:
             errors.append(f'scara_plant: {plant.failure or "failed"}')
-        _drain(executor, collector.rec)
+        drain(executor, collector.rec)
     finally:
         for n in nodes:
             executor.remove_node(n)

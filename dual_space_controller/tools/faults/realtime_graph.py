@@ -72,7 +72,7 @@ class Graph:
         from dual_space_controller.ros import diagnostics as ros_diagnostics
         from dual_space_controller.ros import process as ros_process
         from dual_space_controller.ros import topics as ros_topics
-        from dual_space_controller.tools import experiment as ex
+        from dual_space_controller.tools.collector import make_collector
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self._rec: Any = None
         if self.netem is not None:
@@ -100,7 +100,7 @@ class Graph:
         rclpy.init(args=['faults'], context=self.ctx)
         try:
             self.executor = ros_process.make_executor('events', context=self.ctx)
-            self.collector = ex.make_collector(self.ctx, graph.COLLECT_REALTIME)
+            self.collector = make_collector(self.ctx, graph.COLLECT_REALTIME)
             self._rec = self.collector.rec
             self.monitor = Node('fault_monitor', context=self.ctx)
             self._status_subs = []
