@@ -55,8 +55,10 @@ LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Re
 #: message waiting and acts on the newest; the depth bounds what a loop that fell behind has to take.
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+#: The plant's ``/clock`` (lockstep): the loop profile, so a recorder gets every tick. With keep-last 1 a tick was
+#: replaced before a reliable reader across a network had it (the recorder across hosts lacked 506 of 20001);
+#: rclpy's time source still takes only the newest (it subscribes best effort, keep-last 1).
+CLOCK_QOS = LOOP_QOS
 #: Status topics and the static markers: reliable, transient local, depth 1 (a late subscriber, e.g. RViz or
 #: Foxglove started after the run, gets the latest message at once).
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,

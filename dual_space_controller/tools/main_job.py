@@ -1,12 +1,13 @@
 """The README's main job: the paper's two experiments on the ROS 2 graph, recorded and checked offline.
 
-    scripts/dev.sh experiment [--out DIR] [--duration S] [--bags DIR]
+    scripts/dev.sh experiment [--out DIR] [--duration S] [--bags DIR] [--hosts netns]
 
 For the line and the ellipse scenario: ``experiment --mode lockstep`` (plant, camera and controller as three
 processes, every topic recorded to ``BAGS/<scenario>-lockstep-<timestamp>/``, the report computed from the
 bag) into ``DIR/<scenario>-lockstep``, then ``simulate`` (the offline loop) into ``DIR/<scenario>``; writes
 ``DIR/summary.md`` with both runs' figures and the largest difference between the lockstep ROS run and the
-offline run over every time-series column (0.0: identical).
+offline run over every time-series column (0.0: identical). ``--hosts netns``: the lockstep runs across hosts
+(plant and camera, controller, recorder each in a network namespace of the run: ``experiment --hosts netns``).
 """
 
 from __future__ import annotations
@@ -44,16 +45,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--out', default='out', help='output directory (default: out)')
     ap.add_argument('--bags', default='bags', help='where the recordings go (default: bags)')
     ap.add_argument('--duration', type=float, default=None, help='simulated seconds per run')
+    ap.add_argument('--hosts', choices=('local', 'netns'), default='local',
+                    help='netns: the ROS runs across hosts (network namespaces, veth links; see README)')
     args = ap.parse_args(argv)
     out = Path(args.out)
     extra = ['--duration', str(args.duration)] if args.duration else []
+    hosts = ['--hosts', args.hosts] if args.hosts != 'local' else []
     stamp = time.strftime('%Y%m%d-%H%M%S')
     rows = []
     for scenario in ('line', 'ellipse'):
         ros_dir, off_dir = out / f'{scenario}-lockstep', out / scenario
         bag = Path(args.bags) / f'{scenario}-lockstep-{stamp}'
         rc = experiment.main(['--scenario', scenario, '--mode', 'lockstep', '--out', str(ros_dir),
-                              '--bag', str(bag), *extra])
+                              '--bag', str(bag), *extra, *hosts])
         if rc != 0:
             return rc
         rc = simulate.main(['--scenario', scenario, '--out', str(off_dir), *extra])
@@ -63,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((scenario, json.loads((ros_dir / 'metrics.json').read_text()),
                      json.loads((off_dir / 'metrics.json').read_text()), diff, n, bag))
     lines = ['# Reach then see: the two experiments', '',
-             'Lockstep ROS 2 graph (three processes, recorded; metrics from the bag) and the offline loop.', '',
+             'Lockstep ROS 2 graph (three processes, recorded; metrics from the bag) and the offline loop.'
+             + (' The ROS runs across hosts: plant and camera, controller, recorder each in a network namespace '
+                'of the run, DDS over veth links.' if hosts else ''), '',
              '| scenario | t_v (s) | t_r (s) | image error RMS last 2 s (V) | max last 2 s (V) | peak torque (N m) '
              '| largest torque step (N m) | largest V rise | ROS vs offline: max abs diff | bag |',
              '|---|---|---|---|---|---|---|---|---|---|']
