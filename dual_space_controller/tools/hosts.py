@@ -73,9 +73,9 @@ def fastdds_profile(heartbeat: float) -> str:
     Why: a reliable reader delivers in order, so one lost sample holds back every later one until the writer's
     next heartbeat brings the repair; Fast DDS's default heartbeat period is 3 s. Measured here with 1 % loss
     on the controller's link (``experiment --mode realtime --hosts netns --netem "delay 2ms 0.5ms loss 1%"
-    --dds-heartbeat 0``): the controller stepped 17 times in 6 s. With a 10 ms heartbeat and immediate NACK
-    and repair, a loss costs about a heartbeat plus a round trip. Only timing fields: transports, QoS and
-    everything else stay as rmw_fastrtps sets them.
+    --dds-heartbeat 0``): the controller stepped 1142 times in 6000 periods and never tracked (README). With a
+    10 ms heartbeat and immediate NACK and repair, a loss costs about a heartbeat plus a round trip. Only timing
+    fields: transports, QoS and everything else stay as rmw_fastrtps sets them.
     """
     ns = round(heartbeat * 1e9)
     sec, nsec = divmod(ns, 1_000_000_000)
