@@ -109,6 +109,12 @@ def test_namespaces_are_made_linked_and_removed_also_after_a_failure():
         after = h.counters('ctrl')
         assert after.rx_packets - before.rx_packets >= 3 and after.tx_packets - before.tx_packets >= 3
     assert _ours() == []
+    with hosts.NetnsHosts():
+        with pytest.raises(hosts.HostsError, match='one run across hosts at a time'):
+            with hosts.NetnsHosts():
+                pass
+        assert len(_ours()) == 4                # the refused second one left the first one's alone
+    assert _ours() == []
     with pytest.raises(RuntimeError, match='inside'):
         with hosts.NetnsHosts():
             assert len(_ours()) == 4

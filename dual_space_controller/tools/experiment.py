@@ -3,6 +3,7 @@
 
     experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
                [--params-file FILE ...] [--out DIR] [--in-process] [--priority N] [--no-plots]
+               [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
 
 The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
 first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
@@ -29,6 +30,11 @@ Default DIR: ``out/<scenario>-<mode>``.
 The time series is :func:`~dual_space_controller.tools.run_table.scenario_table` of the collector's
 :class:`~dual_space_controller.tools.recording.Recording` (the same builder reads a bag); with a recording,
 the report comes from the bag (:func:`report_from_bag`) and the collector's table is its cross-check.
+
+``--hosts netns``: the graph across hosts (:mod:`~dual_space_controller.tools.hosts`): plant and camera, the
+controller, the recorder (or this process's collector) each in a network namespace of the run, DDS over veth
+links; ``--netem SPEC``: the controller's link through the relay of
+:mod:`~dual_space_controller.tools.netem_relay`. ``metrics.json: hosts`` has what crossed each link.
 
 Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. the recorder of
 :func:`recorder_spec`); they are started first and, when ``subscribes`` is set, counted in the nodes'

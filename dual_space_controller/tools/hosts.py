@@ -42,7 +42,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, ClassVar
 
 from dual_space_controller.core.errors import DscError
 
@@ -151,7 +151,7 @@ def netns_unavailable() -> str | None:
     if sys.platform != 'linux':
         return 'network namespaces need Linux'
     name = f'{_PREFIX}{os.getpid()}-lan'
-    if name in namespaces():
+    if NetnsHosts._active or name in namespaces():
         return None
     try:
         _ip('netns', 'add', name)
@@ -271,7 +271,12 @@ class NetnsHosts:
         return f'{self.prefix}-{host}'
 
     # -- lifetime -----------------------------------------------------------------------------------------
+    _active: ClassVar[set[int]] = set()      # ids of the instances of this process inside their ``with``
+
     def __enter__(self) -> NetnsHosts:
+        if NetnsHosts._active:
+            raise HostsError('one run across hosts at a time in a process (the namespaces are named by its pid)')
+        NetnsHosts._active.add(id(self))
         if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:      # no Interruption: unwind, do not die here
             def on_term(signum: int, frame: FrameType | None) -> None:
                 raise SystemExit(128 + signum)
@@ -330,6 +335,7 @@ class NetnsHosts:
         if self._old_term is not None:
             signal.signal(signal.SIGTERM, self._old_term)
             self._old_term = None
+        NetnsHosts._active.discard(id(self))
 
     # -- processes ----------------------------------------------------------------------------------------
     def argv(self, host: str, argv: Sequence[str]) -> list[str]:
