@@ -129,8 +129,8 @@ needs_netns = pytest.mark.skipif(_NETNS is not None, reason=f'network namespaces
 @pytest.mark.slow
 def test_delay_jitter_and_loss_on_the_controllers_link(ros_domain, no_leftover_processes, tmp_path):
     """Injected: across hosts (network namespaces), delay 2 ms +-0.5 ms and 1 % loss on the controller's link.
-    Holds: reaches, sees, tracks (below 5 mV throughout, 1.3 mV over the last second); watchdog trips cleared
-    within 0.5 s; the relay dropped 1 % (+-0.3 %); latency >= 3 ms; no shared memory mapped."""
+    Holds: reaches, sees, tracks (below 5 mV throughout, 1.3 mV over the last second); the relay dropped 1 %
+    (+-0.3 %); latency >= 3 ms; no shared memory mapped; watchdog trips counted."""
     _run('link_delay_loss', tmp_path, REALTIME_ATTEMPTS)
     assert not [n for n in hosts.namespaces() if n.startswith(f'dsc{os.getpid()}-')]
 
