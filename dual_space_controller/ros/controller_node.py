@@ -49,7 +49,7 @@ Modes (parameter ``mode``)
     t = time since the first joint state. The image's capture time (its stamp, in the same time base) goes to
     the core, which treats an image older than ``image_timeout`` as not visible and, with
     ``latency_compensation``, moves it to the present. The state vector is published every ``state_publish_every``-th
-    step.
+    step, the desired image points every ``desired_publish_every``-th (default 10: x_d is in the state vector).
 
 Start-up: the joint-state subscription is created only when the command topic has ``wait_for_subscribers``
 matched subscriptions (and the state topic ``wait_for_state_subscribers``), so no command is lost.
@@ -156,6 +156,7 @@ class ControllerNode(Node):
         self._max_x = float(v['input_limits.image'])
         self._js_timeout_ns = 0 if self.lockstep else round(float(v['joint_state_timeout']) * 1e9)
         self._lead_ns = 0 if self.lockstep else round(float(v['max_stamp_lead']) * 1e9)
+        self._desired_every = 1 if self.lockstep else int(v['desired_publish_every'])
 
         # outputs: serialized with ros/cdr.py (the types are the standard ones)
         self._cmd_writer = cdr.CommandWriter(cfg.n)
@@ -203,6 +204,9 @@ class ControllerNode(Node):
         self.overruns = {'unanswered_states': 0, 'late_inputs': 0}
         self.step_time = Histogram(10_000_000)          # ns from the joint state's arrival to the command's publish
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
+        # hops of the loop (realtime, system clock): the plant's publish -> this process's middleware, -> taken
+        self.hop_transport = Histogram(10_000_000)
+        self.hop_wait = Histogram(10_000_000)
         self._overruns_at_status = 0
         self.failure: str | None = None
         self.wall = WallLimit(float(self.values['max_wall_time']))
@@ -212,6 +216,7 @@ class ControllerNode(Node):
                                      'dual_space_controller', self._status, float(v['status_period']))
         self.markers = MarkerPublisher(self, self.core.cfg, float(v['markers.period']), int(v['markers.path_points']))
         if not self.lockstep:
+            self._warm_up()
             self._enter_realtime()
         self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
         self._check_ready()
@@ -222,6 +227,29 @@ class ControllerNode(Node):
         super().destroy_node()
 
     # -- start-up -------------------------------------------------------------------------------------------
+    def _warm_up(self, steps: int = 20) -> None:
+        """Realtime: throwaway steps and encodings before the first joint state.
+
+        The first calls cost milliseconds (first use of code paths, numpy and pinocchio caches, the state
+        layout): measured 3.5, 1.1 and 0.9 ms for the first three steps of a run, each a period not answered
+        in time. The core is a function of the state passed in (``self.state`` is not touched); nothing is
+        published.
+        """
+        cfg = self.core.cfg
+        state = self.core.initial_state()
+        q, v = np.zeros(cfg.n), np.zeros(cfg.n)
+        for k in range(steps):
+            t = k * cfg.control_period
+            try:
+                tau, state, out = self.core.step(state, t, q, v, self._nan_x, None)
+            except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
+                return          # the real steps report it
+            self._cmd_writer.fill(tau)
+            layout = StateLayout.from_step(self._nan_x, state.theta_hat, out)
+            cdr.NamedVectorWriter(layout.names).fill(0, layout.encode(t, self._nan_x, state, state, out,
+                                                                       (0, 0, 0, 0, 0), 0.0))
+            self._desired_writer.fill(0, out.x_d)
+
     def _enter_realtime(self) -> None:
         self.rt = enter_for_node(self.values, self.get_logger())
 
@@ -285,6 +313,9 @@ class ControllerNode(Node):
              'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
              'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
+             'hops_ms': {'state_transport': [self.hop_transport.percentile(50), self.hop_transport.percentile(99)],
+                         'state_wait': [self.hop_wait.percentile(50), self.hop_wait.percentile(99)],
+                         'step': [self.step_time.percentile(50), self.step_time.percentile(99)]},
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))
@@ -346,6 +377,12 @@ class ControllerNode(Node):
             self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
                                      f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
             return
+        if not self.lockstep:
+            now = time.time_ns()
+            rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
+            if src and rcv:
+                self.hop_transport.add(rcv - src)
+                self.hop_wait.add(now - rcv)
         self._take_joint_state(raw, time.monotonic_ns())
 
     def _take_joint_state(self, raw: bytes, t_arrival: int) -> None:
@@ -445,7 +482,8 @@ class ControllerNode(Node):
                 x, x_ns = self._latest_img
                 x_stamp = None if x_ns is None else (x_ns - self._t0_ns) * 1e-9
                 self._cycle(stamp, (stamp - self._t0_ns) * 1e-9, q, v, x, x_stamp,
-                            publish_state=self.steps % every == 0)
+                            publish_state=self.steps % every == 0,
+                            publish_desired=self.steps % self._desired_every == 0)
 
     def _withhold(self, reason: str, text: str) -> None:
         """No torque command for this step (the state does not advance); counted, logged, on the status."""
@@ -462,7 +500,7 @@ class ControllerNode(Node):
         self.status.event(LEVEL_ERROR)
 
     def _cycle(self, stamp: int, t: float, q: np.ndarray, v: np.ndarray, x: np.ndarray, x_stamp: float | None,
-               *, publish_state: bool) -> None:
+               *, publish_state: bool, publish_desired: bool = True) -> None:
         """One control cycle: parameters, core step (``x_stamp``: capture time of x, s), outputs."""
         if self._pending_cfg is not None:
             self.core.set_config(self._pending_cfg)
@@ -497,7 +535,7 @@ class ControllerNode(Node):
                 self.state_pub.publish(self._state_writer.fill(stamp, self.layout.encode(
                     t, x, state, new_state, out, counters, age)))
                 self.published[TOPIC_CONTROLLER_STATE] += 1
-            if self.desired_pub.get_subscription_count():
+            if publish_desired and self.desired_pub.get_subscription_count():
                 self.desired_pub.publish(self._desired_writer.fill(stamp, out.x_d))
                 self.published[TOPIC_DESIRED_POINTS] += 1
         self.markers.sample(self.steps, stamp, out, x)

@@ -55,10 +55,11 @@ LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Re
 #: message waiting and acts on the newest; the depth bounds what a loop that fell behind has to take.
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
-#: The plant's ``/clock`` (lockstep): the loop profile, so a recorder gets every tick. With keep-last 1 a tick was
-#: replaced before a reliable reader across a network had it (the recorder across hosts lacked 506 of 20001);
-#: rclpy's time source still takes only the newest (it subscribes best effort, keep-last 1).
-CLOCK_QOS = LOOP_QOS
+#: The plant's /clock (lockstep): reliable and as deep as the loop topics -- with depth 1 a recorder that fell
+#: behind lost clock messages (the writer keeps only what it has not replaced); a time-source subscriber
+#: (TIME_SOURCE_QOS, best effort, depth 1) still sees only the newest.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 #: Status topics and the static markers: reliable, transient local, depth 1 (a late subscriber, e.g. RViz or
 #: Foxglove started after the run, gets the latest message at once).
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -141,7 +142,8 @@ TOPICS: tuple[TopicSpec, ...] = (
               'V_hat, theta_hat, s, tau, input counters, ...; layout in core/state_vector.py); stamp = '
               'the step\'s joint-state stamp; realtime: every state_publish_every-th step'),
     TopicSpec(TOPIC_DESIRED_POINTS, 'geometry_msgs/msg/PoseArray', (Endpoint('controller', 'DIAGNOSTICS_QOS'),),
-              (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V'),
+              (), f'x_d per feature point, frame {FRAME_IMAGE}, (x_dh, x_dv, 0) V; lockstep: every step, '
+              'realtime: every desired_publish_every-th step'),
     TopicSpec(TOPIC_CLOCK, 'rosgraph_msgs/msg/Clock',
               (Endpoint('scara_plant', 'CLOCK_QOS', 'lockstep'), Endpoint('replay', 'REPLAY_CLOCK_QOS', '--clock')),
               (Endpoint('controller', 'TIME_SOURCE_QOS', 'with use_sim_time:=true (e.g. against replay --clock)'),),
