@@ -48,6 +48,10 @@ def _run(out: Path, duration: float, extra: list[str]) -> dict[str, Any] | None:
         print(f'  experiment {" ".join(extra) or "(loopback)"} failed ({rc}): see above')
         return None
     m: dict[str, Any] = json.loads((out / 'metrics.json').read_text())
+    loop = m['plant_loop']
+    print(f"  run {' '.join(extra) or '(loopback)'}: latency median {loop['latency_median_ms']:.3f} ms, p99 "
+          f"{loop['latency_p99_ms']:.2f} ms, t_r {m['t_r']} s, image error RMS (last 2 s) "
+          f"{m['image_error_rms_last_2s']:.2e} V", flush=True)
     return m
 
 
