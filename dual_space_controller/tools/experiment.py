@@ -208,7 +208,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                     events = run_dir / 'netem_relay.events'
                     events.unlink(missing_ok=True)
                     relay = start_child(ChildSpec('netem_relay', hosts.relay_argv(
-                        netem, events, priority=RELAY_PRIORITY if realtime and priority else 0), cpus=other_cpus),
+                        netem, events, priority=RELAY_PRIORITY if realtime and priority else 0), cpus=loop_cpus),
                         run_dir, environment)
                     wait_relay(relay.proc, run_dir / 'netem_relay.log')
             if collect:

@@ -31,9 +31,10 @@ from dual_space_controller.tools.harness import ChildSpec
 
 #: Realtime mode: SCHED_FIFO priority of the node processes (0: normal scheduling).
 REALTIME_PRIORITY = 20
-#: SCHED_FIFO priority of the link relay (tools/netem_relay.py) in realtime runs across hosts: above every node
-#: (it stands for the wire), on the CPUs of the camera and the recorder, not on the loop's.
-RELAY_PRIORITY = REALTIME_PRIORITY + 5
+#: SCHED_FIFO priority of the link relay (tools/netem_relay.py) in realtime runs across hosts: on the loop's CPU,
+#: one below the plant (it uses the plant's slack; the plant preempts it at its deadlines). On the other CPUs, at
+#: any priority, it took the controller's CPU (measured: 11-13 watchdog trips in a lossy-link case, 0 here).
+RELAY_PRIORITY = REALTIME_PRIORITY + 1
 #: Nice value of the recorder in realtime runs (it must keep up with ~6 kHz of messages beside busy processes).
 RECORDER_NICE = -10
 

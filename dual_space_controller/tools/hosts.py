@@ -357,8 +357,8 @@ class NetnsHosts:
     def relay_argv(self, spec: str, events: Path, seed: int = 0, priority: int = 0) -> list[str]:
         """The relay process (in the lan namespace) between the controller's port and the bridge.
 
-        ``priority``: its SCHED_FIFO priority in a realtime run (above the nodes': it stands for the wire and
-        the kernel, which no node waits for; it blocks in ``select`` between frames).
+        ``priority``: its SCHED_FIFO priority in a realtime run (:data:`~dual_space_controller.tools.graph.
+        RELAY_PRIORITY`: on the plant's CPU, below the plant; it blocks in ``select`` between frames).
         """
         return self.argv('lan', [sys.executable, '-m', 'dual_space_controller.tools.netem_relay',
                                  '--a', RELAY_HOST_SIDE, '--b', RELAY_BRIDGE_SIDE, '--spec', spec,

@@ -84,7 +84,7 @@ class Graph:
                 relay_argv = self.hosts.relay_argv(self.netem, self.run_dir / 'netem_relay.events',
                                                    priority=graph.RELAY_PRIORITY)
                 self.relay = harness.start_child(harness.ChildSpec('netem_relay', relay_argv,
-                                                                   cpus=graph.cpu_layout()[1]),
+                                                                   cpus=graph.cpu_layout()[0]),
                                                  self.run_dir, harness.child_env())
                 hosts_mod.wait_relay(self.relay.proc, self.run_dir / 'netem_relay.log')
             except BaseException:
