@@ -67,6 +67,7 @@ from dual_space_controller.tools.collector import (
     start_collector,
     stop_collector,
 )
+from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD
 from dual_space_controller.tools.graph import (
     COLLECT_LOCKSTEP,
     COLLECT_REALTIME,
@@ -91,7 +92,6 @@ from dual_space_controller.tools.harness import (
     supervise,
 )
 from dual_space_controller.tools.hosts import (
-    HEARTBEAT_PERIOD,
     HOSTS,
     HostsError,
     LinkCounters,

@@ -33,6 +33,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
+from dual_space_controller.tools.dds_profile import default_profile_file
 from dual_space_controller.tools.hosts import NetnsHosts, host_of
 
 #: Seconds to wait after SIGINT, then after SIGTERM, before the next signal.
@@ -88,9 +89,15 @@ class Child:
 
 
 def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment of a child: loopback-only DDS (always), this package importable, this runner's pid."""
+    """The environment of a child: loopback-only DDS, the Fast DDS profile, the package, this runner's pid.
+
+    Loopback-only always; the package's Fast DDS profile (:mod:`~dual_space_controller.tools.dds_profile`)
+    unless the environment names one.
+    """
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if not env.get('FASTRTPS_DEFAULT_PROFILES_FILE') and not env.get('FASTDDS_DEFAULT_PROFILES_FILE'):
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(default_profile_file())    # 10 ms heartbeats (dds_profile)
     env['PYTHONUNBUFFERED'] = '1'
     env[PARENT_PID_ENV] = str(os.getpid())
     root = str(Path(__file__).resolve().parents[2])

@@ -45,6 +45,7 @@ from types import FrameType
 from typing import Any, ClassVar
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD, fastdds_profile
 
 #: The private test subnet, used only inside the run's namespaces.
 SUBNET = '10.231.0.0/24'
@@ -63,39 +64,6 @@ RELAY_HOST_SIDE, RELAY_BRIDGE_SIDE, RELAY_BRIDGE_PORT = 'p-ctrl', 'rly0', 'rly1'
 _PREFIX = 'dsc'
 _NAME = re.compile(rf'^{_PREFIX}(\d+)-(lan|robot|ctrl|base)$')
 _CLONE_NEWNET = 0x40000000
-#: Heartbeat period (s) of the reliable writers across hosts (see :func:`fastdds_profile`; 0: Fast DDS's 3 s).
-HEARTBEAT_PERIOD = 0.01
-
-
-def fastdds_profile(heartbeat: float) -> str:
-    """The Fast DDS XML profile of the processes across hosts: reliable writers' heartbeat every ``heartbeat`` s.
-
-    Why: a reliable reader delivers in order, so one lost sample holds back every later one until the writer's
-    next heartbeat brings the repair; Fast DDS's default heartbeat period is 3 s. Measured here with 1 % loss
-    on the controller's link (``experiment --mode realtime --hosts netns --netem "delay 2ms 0.5ms loss 1%"
-    --dds-heartbeat 0``): the controller stepped 1142 times in 6000 periods and never tracked (README). With a
-    10 ms heartbeat and immediate NACK and repair, a loss costs about a heartbeat plus a round trip. Only timing
-    fields: transports, QoS and everything else stay as rmw_fastrtps sets them.
-    """
-    ns = round(heartbeat * 1e9)
-    sec, nsec = divmod(ns, 1_000_000_000)
-    return f"""<?xml version="1.0" encoding="UTF-8"?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <data_writer profile_name="dsc_across_hosts_writer" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>{sec}</sec><nanosec>{nsec}</nanosec></heartbeatPeriod>
-      <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
-    </times>
-  </data_writer>
-  <data_reader profile_name="dsc_across_hosts_reader" is_default_profile="true">
-    <times>
-      <heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay>
-    </times>
-  </data_reader>
-</profiles>
-"""
-
-
 class HostsError(DscError):
     """The namespaces of a run could not be made (no privilege, no ``ip``, a failed command)."""
 
