@@ -82,7 +82,7 @@ from dual_space_controller.ros.messages import period_ns
 from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
-from dual_space_controller.ros.process import run_node, spin_once_guarded
+from dual_space_controller.ros.process import run_node, running, spin_once_guarded
 from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
@@ -393,7 +393,7 @@ class PlantNode(Node):
     def _wait_ready(self, executor: Executor) -> bool:
         deadline = time.monotonic() + float(self.values['wait_timeout'])
         next_check = 0.0
-        while executor.context.ok():
+        while running(executor.context):
             now = time.monotonic()
             if now >= next_check:
                 next_check = now + 0.05

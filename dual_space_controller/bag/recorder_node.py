@@ -77,7 +77,7 @@ from dual_space_controller.bag.writer import BagSummary, BagWriter
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.params import declare_params, validate_on_set
 from dual_space_controller.ros.polling import PolledSubscription
-from dual_space_controller.ros.process import run_node, spin_once_guarded, spin_until_shutdown
+from dual_space_controller.ros.process import run_node, running, spin_once_guarded, spin_until_shutdown
 
 __all__ = ['RECORDER_PARAMS', 'Recorder', 'TopicCounters', 'default_output', 'main', 'qos_from_rclpy']
 
@@ -352,7 +352,7 @@ class Recorder(Node):
         period = float(self.params['batch_period'])
         ctx = executor.context
         next_batch = time.monotonic()
-        while ctx.ok():
+        while running(ctx):
             next_batch += period
             delay = next_batch - time.monotonic()
             if delay > 0:

@@ -235,7 +235,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     """
     import time as _time
 
-    from dual_space_controller.ros.process import spin_once_guarded
+    from dual_space_controller.ros.process import running, spin_once_guarded
     from dual_space_controller.ros.realtime import sleep_until
 
     monotonic_ns = _time.monotonic_ns
@@ -246,7 +246,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     needed: list[Input] = []
     waitset: WaitSet | None = None
     next_service = 0
-    while ctx.ok():
+    while running(ctx):
         if [id(n.inputs) for n in nodes] != lists:       # a node's inputs changed (a subscription made late)
             lists = [id(n.inputs) for n in nodes]
             inputs = [i for n in nodes for i in n.inputs]

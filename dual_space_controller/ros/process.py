@@ -12,6 +12,7 @@ import contextlib
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
@@ -109,7 +110,7 @@ def spin_until_shutdown(executor: Executor, *, timeout_sec: float = 0.1,
                         until: Callable[[], bool] | None = None) -> None:
     """``spin_once(timeout)`` until the context shuts down (or ``until()`` is true)."""
     ctx = executor.context
-    while ctx.ok() and (until is None or not until()):
+    while running(ctx) and (until is None or not until()):
         spin_once_guarded(executor, timeout_sec)
 
 
@@ -181,6 +182,18 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
     return done
 
 
+#: Set by a node process's SIGINT/SIGTERM handler once its publishers are flushed (see :class:`_Stop`): the loops
+#: end on it as on a shut-down context. The KeyboardInterrupt the handler raises alone was not enough: raised in a
+#: callback of the EventsExecutor's C++ dispatch it came back as a RuntimeError that the loop survives, and a
+#: camera ran on until SIGTERM.
+STOP = threading.Event()
+
+
+def running(context: Any) -> bool:
+    """The loop of a node process goes on: its context is ok and no stop was requested (:data:`STOP`)."""
+    return bool(context.ok()) and not STOP.is_set()
+
+
 class _Stop:
     """SIGINT/SIGTERM of a node process: the readers acknowledge what it published, then the node stops.
 
@@ -204,6 +217,7 @@ class _Stop:
             if node is not None and ok():
                 with contextlib.suppress(Exception):
                     flush_publishers(node)
+        STOP.set()
         raise KeyboardInterrupt
 
     def restore(self) -> None:
@@ -244,6 +258,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
         return 1
     node: Node | None = None
+    STOP.clear()
     stop = _Stop(lambda: node)
     executor: Executor | None = None
     profile: Callable[[], None] | None = None
@@ -289,6 +304,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         pass
     finally:
         stop.restore()
+        STOP.clear()          # a process that runs more nodes after this one (tests, in-process runs)
         if profile is not None:
             profile()
         closer = getattr(node, 'close', None)
