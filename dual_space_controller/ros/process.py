@@ -118,7 +118,7 @@ def wait_matched(executor: Executor, conditions: Callable[[], bool], timeout_sec
                  poll_sec: float = 0.02) -> bool:
     """Spin until ``conditions()`` is true; False on timeout or shutdown."""
     deadline = time.monotonic() + timeout_sec
-    while executor.context.ok():
+    while running(executor.context):
         if conditions():
             return True
         if time.monotonic() > deadline:
@@ -182,10 +182,8 @@ def flush_publishers(node: Node, timeout: float = FLUSH_TIMEOUT) -> bool:
     return done
 
 
-#: Set by a node process's SIGINT/SIGTERM handler once its publishers are flushed (see :class:`_Stop`): the loops
-#: end on it as on a shut-down context. The KeyboardInterrupt the handler raises alone was not enough: raised in a
-#: callback of the EventsExecutor's C++ dispatch it came back as a RuntimeError that the loop survives, and a
-#: camera ran on until SIGTERM.
+#: Set by a node process's SIGINT/SIGTERM handler (see :class:`_Stop`): every loop of the process ends on it as on a
+#: shut-down context (:func:`running`), then :func:`run_node` flushes the publishers and stops the node.
 STOP = threading.Event()
 
 
@@ -195,14 +193,17 @@ def running(context: Any) -> bool:
 
 
 class _Stop:
-    """SIGINT/SIGTERM of a node process: the readers acknowledge what it published, then the node stops.
+    """SIGINT/SIGTERM of a node process: a stop request; the loops end, the publishers are flushed, the node stops.
 
-    The handler (main thread) waits for the acknowledgements (:func:`flush_publishers`), then raises
-    KeyboardInterrupt there, as rclpy's default handling does; :func:`run_node` ends the loop, destroys the node
-    and shuts rclpy down (status 0). A second signal skips the wait. rclpy's own handler
-    (``SignalHandlerOptions.ALL``) shuts the context down first, after which no writer can finish delivering;
-    shutting the context down from here (inside whatever rclpy call the main thread was in) or from another
-    thread while the loop is in rclpy hung nodes until SIGKILL.
+    The first signal only sets :data:`STOP` (the loops look at it at least every 50 ms): the node's run ends as it
+    would at its end (its statistics written), :func:`flush_publishers` lets the readers acknowledge what it
+    published, and :func:`run_node` destroys it and shuts rclpy down (status 0). A second signal raises
+    KeyboardInterrupt at once. Not rclpy's own handler (``SignalHandlerOptions.ALL``): it shuts the context down
+    first, after which no writer can finish delivering. Tried and dropped, because they hung nodes until
+    SIGKILL under load: shutting rclpy down from the handler (in the main thread, inside whatever rclpy call it
+    interrupted), from a thread while the loop was inside rclpy, and raising KeyboardInterrupt from the handler
+    after flushing (inside a callback of the EventsExecutor's C++ dispatch it came back as a RuntimeError the
+    loop survives).
     """
 
     def __init__(self, node: Callable[[], Node | None]) -> None:
@@ -211,14 +212,10 @@ class _Stop:
         self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        if not self.requested:
-            self.requested = True
-            node = self._node()
-            if node is not None and ok():
-                with contextlib.suppress(Exception):
-                    flush_publishers(node)
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
         STOP.set()
-        raise KeyboardInterrupt
 
     def restore(self) -> None:
         """The handlers from before (a process that runs more than one node, e.g. tests)."""
@@ -236,9 +233,9 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
     and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A ConfigError (or
     another DscError) from the constructor: error log naming the parameter, the same text on stderr, status 1.
 
-    Ending: SIGINT (Ctrl-C) and SIGTERM first wait (at most :data:`FLUSH_TIMEOUT`) until every reliable reader
-    has acknowledged what the node published, as does a run that ends on its own, then shut rclpy's context
-    down; the loop ends, the node is destroyed and the
+    Ending: SIGINT (Ctrl-C) and SIGTERM request a stop (:class:`_Stop`): the node's loop ends, the process waits
+    (at most :data:`FLUSH_TIMEOUT`) until every reliable reader has acknowledged what the node published, as
+    after a run that ends on its own, then rclpy's context is shut down; the loop ends, the node is destroyed and the
     status is 0, without a traceback (an rclpy error raised *because* the context went away while a publish or
     a take was under way is part of stopping, not a failure). When the environment has ``DSC_PARENT_PID``
     (set by the experiment runner), the kernel sends SIGTERM when that parent dies (PR_SET_PDEATHSIG), and a
@@ -290,7 +287,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
             else:
                 spin_until_shutdown(executor)
             if ok():
-                flush_publishers(node)      # a run that ended on its own: what it published reaches its readers
+                flush_publishers(node)      # the run ended (on its own or stopped): what it published is delivered
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except DscError as e:
