@@ -139,12 +139,17 @@ for k in range(3):
     s.sendto(str(k).encode(), (sys.argv[1], 47474))
     print(s.recvfrom(100)[0].decode())
 """
+# The holder sleeps in short slices: a process-directed signal may be delivered to any thread of the process
+# (numpy's BLAS threads among them), and then a main thread in one long sleep() is not interrupted -- Python
+# runs the handler only when the main thread next returns to the interpreter (in the full suite this test
+# waited out its 30 s that way, three runs of three). A runner's own loops wake at least every 50 ms.
 _HOLDER = """
 import sys, time
 from dual_space_controller.tools.hosts import NetnsHosts
 with NetnsHosts():
     print('ready', flush=True)
-    time.sleep(60)
+    for _ in range(600):
+        time.sleep(0.1)
 """
 
 
