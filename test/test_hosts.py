@@ -139,12 +139,16 @@ for k in range(3):
     s.sendto(str(k).encode(), (sys.argv[1], 47474))
     print(s.recvfrom(100)[0].decode())
 """
-# The holder sleeps in short slices: a process-directed signal may be delivered to any thread of the process
-# (numpy's BLAS threads among them), and then a main thread in one long sleep() is not interrupted -- Python
-# runs the handler only when the main thread next returns to the interpreter (in the full suite this test
-# waited out its 30 s that way, three runs of three). A runner's own loops wake at least every 50 ms.
+# The holder takes SIGINT as a plain Python program does (KeyboardInterrupt) whatever it inherited: in the full
+# suite it slept through the signal in four runs of four (sleeping in 0.1 s slices did not help) while the test
+# passed alone; the cause is not found -- an inherited SIG_IGN (Python then installs no handler) or a blocked
+# SIGINT would do it. It prints what it inherited to stderr, which a failure report shows.
 _HOLDER = """
-import sys, time
+import signal, sys, time
+inherited = (signal.getsignal(signal.SIGINT), sorted(signal.pthread_sigmask(signal.SIG_BLOCK, [])))
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+print('inherited SIGINT handler and blocked signals:', inherited, file=sys.stderr, flush=True)
 from dual_space_controller.tools.hosts import NetnsHosts
 with NetnsHosts():
     print('ready', flush=True)
