@@ -556,8 +556,8 @@ class PlantNode(Node):
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
-        d['hops_ms'] = {name: [h.percentile(50), h.percentile(99)] for name, h in
-                        (('deadline_to_state_published', self.hop_publish), ('command_transport', self.hop_command))}
+        d['hops_ms'] = {'deadline_to_state_published': self.hop_publish.median_p99(),
+                        'command_transport': self.hop_command.median_p99()}
         self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
         self._write_stats(d)
 

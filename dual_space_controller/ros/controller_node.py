@@ -238,6 +238,8 @@ class ControllerNode(Node):
         cfg = self.core.cfg
         state = self.core.initial_state()
         q, v = np.zeros(cfg.n), np.zeros(cfg.n)
+        layout: StateLayout | None = None
+        writer: cdr.NamedVectorWriter | None = None
         for k in range(steps):
             t = k * cfg.control_period
             try:
@@ -245,9 +247,10 @@ class ControllerNode(Node):
             except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
                 return          # the real steps report it
             self._cmd_writer.fill(tau)
-            layout = StateLayout.from_step(self._nan_x, state.theta_hat, out)
-            cdr.NamedVectorWriter(layout.names).fill(0, layout.encode(t, self._nan_x, state, state, out,
-                                                                       (0, 0, 0, 0, 0), 0.0))
+            if layout is None or writer is None:
+                layout = StateLayout.from_step(self._nan_x, state.theta_hat, out)
+                writer = cdr.NamedVectorWriter(layout.names)
+            writer.fill(0, layout.encode(t, self._nan_x, state, state, out, (0, 0, 0, 0, 0), 0.0))
             self._desired_writer.fill(0, out.x_d)
 
     def _enter_realtime(self) -> None:
@@ -313,9 +316,8 @@ class ControllerNode(Node):
              'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
              'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
-             'hops_ms': {'state_transport': [self.hop_transport.percentile(50), self.hop_transport.percentile(99)],
-                         'state_wait': [self.hop_wait.percentile(50), self.hop_wait.percentile(99)],
-                         'step': [self.step_time.percentile(50), self.step_time.percentile(99)]},
+             'hops_ms': {'state_transport': self.hop_transport.median_p99(), 'state_wait': self.hop_wait.median_p99(),
+                         'step': self.step_time.median_p99()},
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))

@@ -206,15 +206,13 @@ class _Stop:
     loop survives).
     """
 
-    def __init__(self, node: Callable[[], Node | None]) -> None:
-        self._node = node
-        self.requested = False
+    def __init__(self) -> None:
         self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        if self.requested:
+    @staticmethod
+    def _on_signal(signum: int, frame: Any) -> None:
+        if STOP.is_set():
             raise KeyboardInterrupt
-        self.requested = True
         STOP.set()
 
     def restore(self) -> None:
@@ -256,7 +254,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         return 1
     node: Node | None = None
     STOP.clear()
-    stop = _Stop(lambda: node)
+    stop = _Stop()
     executor: Executor | None = None
     profile: Callable[[], None] | None = None
     status = 0

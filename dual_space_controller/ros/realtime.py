@@ -308,6 +308,10 @@ class Histogram:
         i = lo + int(np.searchsorted(c, rank - before, side='right'))
         return min((i + 0.5) * 1e-3, self.max_ns * 1e-6)
 
+    def median_p99(self) -> list[float | None]:
+        """``[median, p99]`` in ms (the hops of the nodes' statistics)."""
+        return [self.percentile(50), self.percentile(99)]
+
     def share_above(self, ns: int) -> float | None:
         """Share of the durations above ``ns``."""
         if not self.count:

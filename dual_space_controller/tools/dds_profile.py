@@ -59,15 +59,19 @@ def fastdds_profile(heartbeat: float) -> str:
 _DEFAULT: Path | None = None
 
 
+def write_profile(heartbeat: float, prefix: str = 'dsc') -> Path:
+    """A new temporary file with :func:`fastdds_profile` of ``heartbeat`` (the caller removes it)."""
+    fd, name = tempfile.mkstemp(prefix=f'{prefix}-fastdds-', suffix='.xml')
+    with os.fdopen(fd, 'w') as f:
+        f.write(fastdds_profile(heartbeat))
+    return Path(name)
+
+
 def default_profile_file() -> Path:
     """This process's profile file with :data:`HEARTBEAT_PERIOD` (written once, removed at exit)."""
     global _DEFAULT
     if _DEFAULT is None or not _DEFAULT.exists():
-        fd, name = tempfile.mkstemp(prefix='dsc-fastdds-', suffix='.xml')
-        with os.fdopen(fd, 'w') as f:
-            f.write(fastdds_profile(HEARTBEAT_PERIOD))
-        _DEFAULT = Path(name)
-        path = _DEFAULT
+        path = _DEFAULT = write_profile(HEARTBEAT_PERIOD)
         atexit.register(lambda: path.unlink(missing_ok=True))
     return _DEFAULT
 

@@ -35,7 +35,6 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -45,7 +44,7 @@ from types import FrameType
 from typing import Any, ClassVar
 
 from dual_space_controller.core.errors import DscError
-from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD, fastdds_profile
+from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD, write_profile
 
 #: The private test subnet, used only inside the run's namespaces.
 SUBNET = '10.231.0.0/24'
@@ -255,10 +254,7 @@ class NetnsHosts:
                 _ip('netns', 'delete', name, check=False)      # this pid's own, left by an earlier failure
             self._make()
             if self.heartbeat > 0:
-                fd, name = tempfile.mkstemp(prefix=f'{self.prefix}-fastdds-', suffix='.xml')
-                with os.fdopen(fd, 'w') as f:
-                    f.write(fastdds_profile(self.heartbeat))
-                self.profile = Path(name)
+                self.profile = write_profile(self.heartbeat, self.prefix)
         except BaseException:
             self.__exit__(None, None, None)
             raise
