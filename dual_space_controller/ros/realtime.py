@@ -5,12 +5,14 @@ No rclpy here (the experiment runner and the bench use it too). Linux only.
 SCHED_FIFO and its budget
     A SCHED_FIFO thread runs until it blocks; one that spins (a loop that polls, a bug, a storm of events) takes its
     CPU from every normal process, and two of them took both cores of this machine for 12 minutes (issue 9). So
-    every process that raises its priority here also starts a :class:`CpuGuard`: a thread one priority above the
-    loop that wakes every ``window`` s, reads the process's CPU time (``CLOCK_PROCESS_CPUTIME_ID``, every thread)
-    and, when the process used more than ``budget`` of one core over that window, puts every thread of the process
-    back under normal scheduling (SCHED_OTHER) for good and reports it (the node logs it and shows it on its
-    status topic). The loops themselves block while they wait (see the plant's deadline loop); the guard is the
-    second line, for what nobody foresaw. It does not depend on the kernel's RT throttling
+    every process that raises its priority here also starts a :class:`CpuGuard`: a process of its own
+    (:mod:`dual_space_controller.ros.cpu_guard`) one priority above the loop, on the same CPUs, that wakes every
+    ``window`` s, reads the process's CPU time (every thread) and, when the process used more than ``budget`` of
+    one core over that window, puts every thread of the process back under normal scheduling (SCHED_OTHER) for
+    good and reports it (the node logs it and shows it on its status topic). The loops themselves block while
+    they wait (see the plant's deadline loop); the guard is the second line, for what nobody foresaw (a Fast DDS
+    thread that spun while a second realtime run started on the machine: README). It does not depend on the
+    kernel's RT throttling
     (``sched_rt_runtime_us``), which only leaves 5 % to everyone else.
 
 Affinity
@@ -28,6 +30,8 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -141,8 +145,10 @@ def die_with_parent(parent_pid: int) -> bool:
 class CpuGuard:
     """Demotes this process to normal scheduling when it uses more than ``budget`` of a core (see the module).
 
-    ``on_trip(text)`` is called once, from the guard's thread, after the demotion. ``priority`` is the guard
-    thread's own SCHED_FIFO priority (above the loop's, so that it runs while the loop spins).
+    The guard is a process of its own (:mod:`dual_space_controller.ros.cpu_guard`, SCHED_FIFO ``priority``, above
+    the loop's, on this process's CPUs): a guard *thread* needs this process's GIL, which a thread blocked inside a
+    C call holds while another spins. A reader thread here takes its reports: ``peak_share``, and on a trip
+    ``tripped`` and ``on_trip(text)`` (called once, from that thread, after the demotion).
     """
 
     def __init__(self, budget: float, window: float, priority: int, on_trip: Callable[[str], None]) -> None:
@@ -152,40 +158,42 @@ class CpuGuard:
         self.on_trip = on_trip
         self.tripped: str | None = None
         self.peak_share = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name='dsc-cpu-guard', daemon=True)
+        self._proc: subprocess.Popen[str] | None = None
+        self._thread = threading.Thread(target=self._read, name='dsc-cpu-guard', daemon=True)
 
     def start(self) -> None:
-        """Start the guard thread."""
+        """Start the guard process and the thread that reads it."""
+        self._proc = subprocess.Popen(
+            [sys.executable, '-m', 'dual_space_controller.ros.cpu_guard', str(os.getpid()), repr(self.budget),
+             repr(self.window), str(self.priority)],
+            stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, close_fds=True)
+        # SCHED_FIFO from its first instruction: a guard still starting Python under normal scheduling would wait
+        # behind the very loop it guards. It says 'ready' once it has read the first CPU time.
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(self._proc.pid, os.SCHED_FIFO, os.sched_param(self.priority))
+        assert self._proc.stdout is not None
+        self._proc.stdout.readline()
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the guard thread (returns at once; the thread ends within one window)."""
-        self._stop.set()
+        """Stop the guard process (returns at once)."""
+        if self._proc is not None and self._proc.poll() is None:
+            with contextlib.suppress(OSError):
+                self._proc.terminate()
 
-    def _run(self) -> None:
-        me = threading.get_native_id()
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-        except OSError:
-            pass
-        cpu0, wall0 = time.clock_gettime_ns(time.CLOCK_PROCESS_CPUTIME_ID), time.monotonic_ns()
-        while not self._stop.wait(self.window):
-            cpu, wall = time.clock_gettime_ns(time.CLOCK_PROCESS_CPUTIME_ID), time.monotonic_ns()
-            share = (cpu - cpu0) / max(1, wall - wall0)
-            cpu0, wall0 = cpu, wall
-            self.peak_share = max(self.peak_share, share)
-            if share > self.budget:
-                set_normal()
-                self.tripped = (f'SCHED_FIFO dropped: the process used {100 * share:.0f} % of a core over '
-                                f'{self.window:g} s (> realtime.cpu_budget = {100 * self.budget:.0f} %); '
-                                'normal scheduling from now on')
-                try:
-                    os.sched_setscheduler(me, os.SCHED_OTHER, os.sched_param(0))
-                except OSError:
-                    pass
-                self.on_trip(self.tripped)
-                return
+    def _read(self) -> None:
+        proc = self._proc
+        assert proc is not None and proc.stdout is not None
+        for line in proc.stdout:
+            kind, _, value = line.rstrip('\n').partition(' ')
+            if kind == 'share':
+                with contextlib.suppress(ValueError):
+                    self.peak_share = max(self.peak_share, float(value))
+            elif kind == 'trip':
+                self.tripped = value
+                self.on_trip(value)
+        with contextlib.suppress(Exception):
+            proc.wait(timeout=5.0)
 
 
 class RealtimeSetup:

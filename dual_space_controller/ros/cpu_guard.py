@@ -1,0 +1,114 @@
+"""The CPU guard of a realtime process, as a process of its own: ``python -m dual_space_controller.ros.cpu_guard``.
+
+Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by hand)::
+
+    python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY
+
+Every ``WINDOW`` s it reads the CPU time of every thread of process ``PID`` (``/proc/PID/task/*/schedstat``, ns)
+and prints ``ready`` once, then ``share S`` (the share of one core used over the window); when ``S > BUDGET`` it puts every thread of
+``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits. It runs at SCHED_FIFO
+``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded process's), so it runs while
+that process spins; it only sleeps and reads ``/proc``.
+
+Why a process and not a thread: a guard thread of the guarded Python process needs its GIL, and a thread that
+holds the GIL inside a C call (rclpy's ``publish`` does) while another thread spins starves it. Measured
+(2026-12-20, ``experiment --mode realtime`` while a second realtime ``experiment`` on another ROS_DOMAIN_ID
+started): the plant's main thread waited inside ``Publisher.publish`` holding the GIL while a Fast DDS thread of
+the same process spun at SCHED_FIFO for 35 minutes; the guard thread never ran, and the second run's plant on the
+same CPU never got it (it could not even die of SIGKILL).
+
+It ends with the guarded process (PR_SET_PDEATHSIG SIGKILL, and it exits when ``PID`` is gone), or on SIGTERM.
+No rclpy, no numpy: it starts in a few tens of ms.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+import time
+
+_PR_SET_PDEATHSIG = 1
+
+
+def cpu_ns(pid: int) -> int | None:
+    """CPU time (ns) of every thread of ``pid`` so far; None once the process is gone."""
+    total = 0
+    try:
+        tids = os.listdir(f'/proc/{pid}/task')
+    except OSError:
+        return None
+    for tid in tids:
+        try:
+            with open(f'/proc/{pid}/task/{tid}/schedstat') as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):   # a thread that ended meanwhile
+            pass
+    return total
+
+
+def demote(pid: int) -> int:
+    """Every thread of ``pid`` under SCHED_OTHER; how many threads were changed."""
+    n = 0
+    try:
+        tids = os.listdir(f'/proc/{pid}/task')
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+            n += 1
+        except OSError:
+            pass
+    return n
+
+
+def guard(pid: int, budget: float, window: float, out: object = sys.stdout) -> str | None:
+    """Watch ``pid`` until it exceeds ``budget`` (then demote it and return the text) or ends (None)."""
+    def say(line: str) -> None:
+        print(line, file=out, flush=True)   # type: ignore[call-overload]
+
+    cpu0, wall0 = cpu_ns(pid), time.monotonic_ns()
+    say('ready')
+    while cpu0 is not None:
+        time.sleep(window)
+        cpu, wall = cpu_ns(pid), time.monotonic_ns()
+        if cpu is None:
+            return None
+        share = (cpu - cpu0) / max(1, wall - wall0)
+        cpu0, wall0 = cpu, wall
+        say(f'share {share:.4f}')
+        if share > budget:
+            demote(pid)
+            text = (f'SCHED_FIFO dropped: the process used {100 * share:.0f} % of a core over {window:g} s '
+                    f'(> realtime.cpu_budget = {100 * budget:.0f} %); normal scheduling from now on')
+            say(f'trip {text}')
+            return text
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 4:
+        print('usage: python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY', file=sys.stderr)
+        return 2
+    pid, budget, window, priority = int(args[0]), float(args[1]), float(args[2]), int(args[3])
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, 9, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != pid:          # the guarded process is gone already
+        return 0
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
+    except OSError:
+        pass
+    try:
+        guard(pid, budget, window)
+    except (KeyboardInterrupt, BrokenPipeError):
+        pass
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""The CPU guard of a realtime process (ros/realtime.CpuGuard, ros/cpu_guard.py): a runaway SCHED_FIFO process is
+put back under normal scheduling within its budget window, also while one of its threads holds the GIL.
+
+Each case runs in a child process on the last CPU: it enters SCHED_FIFO with a budget of 50 % over 0.2 s and then
+spins for a bounded time (a numpy sort releases the GIL: ~2-4 s of one core), so a guard that fails costs seconds,
+never the machine. Skipped where SCHED_FIFO is refused (no CAP_SYS_NICE).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from dual_space_controller.ros import realtime
+
+CHILD = textwrap.dedent('''
+    import json, os, sys, threading, time
+    import numpy as np
+    from dual_space_controller.ros import realtime
+    trips = []
+    cpu = max(os.sched_getaffinity(0))
+    data = np.random.default_rng(0).random(20_000_000)
+    rt = realtime.enter_realtime(10, [cpu], 0.5, 0.2, trips.append)
+    if rt.refused:
+        print(json.dumps({'refused': rt.refused})); sys.exit(0)
+    spinner = threading.Thread(target=lambda: [np.sort(data) for _ in range(3)])
+    t0 = time.monotonic()
+    print('start', flush=True)
+    spinner.start()
+    spinner.join()
+    time.sleep(0.3)                               # the reader thread reports the trip
+    print(json.dumps({'trips': trips, 'policy': os.sched_getscheduler(0), 'spin_s': time.monotonic() - t0,
+                      'peak': rt.guard.peak_share}))
+    rt.stop()
+''')
+
+
+def _run() -> dict:
+    """The child's report, plus ``demoted_after``: seconds from its spin's start until this process saw its main
+    thread under SCHED_OTHER (polled every 10 ms)."""
+    p = subprocess.Popen([sys.executable, '-c', CHILD], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    assert p.stdout is not None and p.stderr is not None
+    first = p.stdout.readline()
+    demoted_after = None
+    if first.strip() == 'start':
+        t0 = time.monotonic()
+        while p.poll() is None and time.monotonic() - t0 < 30.0:
+            try:
+                if os.sched_getscheduler(p.pid) == os.SCHED_OTHER:
+                    demoted_after = time.monotonic() - t0
+                    break
+            except OSError:
+                break
+            time.sleep(0.01)
+    rest, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    res = json.loads((first + rest).strip().splitlines()[-1])
+    if 'refused' in res:
+        pytest.skip(f"SCHED_FIFO refused here: {res['refused']}")
+    return res | {'demoted_after': demoted_after}
+
+
+def test_a_runaway_fifo_process_is_demoted_within_its_budget_window() -> None:
+    """A thread spins (in a C call, without the GIL) at SCHED_FIFO: within the window (+0.5 s) every thread of the
+    process is under SCHED_OTHER, the trip is reported once with the budget, and the peak share is above it."""
+    res = _run()
+    assert res['demoted_after'] is not None and res['demoted_after'] < 0.2 + 0.5, res   # window + slack
+    assert len(res['trips']) == 1, res
+    assert 'SCHED_FIFO dropped' in res['trips'][0] and 'realtime.cpu_budget = 50 %' in res['trips'][0]
+    assert res['policy'] == os.SCHED_OTHER, res
+    assert res['peak'] > 0.5
+
+
+def test_the_guard_process_ends_with_the_guarded_process() -> None:
+    """A guard whose process exits (or is killed) does not stay behind."""
+    code = textwrap.dedent('''
+        import os, sys, time
+        from dual_space_controller.ros import realtime
+        rt = realtime.enter_realtime(10, [max(os.sched_getaffinity(0))], 0.9, 0.2, print)
+        print(rt.guard._proc.pid if rt.guard else -1, flush=True)
+        time.sleep(30)
+    ''')
+    p = subprocess.Popen([sys.executable, '-c', code], stdout=subprocess.PIPE, text=True,
+                         env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    assert p.stdout is not None
+    guard = int(p.stdout.readline())
+    if guard < 0:
+        p.kill()
+        p.wait()
+        pytest.skip('SCHED_FIFO refused here')
+    assert os.path.exists(f'/proc/{guard}')
+    p.kill()
+    p.wait()
+    for _ in range(50):
+        if not os.path.exists(f'/proc/{guard}') or open(f'/proc/{guard}/stat').read().split()[2] == 'Z':
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail(f'guard process {guard} outlived its process')
+
+
+def test_the_guard_reads_every_thread_of_a_process() -> None:
+    """cpu_ns sums the threads' schedstat; a process that is gone reads None."""
+    from dual_space_controller.ros import cpu_guard
+
+    a = cpu_guard.cpu_ns(os.getpid())
+    sum(range(2_000_000))
+    b = cpu_guard.cpu_ns(os.getpid())
+    assert a is not None and b is not None and b > a
+    assert cpu_guard.cpu_ns(2 ** 22 + 12345) is None
+    assert realtime.CpuGuard(0.5, 0.2, 5, print).tripped is None
