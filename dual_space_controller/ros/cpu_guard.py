@@ -5,8 +5,8 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
     python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY
 
 Every ``WINDOW`` s it reads the CPU time of every thread of process ``PID`` (``/proc/PID/task/*/schedstat``, ns)
-and prints ``ready`` once, then ``share S`` (the share of one core used over the window); when ``S > BUDGET`` it puts every thread of
-``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits. It runs at SCHED_FIFO
+and prints ``ready`` once, then ``share S`` (the share of one core used over the window); when ``S > BUDGET``
+it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits. It runs at SCHED_FIFO
 ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded process's), so it runs while
 that process spins; it only sleeps and reads ``/proc``.
 
@@ -88,6 +88,7 @@ def guard(pid: int, budget: float, window: float, out: object = sys.stdout) -> s
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Guard the process named on the command line (see the module); 0, or 2 for a bad command line."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 4:
         print('usage: python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY', file=sys.stderr)
