@@ -6,9 +6,9 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
 
 Every ``WINDOW`` s it reads the CPU time of every thread of process ``PID`` (``/proc/PID/task/*/schedstat``, ns)
 and prints ``ready`` once, then ``share S`` (the share of one core used over the window); when ``S > BUDGET``
-it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits. It runs at SCHED_FIFO
-``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded process's), so it runs while
-that process spins; it only sleeps and reads ``/proc``.
+it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits.
+It runs at SCHED_FIFO ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded
+process's), so it runs while that process spins; it only sleeps and reads ``/proc``.
 
 Why a process and not a thread: a guard thread of the guarded Python process needs its GIL, and a thread that
 holds the GIL inside a C call (rclpy's ``publish`` does) while another thread spins starves it. Measured
