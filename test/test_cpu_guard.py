@@ -116,3 +116,32 @@ def test_the_guard_reads_every_thread_of_a_process() -> None:
     assert a is not None and b is not None and b > a
     assert cpu_guard.cpu_ns(2 ** 22 + 12345) is None
     assert realtime.CpuGuard(0.5, 0.2, 5, print).tripped is None
+
+
+def test_a_second_realtime_graph_waits_for_the_first_and_names_it(tmp_path, monkeypatch) -> None:
+    """harness.one_realtime_graph: while another process holds the machine's realtime lock, a run says whom it
+    waits for and fails after its wait with the holder's pid; once the holder exits, it takes the lock."""
+    from dual_space_controller.tools import harness
+
+    lock = tmp_path / 'realtime.lock'
+    monkeypatch.setattr(harness, 'REALTIME_LOCK', lock)
+    holder = subprocess.Popen([sys.executable, '-c', textwrap.dedent(f'''
+        import fcntl, os, sys, time
+        fd = os.open({str(lock)!r}, os.O_RDWR | os.O_CREAT, 0o666)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        os.pwrite(fd, f'{{os.getpid()}}\\n'.encode(), 0)
+        print('held', flush=True)
+        time.sleep(60)
+    ''')], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == 'held'
+        said: list[str] = []
+        with pytest.raises(RuntimeError, match=f'pid {holder.pid}'):
+            with harness.one_realtime_graph(said.append, wait=1.0):
+                pass
+        assert len(said) == 1 and f'pid {holder.pid}' in said[0]
+    finally:
+        holder.kill()
+        holder.wait()
+    with harness.one_realtime_graph(said.append, wait=5.0):
+        assert lock.read_text().strip() == str(os.getpid())

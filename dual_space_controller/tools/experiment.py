@@ -87,6 +87,7 @@ from dual_space_controller.tools.harness import (
     Interruption,
     child_env,
     fifo,
+    one_realtime_graph,
     start_child,
     stop_all,
     supervise,
@@ -197,6 +198,8 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         executor: Any = None
         relay: Child | None = None
         joined = contextlib.ExitStack()
+        if realtime:
+            joined.enter_context(one_realtime_graph(say))
         if collect and hosts is not None:
             joined.enter_context(hosts.joined('base'))
         try:

@@ -22,10 +22,12 @@ here. What it guarantees (issue 10):
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -108,6 +110,48 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     if sys.prefix not in prefixes:     # the pip-installed ROS 2 message packages (ament index) live here
         env['AMENT_PREFIX_PATH'] = os.pathsep.join([*prefixes, sys.prefix])
     return env
+
+
+#: Held (``flock``) by the runner of a realtime graph for as long as it runs: realtime graphs do not share a
+#: machine. Measured (2026-12-20, two ``experiment --mode realtime`` started 25 s apart on different
+#: ROS_DOMAIN_IDs): when the second graph's processes start, Fast DDS threads of the first graph's plant,
+#: controller and camera spin (95 %, 87 %, 82 % of a core) and their CPU guards demote them; with the CPU guard
+#: as a thread both plants hung for good. A lockstep graph or a plain node beside a realtime graph did not do it.
+REALTIME_LOCK = Path(tempfile.gettempdir()) / 'dsc-realtime-graph.lock'
+#: How long a realtime run waits for another one on the machine to end (s).
+REALTIME_WAIT = 900.0
+
+
+@contextlib.contextmanager
+def one_realtime_graph(say: Callable[[str], None], wait: float = REALTIME_WAIT) -> Iterator[None]:
+    """Hold the machine's realtime lock (:data:`REALTIME_LOCK`) inside the block; wait for it if another run has it.
+
+    Raises RuntimeError naming the holder after ``wait`` s. The kernel releases the lock when its holder exits,
+    however it ends (SIGKILL included).
+    """
+    fd = os.open(REALTIME_LOCK, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        deadline = time.monotonic() + wait
+        told = False
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                holder = os.pread(fd, 32, 0).decode(errors='replace').strip() or '?'
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f'another realtime run (pid {holder}) has held {REALTIME_LOCK} for more '
+                                       f'than {wait:g} s: realtime runs do not share a machine (README)') from None
+                if not told:
+                    say(f'waiting for the realtime run of pid {holder} to end: realtime graphs do not share a '
+                        'machine (README, "One realtime graph per machine")')
+                    told = True
+                time.sleep(0.5)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f'{os.getpid()}\n'.encode(), 0)
+        yield
+    finally:
+        os.close(fd)
 
 
 def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str], hosts: NetnsHosts | None = None) -> Child:

@@ -75,6 +75,9 @@ class Graph:
         from dual_space_controller.tools.collector import make_collector
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self._rec: Any = None
+        # one realtime graph per machine (harness.REALTIME_LOCK); released in _leave_hosts, the last step of exit
+        self._machine: Any = harness.one_realtime_graph(lambda text: print(f'faults: {text}', file=sys.stderr))
+        self._machine.__enter__()
         if self.netem is not None:
             self.hosts = hosts_mod.NetnsHosts(relay=True)
             self.hosts.__enter__()
@@ -166,6 +169,9 @@ class Graph:
         if self.hosts is not None:
             self.hosts.__exit__(None, None, None)
             self.hosts = None
+        machine, self._machine = getattr(self, '_machine', None), None
+        if machine is not None:
+            machine.__exit__(None, None, None)
 
     def relay_events(self) -> list[dict[str, Any]]:
         """The relay's events so far (start, partitions, its final counts; see tools/netem_relay.py)."""
