@@ -2,14 +2,17 @@
 
 Usage::
 
-    .venv/bin/python bench/bench_memory.py [--duration S] [--interval S] [--json FILE] [--out DIR]
+    .venv/bin/python bench/bench_memory.py [--duration S] [--interval S] [--json FILE] [--out DIR] [--with-report]
 
 Starts ``experiment --scenario line --mode realtime --duration S`` (recording, as a user runs it), samples the
 resident memory (VmRSS) of the runner and of each of its children every ``interval`` s while the loop runs,
 and prints per process the RSS at the first sample after start-up, the last sample, the largest, and the
 growth rate fitted over the run (MiB/hour; a least-squares slope over the samples after the first minute or
 the first tenth of the run). Memory bounded by the run's configuration shows as a slope near 0 whatever
-``--duration``. The run's report is built after the loop, from the bag, and is not part of the figure.
+``--duration``. The experiment runs with ``--no-report`` (record only: the bag gets the run's meta and its
+completeness check) unless ``--with-report``: building the report holds the whole run in memory (the runner
+held 788 MB while building the report of a 150 s realtime run, 2026-12-20), which is the part of a long run
+that is not yet bounded (README); it is not part of the figure either way.
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 228 if unset).
@@ -72,12 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--interval', type=float, default=10.0, help='seconds between samples')
     ap.add_argument('--out', default=None, help='run directory (default: a temporary one)')
     ap.add_argument('--json', metavar='FILE', help='write the figures as JSON here')
+    ap.add_argument('--with-report', action='store_true',
+                    help='let the experiment build its report after the loop (default: --no-report, record only)')
     args = ap.parse_args(argv)
     run = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix='bench-memory-'))
     run.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, '-m', 'dual_space_controller.tools.experiment', '--scenario', 'line', '--mode',
            'realtime', '--duration', str(args.duration), '--out', str(run / 'out'), '--bag', str(run / 'bag'),
-           '--no-plots', '--accept-incomplete']
+           '--no-plots', '--accept-incomplete', *([] if args.with_report else ['--no-report'])]
     print(f'bench_memory: {" ".join(cmd[2:])} (ROS_DOMAIN_ID={os.environ["ROS_DOMAIN_ID"]}); logs in {run}')
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(run / 'experiment.log', 'wb'), stderr=subprocess.STDOUT)
     series: dict[str, list[tuple[float, float]]] = {}

@@ -280,6 +280,23 @@ def test_bag_to_run_equals_the_experiment_and_the_offline_loop(recorded: Recorde
 PLANAR3_TOL = 1e-12
 
 
+def test_record_only_run_keeps_its_bag_checked_and_reportable(tmp_path: Path, ros_domain: int,
+                                                             no_leftover_processes: None) -> None:
+    """``experiment --no-report`` (long runs): no report in --out, the bag has the run's meta, the console line
+    has the completeness check; ``report BAG`` makes the report later."""
+    out, bag = tmp_path / 'out', tmp_path / 'bag'
+    proc = subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.experiment', '--scenario', 'line',
+                           '--mode', 'lockstep', '--duration', '0.5', '--out', str(out), '--bag', str(bag),
+                           '--no-report'], env=ros_env(ros_domain), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert 'no report (--no-report): recorded 3514 of 3514 published messages' in proc.stdout, proc.stdout
+    assert not (out / 'metrics.json').exists()
+    with BagReader(bag) as reader:
+        info = bag_tools.read_run_info(reader)
+    assert info.meta is not None and info.controller_params is not None
+    assert report_mod.main([str(bag), '--no-plots']) == 0 and (bag / 'report' / 'metrics.json').is_file()
+
+
 def test_table_of_a_run_whose_estimate_comes_from_the_urdf(tmp_path: Path, ros_domain: int,
                                                           no_leftover_processes: None) -> None:
     # planar3: adaptation.theta_hat0 is empty (θ_hat0 from the URDF, 7 base parameters): the columns are sized

@@ -2,7 +2,7 @@
 """``experiment``: run a scenario on the ROS 2 graph (plant, camera, controller) and report like ``simulate``.
 
     experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
-               [--params-file FILE ...] [--out DIR] [--in-process] [--priority N] [--no-plots]
+               [--params-file FILE ...] [--out DIR] [--in-process] [--priority N] [--no-plots] [--no-report]
                [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
 
 The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
@@ -396,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--dds-heartbeat', type=float, default=HEARTBEAT_PERIOD, metavar='S',
                     help='with --hosts netns: heartbeat period of the reliable writers (default '
                          f'{HEARTBEAT_PERIOD:g} s; 0: Fast DDS\'s default, 3 s: see README)')
+    ap.add_argument('--no-report', action='store_true',
+                    help='record only: the bag gets the run\'s meta and is checked for completeness, no report is '
+                         'built (for long runs: building it holds the whole run in memory; `report BAG` later)')
     ap.add_argument('--accept-incomplete', action='store_true',
                     help='exit 0 even when the bag lacks messages the nodes published (the report says so)')
     return ap
@@ -479,6 +482,8 @@ def main(argv: list[str] | None = None) -> int:
             print('experiment: interrupted', file=sys.stderr, flush=True)
         if res.status != 0 and not interrupted:
             return 1
+        if record and args.no_report:
+            return _record_only(bag, scn, args, res, interrupted)
         if record:
             try:
                 table, metrics, meta = report_from_bag(bag, scn, args.mode, res)
@@ -520,6 +525,23 @@ def main(argv: list[str] | None = None) -> int:
     if interrupted:
         return 130
     if complete is not None and not complete['complete'] and not args.accept_incomplete:
+        print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
+              'accept it)', file=sys.stderr)
+        return 1
+    return 0
+
+
+def _record_only(bag: Path, scn: Scenario, args: argparse.Namespace, res: ExperimentResult,
+                 interrupted: str | None) -> int:
+    """``--no-report``: the run's meta into the bag and its completeness (streamed from the bag), one line."""
+    write_run_meta(bag, res.meta if res.meta is not None else scenario_meta(scn), scn.controller, mode=args.mode,
+                   plant_params=scn.plant, camera_params=scn.camera)
+    complete = recording_completeness(bag, res.nodes)
+    print(f"experiment: {scn.name} ({args.mode}): recorded, no report (--no-report): {complete['summary']}, "
+          f"{res.wall_time:.1f} s -> bag {bag} (report: `report {bag}`)", flush=True)
+    if interrupted:
+        return 130
+    if not complete['complete'] and not args.accept_incomplete:
         print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
               'accept it)', file=sys.stderr)
         return 1
