@@ -116,9 +116,9 @@ def test_camera_killed_and_restarted(ros_domain, no_leftover_processes, tmp_path
 def test_controller_killed_the_watchdog_stops_the_arm_and_a_restart_converges(ros_domain, no_leftover_processes,
                                                                              tmp_path):
     """Injected: SIGKILL to the controller while the arm tracks (0.5 s into tracking), a new controller 1 s later.
-    Holds: zero torque within watchdog.timeout + 20 ms until the new controller commands, the trip on
-    /scara_plant/status and logged once, joint speeds braked below 5 % of their value at the kill within 1 s;
-    the new controller converges (below 1.3 mV) within 8 s of its first command."""
+    Holds: zero torque within watchdog.timeout + 20 ms (the plant's periods) until the new controller commands,
+    the trip on /scara_plant/status and logged once, joint speeds braked below 5 % of their value at the kill
+    within 1 s; the new controller converges (below 1.3 mV) within 8 s of its first command."""
     res = _run('controller_kill_restart', tmp_path, KILL_RESTART_ATTEMPTS)
     log = (max(tmp_path.glob('controller_kill_restart*')) / 'scara_plant.log').read_text()   # the last attempt
     assert 'watchdog: no valid command' in log and 'watchdog: cleared after' in log

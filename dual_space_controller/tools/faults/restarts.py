@@ -95,11 +95,11 @@ def controller_kill_restart(run_dir: Path) -> CaseResult:
     then started again 1 s later. (Killed during reaching instead, the brake leaves the arm wherever it stops;
     from some of those points the reaching law takes it to a part of the Cartesian region's boundary that the
     camera does not see, and there it stays: see README, "Behaviour worth knowing".)
-    Holds: the plant's watchdog applies zero torque within watchdog.timeout (+20 ms) and keeps it until the new
-    controller commands; the trip is on /scara_plant/status (level ERROR) and logged once; the brake (2 N m
-    s/rad) takes the joint speeds below 5 % of their value at the kill within 1 s; the restarted controller
-    reaches, sees and tracks again below 1.3 mV within 8 s of its first command; the watchdog reports the
-    recovery.
+    Holds: the plant's watchdog applies zero torque within watchdog.timeout (+20 ms, counted in the plant's own
+    periods) and keeps it until the new controller commands; the trip is on /scara_plant/status (level ERROR)
+    and logged once; the brake (2 N m s/rad) takes the joint speeds below 5 % of their value at the kill within
+    1 s; the restarted controller reaches, sees and tracks again below 1.3 mV within 8 s of its first command;
+    the watchdog reports the recovery.
     """
     res = CaseResult('controller_kill_restart')
     timeout = 0.1
@@ -124,8 +124,18 @@ def controller_kill_restart(run_dir: Path) -> CaseResult:
         zero = np.all(eff == 0.0, axis=1)
         i_zero = _first_index((js_t > t_kill) & zero)
         to_zero = None if i_zero is None else (js_t[i_zero] - dt_ns - t_kill) * 1e-9
-        res.check(f'zero torque within watchdog.timeout + {WATCHDOG_SLACK:g} s of the kill',
-                  to_zero is not None and to_zero <= timeout + WATCHDOG_SLACK, f'{_fmt(to_zero, "s")}')
+        # counted in the plant's own periods: a plant process that stalls (seen: three 1.0 s stalls right after
+        # the kill, the plant inside publish, in two failed attempts on a loaded host) steps neither the arm nor
+        # the stale command meanwhile; the stall itself is in the loop's figures (missed periods)
+        first_zero = js_t[i_zero] if i_zero is not None else js_t[-1] + 1
+        stale = int(((js_t > t_kill) & ~zero & (js_t < first_zero)).sum())
+        stale_max = math.ceil((timeout + WATCHDOG_SLACK) / (dt_ns * 1e-9))
+        after = js_t[js_t > t_kill - dt_ns]
+        gap = float(np.max(np.diff(after))) * 1e-9 if after.size > 1 else math.nan
+        res.check(f'zero torque within watchdog.timeout + {WATCHDOG_SLACK:g} s of the kill (in the plant\'s periods)',
+                  i_zero is not None and stale <= stale_max,
+                  f'{stale} period(s) with the stale command (at most {stale_max}); first zero torque '
+                  f'{_fmt(to_zero, "s")} after the kill, longest gap between periods {_fmt(gap, "s")}')
         held = (js_t > (js_t[i_zero] if i_zero is not None else t_kill)) & (
             js_t <= (t_first_cmd if t_first_cmd is not None else js_t[-1]))
         res.check('zero torque until the restarted controller commands', bool(zero[held].all()) and held.any(),
