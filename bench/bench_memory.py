@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             if started is None:
                 continue
             t = time.monotonic() - started
-            if t > args.duration:          # the loop is over: what follows is the report
+            # the loop is over when the plant has ended (or the duration has passed): what follows is the
+            # runner's work on the bag, not the run
+            if t > args.duration or not any(n == 'plant_node' for n in kids.values()):
                 break
             for pid, name in [(proc.pid, 'experiment'), *kids.items()]:
                 r = rss_mib(pid)
@@ -114,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, s in sorted(series.items()):
         fit = [x for x in s if x[0] >= skip]
         d = {'start_mib': s[0][1], 'end_mib': s[-1][1], 'max_mib': max(r for _, r in s),
-             'growth_mib_per_hour': slope(fit), 'samples': len(s)}
+             'growth_mib_per_hour': slope(fit), 'samples': len(s),
+             'series': [[round(t, 1), round(r, 2)] for t, r in s]}
         out['processes'][name] = d
         g = d['growth_mib_per_hour']
         print(f'{name:<16} {d["start_mib"]:10.1f} {d["end_mib"]:10.1f} {d["max_mib"]:10.1f} '

@@ -39,6 +39,7 @@ sequence numbers: :func:`publishers_per_topic`) is read, with a note in the meta
 
 from __future__ import annotations
 
+import array
 import json
 import math
 import os
@@ -369,7 +370,8 @@ def recording_completeness(bag: Path, nodes: Mapping[str, Any]) -> dict[str, Any
     counts, the joint-state stamp gaps beside the plant's skipped periods, how many messages were written with
     a log time before an earlier one (``mcap doctor``'s warning), ``complete`` and a one-line ``summary``.
     """
-    from mcap.reader import make_reader
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
 
     from dual_space_controller.bag.reader import BagReader
     from dual_space_controller.ros import cdr
@@ -382,26 +384,31 @@ def recording_completeness(bag: Path, nodes: Mapping[str, Any]) -> dict[str, Any
                 published[topic] = published.get(topic, 0) + int(n)
     recorded: dict[str, int] = {}
     backwards = 0
-    stamps: list[int] = []
+    stamps = array.array('q')          # every joint-state stamp: 8 bytes each (a list of ints: ~36)
     with BagReader(bag) as reader:
         files = reader.files
     for f in files:
+        # file order, one chunk at a time (mcap's StreamReader): mcap's iter_messages(log_time_order=False)
+        # held 9.9 GB while reading the 16.5 million messages of a one-hour run
         with open(f, 'rb') as fh:
             last = -1
             chan_topic: dict[int, str] = {}
-            for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
-                chan_topic[channel.id] = channel.topic
-                recorded[channel.topic] = recorded.get(channel.topic, 0) + 1
-                if message.log_time < last:
-                    backwards += 1
-                last = max(last, message.log_time)
-                if channel.topic == TOPIC_JOINT_STATES:
-                    stamps.append(cdr.read_stamp(message.data))
+            for record in StreamReader(fh, skip_magic=False).records:
+                if isinstance(record, Channel):
+                    chan_topic[record.id] = record.topic
+                elif isinstance(record, Message):
+                    topic = chan_topic[record.channel_id]
+                    recorded[topic] = recorded.get(topic, 0) + 1
+                    if record.log_time < last:
+                        backwards += 1
+                    last = max(last, record.log_time)
+                    if topic == TOPIC_JOINT_STATES:
+                        stamps.append(cdr.read_stamp(record.data))
     per_topic = {t: {'published': n, 'recorded': recorded.get(t, 0)} for t, n in sorted(published.items())}
     missing = {t: v['published'] - v['recorded'] for t, v in per_topic.items() if v['recorded'] < v['published']}
     gaps = 0
     if len(stamps) > 1:
-        d = np.diff(np.sort(np.array(stamps, dtype=np.int64))).astype(np.float64)
+        d = np.diff(np.sort(np.frombuffer(stamps, dtype=np.int64))).astype(np.float64)
         step = float(np.median(d))
         gaps = int(np.sum(np.maximum(np.round(d / step) - 1.0, 0.0))) if step > 0 else 0
     skipped = int((nodes.get('scara_plant') or {}).get('skipped_periods') or 0)
