@@ -91,14 +91,15 @@ def main(argv: list[str] | None = None) -> int:
         while proc.poll() is None:
             time.sleep(args.interval)
             kids = children(proc.pid)
-            if started is None and any(n == 'plant_node' for n in kids.values()):
+            plant_runs = 'plant_node' in kids.values()
+            if started is None and plant_runs:
                 started = time.monotonic()
             if started is None:
                 continue
             t = time.monotonic() - started
             # the loop is over when the plant has ended (or the duration has passed): what follows is the
             # runner's work on the bag, not the run
-            if t > args.duration or not any(n == 'plant_node' for n in kids.values()):
+            if t > args.duration or not plant_runs:
                 break
             for pid, name in [(proc.pid, 'experiment'), *kids.items()]:
                 r = rss_mib(pid)

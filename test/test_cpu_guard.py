@@ -1,9 +1,12 @@
 """The CPU guard of a realtime process (ros/realtime.CpuGuard, ros/cpu_guard.py): a runaway SCHED_FIFO process is
-put back under normal scheduling within its budget window, also while one of its threads holds the GIL.
+put back under normal scheduling within its budget window; the guard process ends with its process; a second
+realtime graph waits for the machine's realtime lock (tools/harness.one_realtime_graph).
 
 Each case runs in a child process on the last CPU: it enters SCHED_FIFO with a budget of 50 % over 0.2 s and then
-spins for a bounded time (a numpy sort releases the GIL: ~2-4 s of one core), so a guard that fails costs seconds,
-never the machine. Skipped where SCHED_FIFO is refused (no CAP_SYS_NICE).
+spins for a bounded time (a numpy sort releases the GIL: ~2-6 s of one core), so a guard that fails costs seconds,
+never the machine. Skipped where SCHED_FIFO is refused (no CAP_SYS_NICE). The case that made the guard a process
+of its own (a thread holding the GIL inside a C call while another spins, which starves a guard *thread*) is
+shown at the graph level: README, "One realtime graph per machine".
 """
 
 from __future__ import annotations

@@ -63,10 +63,10 @@ def demote(pid: int) -> int:
     return n
 
 
-def guard(pid: int, budget: float, window: float, out: object = sys.stdout) -> str | None:
+def guard(pid: int, budget: float, window: float) -> str | None:
     """Watch ``pid`` until it exceeds ``budget`` (then demote it and return the text) or ends (None)."""
     def say(line: str) -> None:
-        print(line, file=out, flush=True)   # type: ignore[call-overload]
+        print(line, flush=True)
 
     cpu0, wall0 = cpu_ns(pid), time.monotonic_ns()
     say('ready')

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from dual_space_controller.ros.cpu_guard import demote
+
 _PR_SET_TIMERSLACK = 29
 _PR_SET_PDEATHSIG = 1
 
@@ -121,15 +123,9 @@ def set_fifo(priority: int) -> str | None:
     return None
 
 
-def set_normal(skip: Sequence[int] = ()) -> None:
-    """Normal scheduling (SCHED_OTHER) for every thread of this process but ``skip``."""
-    for tid in thread_ids():
-        if tid in skip:
-            continue
-        try:
-            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
+def set_normal() -> None:
+    """Normal scheduling (SCHED_OTHER) for every thread of this process (what the CPU guard does to a runaway)."""
+    demote(os.getpid())
 
 
 def die_with_parent(parent_pid: int) -> bool:

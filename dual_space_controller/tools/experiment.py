@@ -197,12 +197,12 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         ctx: Any = None
         executor: Any = None
         relay: Child | None = None
-        joined = contextlib.ExitStack()
-        if realtime:
-            joined.enter_context(one_realtime_graph(say))
+        joined = contextlib.ExitStack()      # the realtime lock and the base namespace: closed in the finally
         if collect and hosts is not None:
             joined.enter_context(hosts.joined('base'))
         try:
+            if realtime:
+                joined.enter_context(one_realtime_graph(say))
             environment = child_env(env)
             if hosts is not None:
                 say(f'hosts: {hosts.describe()}')
@@ -524,28 +524,34 @@ def main(argv: list[str] | None = None) -> int:
           f"{rec_info} -> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
     if interrupted:
         return 130
-    if complete is not None and not complete['complete'] and not args.accept_incomplete:
-        print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
-              'accept it)', file=sys.stderr)
-        return 1
-    return 0
+    return _completeness_status(complete, args.accept_incomplete)
 
 
 def _record_only(bag: Path, scn: Scenario, args: argparse.Namespace, res: ExperimentResult,
                  interrupted: str | None) -> int:
     """``--no-report``: the run's meta into the bag and its completeness (streamed from the bag), one line."""
-    write_run_meta(bag, res.meta if res.meta is not None else scenario_meta(scn), scn.controller, mode=args.mode,
-                   plant_params=scn.plant, camera_params=scn.camera)
+    _store_meta(bag, scn, args.mode, res)
     complete = recording_completeness(bag, res.nodes)
     print(f"experiment: {scn.name} ({args.mode}): recorded, no report (--no-report): {complete['summary']}, "
           f"{res.wall_time:.1f} s -> bag {bag} (report: `report {bag}`)", flush=True)
     if interrupted:
         return 130
-    if not complete['complete'] and not args.accept_incomplete:
+    return _completeness_status(complete, args.accept_incomplete)
+
+
+def _completeness_status(complete: Mapping[str, Any] | None, accept_incomplete: bool) -> int:
+    """1 (with the error on stderr) for an incomplete recording not accepted by ``--accept-incomplete``, else 0."""
+    if complete is not None and not complete['complete'] and not accept_incomplete:
         print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
               'accept it)', file=sys.stderr)
         return 1
     return 0
+
+
+def _store_meta(bag: Path, scn: Scenario, mode: str, res: ExperimentResult) -> None:
+    """The run's meta and parameters into the bag's custom_data (from the collector's meta, else the scenario)."""
+    write_run_meta(bag, res.meta if res.meta is not None else scenario_meta(scn), scn.controller, mode=mode,
+                   plant_params=scn.plant, camera_params=scn.camera)
 
 
 def _ms(x: float | None) -> str:
@@ -564,8 +570,7 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     ``metrics['recording']``. When the run also had a collector, its table is kept as a cross-check:
     ``bag_vs_collector_max_abs_diff`` (0.0 when the recorder got every message the collector got).
     """
-    meta0 = res.meta if res.meta is not None else scenario_meta(scn)
-    write_run_meta(bag, meta0, scn.controller, mode=mode, plant_params=scn.plant, camera_params=scn.camera)
+    _store_meta(bag, scn, mode, res)
     with Progress(f'experiment: report from {bag}') as progress:
         table, meta = bag_to_run(bag, progress=progress)
     metrics = compute_metrics(table, meta)

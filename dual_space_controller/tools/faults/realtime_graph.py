@@ -75,7 +75,7 @@ class Graph:
         from dual_space_controller.tools.collector import make_collector
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self._rec: Any = None
-        # one realtime graph per machine (harness.REALTIME_LOCK); released in _leave_hosts, the last step of exit
+        # one realtime graph per machine (harness.REALTIME_LOCK); released by _release, the last step of exit
         self._machine: Any = harness.one_realtime_graph(lambda text: print(f'faults: {text}', file=sys.stderr))
         self._machine.__enter__()
         if self.netem is not None:
@@ -91,7 +91,7 @@ class Graph:
                                                  self.run_dir, harness.child_env())
                 hosts_mod.wait_relay(self.relay.proc, self.run_dir / 'netem_relay.log')
             except BaseException:
-                self._leave_hosts()
+                self._release()
                 raise
         self._decoded = {'js': 0, 'mk': 0, 'st': 0}
         self.js: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -156,10 +156,14 @@ class Graph:
         if pinned is not None:
             pinned.__exit__(None, None, None)
             self._pinned = None
-        self._leave_hosts()
+        self._release()
 
-    def _leave_hosts(self) -> None:
-        """Back to this process's namespace, the relay stopped, the namespaces deleted (across hosts only)."""
+    def _release(self) -> None:
+        """What the graph holds, released: this process's namespace, relay and namespaces (across hosts), the lock.
+
+        Back to this process's namespace, the relay stopped, the namespaces deleted, then the machine's realtime
+        lock released (called by ``__exit__`` and when setting up the hosts fails).
+        """
         if self._joined is not None:
             self._joined.__exit__(None, None, None)
             self._joined = None
