@@ -522,9 +522,7 @@ def main(argv: list[str] | None = None) -> int:
           f"t_r = {m['t_r']} s, image error RMS (last 2 s) = {m['image_error_rms_last_2s']:.3e} V, "
           f"{m['steps']} steps in {m['wall_time_s']:.1f} s ({m['steps_per_second']:.0f} steps/s){rt_info}"
           f"{rec_info} -> {paths['metrics'].parent}" + (f", bag {bag}" if record else ''))
-    if interrupted:
-        return 130
-    return _completeness_status(complete, args.accept_incomplete)
+    return _exit_status(interrupted, complete, args.accept_incomplete)
 
 
 def _record_only(bag: Path, scn: Scenario, args: argparse.Namespace, res: ExperimentResult,
@@ -534,13 +532,13 @@ def _record_only(bag: Path, scn: Scenario, args: argparse.Namespace, res: Experi
     complete = recording_completeness(bag, res.nodes)
     print(f"experiment: {scn.name} ({args.mode}): recorded, no report (--no-report): {complete['summary']}, "
           f"{res.wall_time:.1f} s -> bag {bag} (report: `report {bag}`)", flush=True)
+    return _exit_status(interrupted, complete, args.accept_incomplete)
+
+
+def _exit_status(interrupted: str | None, complete: Mapping[str, Any] | None, accept_incomplete: bool) -> int:
+    """130 when interrupted; 1 (the error on stderr) for an incomplete recording not accepted; else 0."""
     if interrupted:
         return 130
-    return _completeness_status(complete, args.accept_incomplete)
-
-
-def _completeness_status(complete: Mapping[str, Any] | None, accept_incomplete: bool) -> int:
-    """1 (with the error on stderr) for an incomplete recording not accepted by ``--accept-incomplete``, else 0."""
     if complete is not None and not complete['complete'] and not accept_incomplete:
         print(f"experiment: error: the recording is incomplete: {complete['summary']} (--accept-incomplete to "
               'accept it)', file=sys.stderr)
