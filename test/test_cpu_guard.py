@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
@@ -76,9 +77,121 @@ def test_a_runaway_fifo_process_is_demoted_within_its_budget_window() -> None:
     res = _run()
     assert res['demoted_after'] is not None and res['demoted_after'] < 0.2 + 0.5, res   # window + slack
     assert len(res['trips']) == 1, res
-    assert 'SCHED_FIFO dropped' in res['trips'][0] and 'realtime.cpu_budget = 50 %' in res['trips'][0]
+    assert 'SCHED_FIFO dropped: its SCHED_FIFO threads used' in res['trips'][0]
+    assert 'realtime.cpu_budget = 50 %' in res['trips'][0]
     assert res['policy'] == os.SCHED_OTHER, res
     assert res['peak'] > 0.5
+
+
+LIVELOCK_CHILD = textwrap.dedent('''
+    import ctypes, json, os, sys, threading, time
+    from dual_space_controller.ros import realtime
+    libc = ctypes.CDLL(None)
+    name, demote_spinner = sys.argv[1], sys.argv[2] == 'demote'
+    lock = ctypes.c_int(0)                                  # a pthread_spinlock_t
+    libc.pthread_spin_init(ctypes.byref(lock), 0)
+    libc.pthread_spin_lock(ctypes.byref(lock))              # this (the loop's) thread holds it
+    trips, out, ready, go = [], {}, threading.Event(), threading.Event()
+
+    def spinner():
+        libc.prctl(15, name.encode(), 0, 0, 0)              # PR_SET_NAME, as Fast DDS names its threads
+        out['tid'] = threading.get_native_id()
+        ready.set()
+        go.wait()
+        t0 = time.monotonic()
+        libc.pthread_spin_lock(ctypes.byref(lock))          # spins (in C, without the GIL) until the loop lets go
+        out['waited'] = time.monotonic() - t0
+        libc.pthread_spin_unlock(ctypes.byref(lock))
+
+    th = threading.Thread(target=spinner)
+    th.start()
+    ready.wait()
+    rt = realtime.enter_realtime(10, [max(os.sched_getaffinity(0))], 0.5, 0.3, trips.append)
+    if rt.refused:
+        print(json.dumps({'refused': rt.refused})); sys.exit(0)
+    if demote_spinner:
+        os.sched_setscheduler(out['tid'], os.SCHED_OTHER, os.sched_param(0))
+    out['policy'] = [os.sched_getscheduler(out['tid']), os.sched_getparam(out['tid']).sched_priority]
+    go.set()
+    time.sleep(0.05 if not demote_spinner else 1.0)         # the loop sleeps; woken, it must run to let go
+    libc.pthread_spin_unlock(ctypes.byref(lock))
+    th.join()
+    time.sleep(0.4)                                         # another guard window
+    print(json.dumps(out | {'trips': trips, 'main': os.sched_getscheduler(0), 'peak': rt.guard.peak_share}))
+    rt.stop()
+''')
+
+
+def _livelock(name: str, demote: bool = False) -> dict:
+    p = subprocess.run([sys.executable, '-c', LIVELOCK_CHILD, name, 'demote' if demote else 'keep'],
+                       capture_output=True, text=True, timeout=60,
+                       env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    if 'refused' in res:
+        pytest.skip(f"SCHED_FIFO refused here: {res['refused']}")
+    return res
+
+
+def test_a_thread_polling_at_the_loops_priority_livelocks_it_until_the_guard_acts() -> None:
+    """Why Fast DDS's sender thread runs one priority lower (realtime.SENDER_THREADS). A thread of the loop's
+    priority, on its CPU, spins for a lock the loop holds; the loop wakes from a 50 ms sleep to release it but
+    cannot run (SCHED_FIFO does not preempt an equal priority) until the guard demotes the process."""
+    res = _livelock('worker')
+    assert res['policy'] == [os.SCHED_FIFO, 10], res
+    assert res['waited'] > 0.3 and len(res['trips']) == 1, res      # the guard's window (0.3 s), not 50 ms
+    assert res['main'] == os.SCHED_OTHER, res
+
+
+def test_fast_dds_sender_thread_one_priority_lower_cannot_livelock_the_loop() -> None:
+    """The same with the thread named as Fast DDS names its flow-controller sender (dds.asyn.*): set_fifo gives
+    it the loop's priority - 1, the woken loop preempts it, the spin lasts the loop's sleep, the guard stays."""
+    res = _livelock('dds.asyn.0.0')
+    assert res['policy'] == [os.SCHED_FIFO, 9], res
+    assert res['waited'] < 0.25 and res['trips'] == [], res
+    assert res['main'] == os.SCHED_FIFO, res
+
+
+def test_the_guard_counts_only_threads_under_sched_fifo() -> None:
+    """A thread under SCHED_OTHER in a realtime process spins for a second: it cannot starve the machine, and
+    the guard (budget 50 %) does not trip."""
+    res = _livelock('worker', demote=True)
+    assert res['policy'] == [os.SCHED_OTHER, 0], res
+    assert res['waited'] > 0.9 and res['trips'] == [] and res['main'] == os.SCHED_FIFO, res
+    assert res['peak'] < 0.5, res
+
+
+def test_the_runner_under_sched_fifo_has_a_guard_too() -> None:
+    """harness.fifo (the experiment runner's priority above the nodes) starts a CPU guard: a runner that spins
+    is demoted within the window, the trip is reported, and normal scheduling holds after the block."""
+    code = textwrap.dedent('''
+        import json, os, sys, threading, time
+        import numpy as np
+        from dual_space_controller.ros import realtime
+        from dual_space_controller.tools import harness
+        realtime.set_affinity([max(os.sched_getaffinity(0))])
+        harness.RUNNER_GUARD_WINDOW = 0.2
+        trips, data = [], np.random.default_rng(0).random(20_000_000)
+        with harness.fifo(10, trips.append) as granted:
+            if not granted:
+                print(json.dumps({'refused': 'SCHED_FIFO'})); sys.exit(0)
+            t0 = time.monotonic()
+            spinner = threading.Thread(target=lambda: [np.sort(data) for _ in range(3)])
+            spinner.start()
+            spinner.join()
+            time.sleep(0.3)
+            inside, spun = os.sched_getscheduler(0), time.monotonic() - t0
+        print(json.dumps({'trips': trips, 'inside': inside, 'after': os.sched_getscheduler(0), 'spun': spun}))
+    ''')
+    p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    if 'refused' in res:
+        pytest.skip('SCHED_FIFO refused here')
+    assert res['spun'] > 0.5 and len(res['trips']) == 1, res
+    assert 'realtime.cpu_budget = 50 %' in res['trips'][0], res
+    assert res['inside'] == os.SCHED_OTHER and res['after'] == os.SCHED_OTHER, res
 
 
 def test_the_guard_process_ends_with_the_guarded_process() -> None:
@@ -110,9 +223,12 @@ def test_the_guard_process_ends_with_the_guarded_process() -> None:
 
 
 def test_the_guard_reads_every_thread_of_a_process() -> None:
-    """cpu_ns sums the threads' schedstat; a process that is gone reads None."""
+    """cpu_ns sums the threads' schedstat; thread_cpu_ns tells each thread's policy; a process that is gone reads
+    None."""
     from dual_space_controller.ros import cpu_guard
 
+    per = cpu_guard.thread_cpu_ns(os.getpid())
+    assert per is not None and per[threading.get_native_id()][1] is (os.sched_getscheduler(0) == os.SCHED_FIFO)
     a = cpu_guard.cpu_ns(os.getpid())
     sum(range(2_000_000))
     b = cpu_guard.cpu_ns(os.getpid())

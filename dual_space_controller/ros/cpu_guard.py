@@ -4,8 +4,10 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
 
     python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY
 
-Every ``WINDOW`` s it reads the CPU time of every thread of process ``PID`` (``/proc/PID/task/*/schedstat``, ns)
-and prints ``ready`` once, then ``share S`` (the share of one core used over the window); when ``S > BUDGET``
+Every ``WINDOW`` s it reads the CPU time of the threads of process ``PID`` that run under SCHED_FIFO (or
+SCHED_RR) (``/proc/PID/task/*/schedstat``, ns; a thread under normal scheduling cannot starve the machine) and
+prints ``ready`` once, then ``share S``
+(the share of one core those threads used over the window); when ``S > BUDGET``
 it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits.
 It runs at SCHED_FIFO ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded
 process's), so it runs while that process spins; it only sleeps and reads ``/proc``.
@@ -29,22 +31,32 @@ import sys
 import time
 
 _PR_SET_PDEATHSIG = 1
+_REALTIME_POLICIES = (os.SCHED_FIFO, os.SCHED_RR)
 
 
 def cpu_ns(pid: int) -> int | None:
     """CPU time (ns) of every thread of ``pid`` so far; None once the process is gone."""
-    total = 0
+    return None if (per := thread_cpu_ns(pid)) is None else sum(ns for ns, _ in per.values())
+
+
+def thread_cpu_ns(pid: int) -> dict[int, tuple[int, bool]] | None:
+    """Each thread of ``pid``: (CPU time so far in ns, whether it runs under SCHED_FIFO or SCHED_RR now).
+
+    None once the process is gone.
+    """
     try:
         tids = os.listdir(f'/proc/{pid}/task')
     except OSError:
         return None
+    out: dict[int, tuple[int, bool]] = {}
     for tid in tids:
         try:
+            realtime = os.sched_getscheduler(int(tid)) in _REALTIME_POLICIES
             with open(f'/proc/{pid}/task/{tid}/schedstat') as f:
-                total += int(f.read().split()[0])
+                out[int(tid)] = (int(f.read().split()[0]), realtime)
         except (OSError, ValueError, IndexError):   # a thread that ended meanwhile
             pass
-    return total
+    return out
 
 
 def demote(pid: int) -> int:
@@ -68,20 +80,21 @@ def guard(pid: int, budget: float, window: float) -> str | None:
     def say(line: str) -> None:
         print(line, flush=True)
 
-    cpu0, wall0 = cpu_ns(pid), time.monotonic_ns()
+    cpu0, wall0 = thread_cpu_ns(pid), time.monotonic_ns()
     say('ready')
     while cpu0 is not None:
         time.sleep(window)
-        cpu, wall = cpu_ns(pid), time.monotonic_ns()
+        cpu, wall = thread_cpu_ns(pid), time.monotonic_ns()
         if cpu is None:
             return None
-        share = (cpu - cpu0) / max(1, wall - wall0)
+        # what the threads under SCHED_FIFO now used since the last reading (a thread new since then: all of it)
+        share = sum(ns - cpu0.get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(1, wall - wall0)
         cpu0, wall0 = cpu, wall
         say(f'share {share:.4f}')
         if share > budget:
             demote(pid)
-            text = (f'SCHED_FIFO dropped: the process used {100 * share:.0f} % of a core over {window:g} s '
-                    f'(> realtime.cpu_budget = {100 * budget:.0f} %); normal scheduling from now on')
+            text = (f'SCHED_FIFO dropped: its SCHED_FIFO threads used {100 * share:.0f} % of a core over '
+                    f'{window:g} s (> realtime.cpu_budget = {100 * budget:.0f} %); normal scheduling from now on')
             say(f'trip {text}')
             return text
     return None

@@ -7,8 +7,8 @@ SCHED_FIFO and its budget
     CPU from every normal process, and two of them took both cores of this machine for 12 minutes (issue 9). So
     every process that raises its priority here also starts a :class:`CpuGuard`: a process of its own
     (:mod:`dual_space_controller.ros.cpu_guard`) one priority above the loop, on the same CPUs, that wakes every
-    ``window`` s, reads the process's CPU time (every thread) and, when the process used more than ``budget`` of
-    one core over that window, puts every thread of the process back under normal scheduling (SCHED_OTHER) for
+    ``window`` s, reads the CPU time of the process's SCHED_FIFO threads and, when they used more than ``budget``
+    of one core over that window, puts every thread of the process back under normal scheduling (SCHED_OTHER) for
     good and reports it (the node logs it and shows it on its status topic). The loops themselves block while
     they wait (see the plant's deadline loop); the guard is the second line, for what nobody foresaw (a Fast DDS
     thread that spun while a second realtime run started on the machine: README). It does not depend on the
@@ -111,11 +111,46 @@ def set_nice(value: int) -> None:
             pass
 
 
+#: Fast DDS's flow-controller sender threads (prefixes of their names): one SCHED_FIFO priority below the rest of
+#: the process. Why: in Fast DDS 2.14 that thread polls (``FlowControllerImpl::run``: while a writer waits to
+#: remove a sample from its queue it loops on a counter, and it retries ``try_lock`` of a writer's mutex), and the
+#: writer it waits for is the loop's own thread blocked on the controller's mutex. At the same priority on the
+#: same CPU the woken loop thread never runs again (SCHED_FIFO does not preempt an equal priority): a livelock.
+#: Measured (``perf record`` of a plant while a second realtime graph started, 2026-12-20): that thread used a
+#: whole core for 2 s inside ``FlowControllerImpl::run`` (trylock, the writers map) while the loop thread did not
+#: run, until the CPU guard demoted the process. One priority lower, the loop thread preempts it as soon as it is
+#: woken; under SCHED_FIFO still, it stays ahead of normal processes (it sends a reliable writer's repairs, and a
+#: publish that has to drop a queued sample waits for it). README, "Fast DDS's sender thread one priority lower".
+SENDER_THREADS = ('dds.asyn',)
+#: Nice value of a sender thread when the process runs at SCHED_FIFO 1 (no lower realtime priority exists).
+SENDER_NICE = -20
+
+
+def thread_name(tid: int, pid: int | str = 'self') -> str:
+    """The name (``comm``) of thread ``tid`` of process ``pid``; '' once it has ended."""
+    try:
+        with open(f'/proc/{pid}/task/{tid}/comm') as f:
+            return f.read().strip()
+    except OSError:
+        return ''
+
+
 def set_fifo(priority: int) -> str | None:
-    """SCHED_FIFO ``priority`` for every thread of this process; None, or the reason it was refused."""
+    """SCHED_FIFO ``priority`` for the threads of this process; None, or the reason it was refused.
+
+    :data:`SENDER_THREADS` get ``priority - 1`` (SCHED_OTHER at :data:`SENDER_NICE` when ``priority`` is 1).
+    """
     try:
         for tid in thread_ids():
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            p = priority - 1 if thread_name(tid).startswith(SENDER_THREADS) else priority
+            try:
+                if p >= 1:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
+                else:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                    os.setpriority(os.PRIO_PROCESS, tid, SENDER_NICE)
+            except ProcessLookupError:   # a thread that ended meanwhile
+                pass
     except (OSError, AttributeError) as e:
         set_normal()
         return str(e)

@@ -222,7 +222,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
             # realtime and not collecting: supervise above the nodes, off their CPU (this thread only sleeps and
             # waits); both undone after the run
             with realtime_pinned(other_cpus if not collect else ()), \
-                    fifo(min(priority + 10, 98) if realtime and priority and not collect else 0):
+                    fifo(min(priority + 10, 98) if realtime and priority and not collect else 0, say):
                 errors += supervise(children, children[-1], limit, interruption, between=between)
                 if executor is not None:
                     drain(executor, collector.rec)

@@ -114,9 +114,9 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
 
 #: Held (``flock``) by the runner of a realtime graph for as long as it runs: realtime graphs do not share a
 #: machine. Measured (2026-12-20, two ``experiment --mode realtime`` started 25 s apart on different
-#: ROS_DOMAIN_IDs): when the second graph's processes start, Fast DDS threads of the first graph's plant,
-#: controller and camera spin (95 %, 87 %, 82 % of a core) and their CPU guards demote them; with the CPU guard
-#: as a thread both plants hung for good. A lockstep graph or a plain node beside a realtime graph did not do it.
+#: ROS_DOMAIN_IDs): the two graphs' plants share the loop's CPU and their recorders the other, so both runs lose
+#: periods and recorded messages (the second one recorded 17,814 of 43,180); before Fast DDS's sender thread ran
+#: one priority lower (``realtime.SENDER_THREADS``) the overlap also livelocked the first graph's plant.
 REALTIME_LOCK = Path(tempfile.gettempdir()) / 'dsc-realtime-graph.lock'
 #: How long a realtime run waits for another one on the machine to end (s).
 REALTIME_WAIT = 900.0
@@ -205,10 +205,26 @@ class Interruption:
             signal.signal(sig, old)   # type: ignore[arg-type]
 
 
+#: The runner's CPU guard under SCHED_FIFO (:func:`fifo`): share of a core over :data:`RUNNER_GUARD_WINDOW` s.
+#: The supervision loop sleeps between short looks; more than this is a runaway.
+RUNNER_CPU_BUDGET = 0.5
+RUNNER_GUARD_WINDOW = 1.0
+
+
 @contextlib.contextmanager
-def fifo(priority: int) -> Iterator[bool]:
-    """SCHED_FIFO ``priority`` for the calling thread while inside (True if granted); normal scheduling after."""
+def fifo(priority: int, on_trip: Callable[[str], None] | None = None) -> Iterator[bool]:
+    """SCHED_FIFO ``priority`` for the calling thread while inside (True if granted); normal scheduling after.
+
+    With its own CPU guard (:class:`~dual_space_controller.ros.realtime.CpuGuard`, :data:`RUNNER_CPU_BUDGET`),
+    like every SCHED_FIFO process of a run: measured 2026-12-20 (two realtime graphs overlapping on purpose), a
+    runner at SCHED_FIFO 30 used 94 % of its CPU in ``Child.stop`` for minutes -- no system call in 4 s under
+    strace, cause not found -- and the camera it waited for, on the same CPU, never ran to exit. ``on_trip(text)``
+    (default: stderr) when the guard demotes this process.
+    """
+    from dual_space_controller.ros.realtime import CpuGuard
+
     granted = False
+    guard = None
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
@@ -216,8 +232,14 @@ def fifo(priority: int) -> Iterator[bool]:
         except OSError:
             granted = False
     try:
+        if granted:
+            guard = CpuGuard(RUNNER_CPU_BUDGET, RUNNER_GUARD_WINDOW, priority + 1,
+                             on_trip or (lambda text: print(f'runner: {text}', file=sys.stderr, flush=True)))
+            guard.start()
         yield granted
     finally:
+        if guard is not None:
+            guard.stop()
         if granted:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
