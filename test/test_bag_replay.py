@@ -41,6 +41,12 @@ OFFSETS_MS = [0, 10, 20, 50, 100, 105, 200, 350, 400, 600, 610, 800]  # log time
 TYPICAL_TOL = 0.003
 MAX_TOL = 0.05
 RATE_TOL = 0.03
+# The timing tests play after --wait-for-subscribers *and* --delay SETTLE s. The replayer's wait ends when its
+# publishers have matched the listener's readers; the listener's side may match the replayer's writer later (its
+# participant learns of the writer from its own discovery traffic), and what the writer sent before that arrives
+# in one burst when the reader matches and asks for it. Seen in full suite runs on a loaded host: the first
+# messages 150-300 ms late, together. `ros2 bag play` users meet the same asymmetry (its --delay).
+SETTLE = 1.0
 
 
 @pytest.fixture
@@ -147,7 +153,7 @@ def test_replay_keeps_order_and_relative_timing(bag: Path, ros_domain: int, list
                                                 no_leftover_processes: None, rate: float) -> None:
     lst = listener_factory({'/replayed/a': Float64MultiArray, '/b': PointStamped})
     proc = _replay([str(bag), '--rate', str(rate), '--topics', '/a', '--remap', '/a:=/replayed/a',
-                    '--wait-for-subscribers', '10'], ros_domain)
+                    '--wait-for-subscribers', '10', '--delay', str(SETTLE)], ros_domain)
     assert proc.returncode == 0, proc.stderr
     _wait_for(lambda: len(lst.got['/replayed/a']) >= len(OFFSETS_MS))
     received = lst.got['/replayed/a']
@@ -160,8 +166,8 @@ def test_replay_clock_drives_sim_time(bag: Path, ros_domain: int, listener_facto
                                       no_leftover_processes: None) -> None:
     hz = 100.0
     lst = listener_factory({'/a': Float64MultiArray, '/b': PointStamped}, use_sim_time=True)
-    proc = _replay([str(bag), '--clock', str(hz), '--start-offset', '0.1', '--wait-for-subscribers', '10'],
-                   ros_domain)
+    proc = _replay([str(bag), '--clock', str(hz), '--start-offset', '0.1', '--wait-for-subscribers', '10',
+                    '--delay', str(SETTLE)], ros_domain)
     assert proc.returncode == 0, proc.stderr
     # --start-offset 0.1 skips the messages logged in the first 100 ms (100 ms itself is kept).
     expected = [ms for ms in OFFSETS_MS if ms >= 100]
