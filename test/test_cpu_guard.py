@@ -134,22 +134,14 @@ def _livelock(name: str, demote: bool = False) -> dict:
 
 
 def test_a_thread_polling_at_the_loops_priority_livelocks_it_until_the_guard_acts() -> None:
-    """Why Fast DDS's sender thread runs one priority lower (realtime.SENDER_THREADS). A thread of the loop's
-    priority, on its CPU, spins for a lock the loop holds; the loop wakes from a 50 ms sleep to release it but
-    cannot run (SCHED_FIFO does not preempt an equal priority) until the guard demotes the process."""
-    res = _livelock('worker')
-    assert res['policy'] == [os.SCHED_FIFO, 10], res
-    assert res['waited'] > 0.3 and len(res['trips']) == 1, res      # the guard's window (0.3 s), not 50 ms
-    assert res['main'] == os.SCHED_OTHER, res
-
-
-def test_fast_dds_sender_thread_one_priority_lower_cannot_livelock_the_loop() -> None:
-    """The same with the thread named as Fast DDS names its flow-controller sender (dds.asyn.*): set_fifo gives
-    it the loop's priority - 1, the woken loop preempts it, the spin lasts the loop's sleep, the guard stays."""
+    """What the guard is for, as Fast DDS's sender thread does it (README, "A Fast DDS thread that polls"): a
+    thread of the loop's priority, on its CPU, spins for a lock the loop holds; the loop wakes from a 50 ms sleep
+    to release it but cannot run (SCHED_FIFO does not preempt an equal priority) until the guard demotes the
+    process, one window (0.3 s) later."""
     res = _livelock('dds.asyn.0.0')
-    assert res['policy'] == [os.SCHED_FIFO, 9], res
-    assert res['waited'] < 0.25 and res['trips'] == [], res
-    assert res['main'] == os.SCHED_FIFO, res
+    assert res['policy'] == [os.SCHED_FIFO, 10], res
+    assert res['waited'] > 0.3 and len(res['trips']) == 1, res
+    assert res['main'] == os.SCHED_OTHER, res
 
 
 def test_the_guard_counts_only_threads_under_sched_fifo() -> None:

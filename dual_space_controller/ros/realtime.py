@@ -111,44 +111,18 @@ def set_nice(value: int) -> None:
             pass
 
 
-#: Fast DDS's flow-controller sender threads (prefixes of their names): one SCHED_FIFO priority below the rest of
-#: the process. Why: in Fast DDS 2.14 that thread polls (``FlowControllerImpl::run``: while a writer waits to
-#: remove a sample from its queue it loops on a counter, and it retries ``try_lock`` of a writer's mutex), and the
-#: writer it waits for is the loop's own thread blocked on the controller's mutex. At the same priority on the
-#: same CPU the woken loop thread never runs again (SCHED_FIFO does not preempt an equal priority): a livelock.
-#: Measured (``perf record`` of a plant while a second realtime graph started, 2026-12-20): that thread used a
-#: whole core for 2 s inside ``FlowControllerImpl::run`` (trylock, the writers map) while the loop thread did not
-#: run, until the CPU guard demoted the process. One priority lower, the loop thread preempts it as soon as it is
-#: woken; under SCHED_FIFO still, it stays ahead of normal processes (it sends a reliable writer's repairs, and a
-#: publish that has to drop a queued sample waits for it). README, "Fast DDS's sender thread one priority lower".
-SENDER_THREADS = ('dds.asyn',)
-#: Nice value of a sender thread when the process runs at SCHED_FIFO 1 (no lower realtime priority exists).
-SENDER_NICE = -20
-
-
-def thread_name(tid: int, pid: int | str = 'self') -> str:
-    """The name (``comm``) of thread ``tid`` of process ``pid``; '' once it has ended."""
-    try:
-        with open(f'/proc/{pid}/task/{tid}/comm') as f:
-            return f.read().strip()
-    except OSError:
-        return ''
-
-
 def set_fifo(priority: int) -> str | None:
-    """SCHED_FIFO ``priority`` for the threads of this process; None, or the reason it was refused.
+    """SCHED_FIFO ``priority`` for every thread of this process; None, or the reason it was refused.
 
-    :data:`SENDER_THREADS` get ``priority - 1`` (SCHED_OTHER at :data:`SENDER_NICE` when ``priority`` is 1).
+    Fast DDS's threads too, its flow-controller sender (``dds.asyn.*``) included, although that thread polls and
+    can livelock the loop thread at the same priority on the same CPU (README, "A Fast DDS thread that polls"):
+    one priority lower, or on the other CPU, it fell behind with what it sends and a slow subscriber lost
+    messages (the fault suite's stranger_publisher case). The CPU guard bounds the livelock.
     """
     try:
         for tid in thread_ids():
-            p = priority - 1 if thread_name(tid).startswith(SENDER_THREADS) else priority
             try:
-                if p >= 1:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
-                else:
-                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-                    os.setpriority(os.PRIO_PROCESS, tid, SENDER_NICE)
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             except ProcessLookupError:   # a thread that ended meanwhile
                 pass
     except (OSError, AttributeError) as e:
@@ -347,9 +321,9 @@ class Histogram:
         i = lo + int(np.searchsorted(c, rank - before, side='right'))
         return min((i + 0.5) * 1e-3, self.max_ns * 1e-6)
 
-    def median_p99(self) -> list[float | None]:
-        """``[median, p99]`` in ms (the hops of the nodes' statistics)."""
-        return [self.percentile(50), self.percentile(99)]
+    def summary(self) -> list[float | None]:
+        """``[median, p99, mean]`` in ms (the hops of the nodes' statistics; means add up along a path)."""
+        return [self.percentile(50), self.percentile(99), self.sum_ns / self.count * 1e-6 if self.count else None]
 
     def share_above(self, ns: int) -> float | None:
         """Share of the durations above ``ns``."""
@@ -361,6 +335,18 @@ class Histogram:
         b = -(-i // self.BLOCK)                       # first whole block at or after bin i
         head = int(self.bins[i:min(b * self.BLOCK, self.bins.shape[0])].sum())
         return float((head + int(self.blocks[b:].sum()) + self.overflow) / self.count)
+
+
+def record_arrival(transport: Histogram, wait: Histogram, info: Any, taken_ns: int) -> None:
+    """A message's two hops into a node, system clock (one machine): ``transport`` and ``wait``.
+
+    ``transport``: the publisher's ``source_timestamp`` to this process's middleware (``received_timestamp``);
+    ``wait``: on to ``taken_ns``, when the node's loop took it. Nothing when rmw gave no timestamps.
+    """
+    rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
+    if rcv and src:
+        transport.add(rcv - src)
+        wait.add(taken_ns - rcv)
 
 
 class LoopStats:

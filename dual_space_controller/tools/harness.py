@@ -114,9 +114,9 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
 
 #: Held (``flock``) by the runner of a realtime graph for as long as it runs: realtime graphs do not share a
 #: machine. Measured (2026-12-20, two ``experiment --mode realtime`` started 25 s apart on different
-#: ROS_DOMAIN_IDs): the two graphs' plants share the loop's CPU and their recorders the other, so both runs lose
-#: periods and recorded messages (the second one recorded 17,814 of 43,180); before Fast DDS's sender thread ran
-#: one priority lower (``realtime.SENDER_THREADS``) the overlap also livelocked the first graph's plant.
+#: ROS_DOMAIN_IDs): the second graph's start livelocked the first graph's plant (Fast DDS's sender thread polling
+#: at the loop's priority, README) until its CPU guard demoted it; and the two graphs' plants share the loop's CPU
+#: and their recorders the other, so both runs lose periods and recorded messages.
 REALTIME_LOCK = Path(tempfile.gettempdir()) / 'dsc-realtime-graph.lock'
 #: How long a realtime run waits for another one on the machine to end (s).
 REALTIME_WAIT = 900.0
