@@ -25,12 +25,14 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   with the recorder, the share of published messages the bag lacks;
 * lockstep steps/s (= x real time at 1 kHz) of the line scenario: three processes without and with the
   recorder, and the three nodes in one process, timed by the plant from its first published state to its last
-  (start-up excluded); and, per hop of one in-process lockstep step, where the time goes (``--hops``).
+  (start-up excluded); and for each of those, where a step's time goes hop by hop (the nodes' histograms: median
+  and mean per hop, and the mean along the step's critical path beside the measured time per step).
 
 ``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "timer_wake": {"median_ms", "p99_ms",
 "over_0_5ms_share", ...}, "realtime": [{"priority", "recorder", "steal_share",
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
-{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s"}}``.
+{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s", "hops_ms":
+{"multi_process", "multi_process_recorder", "in_process"}}}`` (each hop ``[median, p99, mean]`` ms).
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 229 if unset).
@@ -60,7 +62,13 @@ if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
 
 from dual_space_controller.tools.bag_tools import recording_completeness  # noqa: E402
 from dual_space_controller.tools.experiment import recorder_spec, run_experiment  # noqa: E402
-from dual_space_controller.tools.graph import PRIORITY_OFFSET, REALTIME_PRIORITY, cpu_layout  # noqa: E402
+from dual_space_controller.tools.graph import (  # noqa: E402
+    LOCKSTEP_HOPS,
+    PRIORITY_OFFSET,
+    REALTIME_PRIORITY,
+    cpu_layout,
+    lockstep_path,
+)
 from dual_space_controller.tools.harness import child_env  # noqa: E402
 from dual_space_controller.tools.scenario import load_scenario  # noqa: E402
 
@@ -214,19 +222,36 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
     return out
 
 
-def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_process: bool = False) -> float:
-    """Lockstep steps/s of the line scenario (the plant's own timing)."""
+def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False,
+                 in_process: bool = False) -> tuple[float, dict[str, Any]]:
+    """Lockstep steps/s of the line scenario (the plant's own timing) and the nodes' hops (ms, [median, p99, mean]).
+
+    The hops: the command's transport to the plant's middleware and its wait until the plant took it, the plant's
+    turn (command taken to the marker published: its step and the marker's publish, which goes first), on to the
+    joint state published; the joint state's transport and wait into the controller; the marker's into the
+    camera, the camera's turn
+    (marker taken to image message published), the image message's transport and wait into the controller; the
+    controller's step (the input that completed the step's pair taken to the command published) and what it does
+    after the command (controller_state, desired points, markers).
+    """
     scn = load_scenario('line')
     extra = [recorder_spec(run_dir / 'bag')] if recorder else []
     res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False)
     stats = res.nodes.get('scara_plant') or {}
     if res.status != 0 or not stats.get('steps_per_second'):
         raise RuntimeError(f'lockstep run failed: {res.errors}; logs in {run_dir}')
-    return float(stats['steps_per_second'])
+    hops: dict[str, Any] = {}
+    for node in ('scara_plant', 'psd_camera', 'controller'):
+        hops |= (res.nodes.get(node) or {}).get('hops_ms') or {}
+    return float(stats['steps_per_second']), hops
 
 
 def _ms(x: float | None) -> str:
     return 'n/a' if x is None else f'{x:.3f} ms'
+
+
+def _num(x: float | None) -> str:
+    return 'n/a' if x is None else f'{x:.3f}'
 
 
 def _pct(x: float | None) -> str:
@@ -292,23 +317,30 @@ def main(argv: list[str] | None = None) -> int:
             print('  hops, median / p99: ' + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0])} / {_ms(hops[h][1])}'
                                                       for h in order if h in hops))
     if not args.skip_lockstep:
-        def median_of(**kw: Any) -> float:
-            return statistics.median(lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
-                                     for j in range(args.repeat))
-        i = 0
-        multi = median_of()
-        i = 1
-        multi_rec = median_of(recorder=True)
-        i = 2
-        inproc = median_of(in_process=True)
+        def median_of(i: int, **kw: Any) -> tuple[float, dict[str, Any]]:
+            runs = sorted((lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
+                           for j in range(args.repeat)), key=lambda r: r[0])
+            return runs[(len(runs) - 1) // 2]           # the median run (the lower one of an even count)
+        multi, multi_hops = median_of(0)
+        multi_rec, rec_hops = median_of(1, recorder=True)
+        inproc, in_hops = median_of(2, in_process=True)
         out['lockstep'] = {'multi_process_steps_per_s': multi, 'multi_process_recorder_steps_per_s': multi_rec,
-                           'in_process_steps_per_s': inproc}
+                           'in_process_steps_per_s': inproc,
+                           'hops_ms': {'multi_process': multi_hops, 'multi_process_recorder': rec_hops,
+                                       'in_process': in_hops}}
         print(f'lockstep, 3 processes:              {multi:7.0f} steps/s = {multi / 1000:.2f}x real time')
         print(f'lockstep, 3 processes + recorder:   {multi_rec:7.0f} steps/s = {multi_rec / 1000:.2f}x real time '
               f'(target >= {TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) '
               f'{"ok" if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else "MISSED"}')
         print(f'lockstep, in-process:               {inproc:7.0f} steps/s = {inproc / 1000:.2f}x real time '
               f'(target >= {TARGET_LOCKSTEP_IN:.0f}) {"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
+        print('lockstep, where a step goes, hop by hop (median / mean, ms; the means add up along the path):')
+        for label, rate, hops in (('3 processes', multi, multi_hops), ('3 processes + recorder', multi_rec, rec_hops),
+                                  ('in-process', inproc, in_hops)):
+            path = lockstep_path(hops)
+            print(f'  {label}: ' + ', '.join(
+                f'{h.replace("_", " ")} {_num(hops[h][0])} / {_num(hops[h][2])}' for h in LOCKSTEP_HOPS if h in hops)
+                + (f'; critical path {path:.3f} of {1000 / rate:.3f} ms per step' if path is not None else ''))
     out['load_average_end'] = os.getloadavg()[0]
     print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')
     if args.json:

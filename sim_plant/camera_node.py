@@ -65,7 +65,7 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import RealtimeSetup, enter_for_node
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival
 from dual_space_controller.ros.topics import (
     FRAME_IMAGE,
     INPUT_QOS,
@@ -106,6 +106,8 @@ class CameraNode(Node):
         self.rt = RealtimeSetup()
         self.wall = WallLimit(float(self.values['max_wall_time']))
         self._last_marker_ns = -1            # lockstep: stamp of the last marker accepted
+        # hops: the plant's publish -> this middleware -> taken; lockstep: taken -> the image message published
+        self.hop_transport, self.hop_wait, self.hop_turn = (Histogram(10_000_000) for _ in range(3))
         self._rejected_at_status = 0
         self._dropout = (float(self.values['fault.dropout_start']), float(self.values['fault.dropout_duration']))
         self._in_dropout = False
@@ -179,7 +181,9 @@ class CameraNode(Node):
         path = self.values['stats_file']
         if path:
             d = {'mode': self.mode, 'published': {TOPIC_IMAGE_POINTS: self.frames_published}, 'faults': self.counts,
-                 'realtime': self.rt.as_dict()}
+                 'realtime': self.rt.as_dict(),
+                 'hops_ms': {'marker_transport': self.hop_transport.summary(), 'marker_wait': self.hop_wait.summary(),
+                             'marker_to_image_published': self.hop_turn.summary()}}
             try:
                 Path(path).write_text(json.dumps(d, indent=1))
             except OSError as e:
@@ -282,15 +286,27 @@ class CameraNode(Node):
             self.get_logger().info('lockstep: image topic matched, taking marker messages')
 
     def _on_marker_lockstep(self, raw: bytes, info: dict[str, Any]) -> None:
-        """One frame per marker message (the update step is this short chain: it only calls the core).
+        """One image message per marker message (:meth:`_frame_lockstep`), with its hops."""
+        taken = time.time_ns()
+        data = self._frame_lockstep(raw, info)
+        if data is None:
+            return
+        start = time.time_ns()            # the turn ends where the publish starts (the message's source stamp)
+        self.image_pub.publish(data)
+        self.frames_published += 1
+        record_arrival(self.hop_transport, self.hop_wait, info, taken)
+        self.hop_turn.add(start - taken)
 
-        A rejected marker still gets its message ("no frame", NaN), so the controller's pairing of the k-th
-        joint state with the k-th image message holds.
+    def _frame_lockstep(self, raw: bytes, info: dict[str, Any]) -> bytes | None:
+        """The image message of one marker message; None for another publisher's marker (not a step of this run).
+
+        The update step is this short chain: it only calls the core. A rejected marker still gets its message
+        ("no frame", NaN), so the controller's pairing of the k-th joint state with the k-th image message holds.
         """
         self._apply_pending_parameters()
         got = self._marker(raw, info)
         if got is None:      # another publisher's: not a step of this run
-            return
+            return None
         stamp, r = got
         frame = None
         if r is not None and stamp < self._last_marker_ns:
@@ -307,17 +323,14 @@ class CameraNode(Node):
                 self._reject('rejected.error', str(e))
                 frame = None
             if frame is not None and self._dropped(t):
-                self.image_pub.publish(self._writer.fill(round(frame.capture_time * 1e9), self._nan))
-                self.frames_published += 1
-                return
+                return self._writer.fill(round(frame.capture_time * 1e9), self._nan)
         if frame is None:
-            self.image_pub.publish(self._writer.fill(stamp, self._nan, no_frame=True))
-        else:
-            self.image_pub.publish(self._writer.fill(round(frame.capture_time * 1e9), frame.values))
-        self.frames_published += 1
+            return self._writer.fill(stamp, self._nan, no_frame=True)
+        return self._writer.fill(round(frame.capture_time * 1e9), frame.values)
 
     # -- realtime -------------------------------------------------------------------------------------------
     def _on_marker_rt(self, raw: bytes, info: dict[str, Any]) -> None:
+        record_arrival(self.hop_transport, self.hop_wait, info, time.time_ns())
         got = self._marker(raw, info)
         r = None if got is None else got[1]
         if r is not None:

@@ -83,7 +83,7 @@ from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, running, spin_once_guarded
-from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node
+from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node, record_arrival
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
     FRAME_BASE,
@@ -129,8 +129,12 @@ class PlantNode(Node):
         self.names = list(self.plant.joint_names)
         self.n = self.plant.n
         self.stats = LoopStats(round(v['realtime.late_threshold'] * 1e9))
-        # hops of the loop (realtime): deadline -> state published; the controller's publish -> this middleware
-        self.hop_publish, self.hop_command = Histogram(10_000_000), Histogram(10_000_000)
+        # hops of the loop: realtime: deadline -> state published; both modes: the controller's publish -> this
+        # middleware -> taken; lockstep: the command taken -> the marker's publish (the plant's turn: its step; the
+        # marker goes first, see _publish_state) -> the joint state's publish
+        self.hop_publish, self.hop_command, self.hop_command_wait, self.hop_turn, self.hop_marker_state = (
+            Histogram(10_000_000) for _ in range(5))
+        self._t_marker = self._t_state = 0         # system ns when the last marker / joint state publish began
 
         self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
         self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
@@ -242,6 +246,7 @@ class PlantNode(Node):
 
     # -- callbacks: store, then let the update step run ----------------------------------------------------
     def _on_command(self, raw: bytes, info: dict[str, Any]) -> None:
+        taken = time.time_ns()
         try:
             tau = cdr.read_command(raw)
         except cdr.CdrError as e:
@@ -262,14 +267,14 @@ class PlantNode(Node):
         if saturated:
             self.counts['commands_saturated'] += 1
         self._new_command = tau.copy()
+        record_arrival(self.hop_command, self.hop_command_wait, info, taken)
         if self.lockstep:
-            self._lockstep_update()
+            if self._lockstep_update():
+                self.hop_turn.add(self._t_marker - taken)
+                self.hop_marker_state.add(self._t_state - self._t_marker)
         else:
             self._cmd_since_pub = True
             self.supervisor.command(time.monotonic_ns(), saturated)
-            rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
-            if rcv and src:
-                self.hop_command.add(rcv - src)
             if self.echo_sub is not None:
                 self._cmds.append((int(info.get('source_timestamp') or 0), int(info.get('received_timestamp') or 0)))
                 del self._cmds[:-64]
@@ -349,17 +354,22 @@ class PlantNode(Node):
         p = self.plant
         # the marker first: it starts the longest chain (camera -> image -> controller); /clock last (only
         # logs and timers of the sim-time nodes use it, not the computation)
-        self.marker_pub.publish(self._marker_writer.fill(stamp, p.marker_position_3d()))
-        self.js_pub.publish(self._js_writer.fill(stamp, p.q, p.v, p.applied_effort))
+        marker = self._marker_writer.fill(stamp, p.marker_position_3d())
+        self._t_marker = time.time_ns()                 # the hops end where a publish starts (its source stamp)
+        self.marker_pub.publish(marker)
+        state = self._js_writer.fill(stamp, p.q, p.v, p.applied_effort)
+        self._t_state = time.time_ns()
+        self.js_pub.publish(state)
         self.published[TOPIC_MARKER] += 1
         self.published[TOPIC_JOINT_STATES] += 1
         if self.clock_pub is not None:
             self.clock_pub.publish(cdr.clock_message(stamp))
             self.published[TOPIC_CLOCK] += 1
 
-    def _lockstep_update(self) -> None:
+    def _lockstep_update(self) -> bool:
+        """Step k with the new command and publish state k + 1; False when there is nothing to step."""
         if not self.started or self.done or self._new_command is None:
-            return
+            return False
         tau, self._new_command = self._new_command, None
         brake = self._supervise(self.k * self.dt_ns)   # lockstep: the supervisor's clock is sim time
         self._command = self._zero if brake else tau
@@ -368,6 +378,7 @@ class PlantNode(Node):
         self._publish_state(self.k * self.dt_ns)
         if self.last_k >= 0 and self.k > self.last_k:
             self.done = True
+        return True
 
     # -- start-up ------------------------------------------------------------------------------------------
     def _missing(self) -> list[str]:
@@ -481,7 +492,11 @@ class PlantNode(Node):
             return 1
         if self.done and self.last_k >= 0 and self.k > self.last_k:
             wall = time.monotonic() - t0
-            d = {'steps': self.k, 'wall_s': wall, 'steps_per_second': self.k / wall if wall > 0 else None}
+            d = {'steps': self.k, 'wall_s': wall, 'steps_per_second': self.k / wall if wall > 0 else None,
+                 'hops_ms': {'command_transport': self.hop_command.summary(),
+                             'command_wait': self.hop_command_wait.summary(),
+                             'command_to_marker_published': self.hop_turn.summary(),
+                             'marker_to_state_published': self.hop_marker_state.summary()}}
             self.get_logger().info(f'lockstep run finished: {self.k} steps to t = {self.k * self.dt:.6f} s in '
                                    f'{wall:.3f} s ({self.k / wall:.0f} steps/s)')
             self._write_stats(d)
@@ -556,8 +571,9 @@ class PlantNode(Node):
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
-        d['hops_ms'] = {'deadline_to_state_published': self.hop_publish.median_p99(),
-                        'command_transport': self.hop_command.median_p99()}
+        d['hops_ms'] = {'deadline_to_state_published': self.hop_publish.summary(),
+                        'command_transport': self.hop_command.summary(),
+                        'command_wait': self.hop_command_wait.summary()}
         self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
         self._write_stats(d)
 

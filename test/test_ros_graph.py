@@ -37,6 +37,7 @@ from dual_space_controller.ros.topics import (
     TOPIC_JOINT_STATES,
 )
 from dual_space_controller.tools.experiment import run_experiment
+from dual_space_controller.tools.graph import LOCKSTEP_HOPS, lockstep_path
 from dual_space_controller.tools.offline import run_offline
 from dual_space_controller.tools.scenario import load_scenario, scenario_files
 
@@ -95,6 +96,12 @@ def _check_equal_to_offline(res: object, label: str, extra: tuple[str, ...] = ()
     assert 0 < m['t_v'] <= m['t_r'] < DURATION
     assert m['messages']['joint_states'] == round(DURATION / 0.001) + 2   # states 0..K+1
     assert m['messages']['image_points'] == m['messages']['joint_states']  # one frame per marker message
+    # where a step's time goes (bench_ros.py prints it): every hop of the step measured by the node it ends in
+    hops = {k: v for node in ('scara_plant', 'psd_camera', 'controller') for k, v in res.nodes[node]['hops_ms'].items()}
+    for h in LOCKSTEP_HOPS:
+        median, p99, mean = hops[h]
+        assert median is not None and 0 <= median <= p99 and mean >= 0, (h, hops[h])
+    assert lockstep_path(hops) > 0
 
 
 @pytest.mark.parametrize('variant', ['default', 'camera_latency'])

@@ -109,7 +109,7 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival
 from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
 from dual_space_controller.ros.topics import (
     DIAGNOSTICS_QOS,
@@ -129,6 +129,8 @@ NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data,
 
 #: Lockstep: a queue this long means the other input stopped; the node logs an error (once).
 QUEUE_ALARM = 10 * LOOP_DEPTH
+#: The controller's hops in its stats file (``hops_ms``; see tools/graph.py, LOCKSTEP_HOPS).
+HOP_NAMES = ('state_transport', 'state_wait', 'image_transport', 'image_wait', 'step', 'after_command')
 
 
 
@@ -183,9 +185,8 @@ class ControllerNode(Node):
         self._last_js_ns: int | None = None             # stamp of the last accepted joint state
         self._last_img_ns: int | None = None            # capture stamp of the last accepted frame
         self._t0_ns: int | None = None
-        self._arrival = 0                               # monotonic ns when the joint state of the step arrived
+        self._arrival = 0                               # monotonic ns when the input that completed the step came
         self._js_reader, self._img_reader = cdr.JointStateReader(), cdr.ImagePointsReader()
-        # realtime: the newest input of each kind the loop took, not yet processed (after_inputs)
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
         # counters (status topic; totals also in controller_state)
@@ -202,11 +203,11 @@ class ControllerNode(Node):
         # overruns (realtime): joint states not answered because a newer one was waiting, inputs older than a
         # period when their command went out
         self.overruns = {'unanswered_states': 0, 'late_inputs': 0}
-        self.step_time = Histogram(10_000_000)          # ns from the joint state's arrival to the command's publish
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
-        # hops of the loop (realtime, system clock): the plant's publish -> this process's middleware, -> taken
-        self.hop_transport = Histogram(10_000_000)
-        self.hop_wait = Histogram(10_000_000)
+        # hops (system clock, HOP_NAMES): per input, its publish -> this middleware -> taken; the step: the input
+        # that completed it taken -> the command's publish starts; after: the command sent -> diagnostics done
+        self.hop_transport, self.hop_wait, self.hop_img_transport, self.hop_img_wait, self.step_time, \
+            self.hop_after = (Histogram(10_000_000) for _ in range(6))
         self._overruns_at_status = 0
         self.failure: str | None = None
         self.wall = WallLimit(float(self.values['max_wall_time']))
@@ -316,8 +317,8 @@ class ControllerNode(Node):
              'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
              'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
-             'hops_ms': {'state_transport': self.hop_transport.median_p99(), 'state_wait': self.hop_wait.median_p99(),
-                         'step': self.step_time.median_p99()},
+             'hops_ms': dict(zip(HOP_NAMES, map(Histogram.summary, (self.hop_transport, self.hop_wait,
+                 self.hop_img_transport, self.hop_img_wait, self.step_time, self.hop_after)), strict=True)),
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))
@@ -379,12 +380,7 @@ class ControllerNode(Node):
             self._reject_joint_state('foreign_publisher', f'from another publisher than {self.js_lock.peer} '
                                      f'(publishers: {", ".join(self.js_lock.foreign) or "not yet known"})')
             return
-        if not self.lockstep:
-            now = time.time_ns()
-            rcv, src = int(info.get('received_timestamp') or 0), int(info.get('source_timestamp') or 0)
-            if src and rcv:
-                self.hop_transport.add(rcv - src)
-                self.hop_wait.add(now - rcv)
+        record_arrival(self.hop_transport, self.hop_wait, info, time.time_ns())
         self._take_joint_state(raw, time.monotonic_ns())
 
     def _take_joint_state(self, raw: bytes, t_arrival: int) -> None:
@@ -411,6 +407,7 @@ class ControllerNode(Node):
             self.overruns['unanswered_states'] += 1         # a newer one came before the loop could answer
         self._js_queue.append((stamp, q.copy(), v.copy(), t_arrival))
         if self.lockstep:
+            self._arrival = t_arrival
             self._update()       # realtime: after the loop took every waiting input (after_inputs)
 
     def _on_image(self, raw: bytes, info: dict[str, Any]) -> None:
@@ -421,6 +418,9 @@ class ControllerNode(Node):
                                       f'publisher than {self.img_lock.peer}', throttle_duration_sec=1.0)
             self.status.event(LEVEL_WARN)
             return
+        record_arrival(self.hop_img_transport, self.hop_img_wait, info, time.time_ns())
+        if self.lockstep:
+            self._arrival = time.monotonic_ns()
         self._take_image(raw)
 
     def _take_image(self, raw: bytes) -> None:
@@ -517,13 +517,15 @@ class ControllerNode(Node):
         if not (np.isfinite(tau).all() and np.isfinite(new_state.theta_hat).all()):
             self._withhold('non_finite_output', f'tau = {tau.tolist()}, theta_hat = {new_state.theta_hat.tolist()}')
             return
-        self.cmd_pub.publish(self._cmd_writer.fill(tau))    # the command first, then the diagnostics
+        command = self._cmd_writer.fill(tau)
+        self.step_time.add(time.monotonic_ns() - self._arrival)   # up to the publish (its source stamp)
+        self.cmd_pub.publish(command)                       # the command first, then the diagnostics
+        t_command = time.monotonic_ns()
         self.published[TOPIC_COMMANDS] += 1
         age = 0.0
         if not self.lockstep:
             age_ns = time.time_ns() - stamp
             age = age_ns * 1e-9
-            self.step_time.add(time.monotonic_ns() - self._arrival)
             self.input_age.add(age_ns)
             if age_ns > self.dt_ns:
                 self.overruns['late_inputs'] += 1
@@ -544,6 +546,7 @@ class ControllerNode(Node):
         self.state = new_state
         self.last_output = out
         self.steps += 1
+        self.hop_after.add(time.monotonic_ns() - t_command)
 
     # -- status ---------------------------------------------------------------------------------------------
     def _status(self) -> tuple[int, str, dict[str, Any]]:

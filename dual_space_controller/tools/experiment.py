@@ -318,8 +318,7 @@ def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
     errors: list[str] = []
     status = 1
     try:
-        nodes = _in_process_nodes(ctx, mode, duration, sum(1 for s in extra if s.subscribes),
-                                  run_dir / 'scara_plant_stats.json')
+        nodes = _in_process_nodes(ctx, mode, duration, sum(1 for s in extra if s.subscribes), run_dir)
         for n in nodes:
             executor.add_node(n)
         plant = nodes[-1]
@@ -329,6 +328,7 @@ def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
         drain(executor, collector.rec)
     finally:
         for n in nodes:
+            getattr(n, 'close', lambda: None)()     # the controller's and the camera's stats files
             executor.remove_node(n)
             n.destroy_node()
         executor.remove_node(collector)
@@ -338,7 +338,7 @@ def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
     return collector, {'scara_plant': status}, errors
 
 
-def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, stats_file: Path) -> list[Any]:
+def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, stats_dir: Path) -> list[Any]:
     """Controller, camera and plant in this process (plant last: its ``run`` drives the executor)."""
     from rclpy.parameter import Parameter
 
@@ -347,8 +347,8 @@ def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, st
     from sim_plant.plant_node import PlantNode
 
     p = node_params(mode, duration, subscribers)
-    p['scara_plant']['stats_file'] = str(stats_file)
-
+    for name in ('scara_plant', 'psd_camera', 'controller'):
+        p[name]['stats_file'] = str(stats_dir / f'{name}_stats.json')
     def overrides(name: str) -> list[Parameter]:
         return [Parameter(k, value=v) for k, v in p[name].items()]
 

@@ -148,3 +148,30 @@ def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0
     return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
             ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]
+
+
+#: The hops of one lockstep step, in the order a step passes them: the names in the nodes' stats files (``hops_ms``,
+#: each ``[median, p99, mean]`` ms); ``bench/bench_ros.py`` prints them.
+LOCKSTEP_HOPS = ('command_transport', 'command_wait', 'command_to_marker_published', 'marker_to_state_published',
+                 'state_transport', 'state_wait', 'marker_transport', 'marker_wait', 'marker_to_image_published',
+                 'image_transport', 'image_wait', 'step', 'after_command')
+
+
+def lockstep_path(hops: dict[str, Any]) -> float | None:
+    """Mean ms of a lockstep step along its critical path.
+
+    The command into the plant and the plant's turn up to the marker's publish, then the later of the joint state's
+    way into the controller (its publish after the marker's included) and the marker's way through the camera into
+    it, then the controller's step. Each boundary is where a publish starts (the message's source stamp: the
+    sending is the next hop's transport). What a node does between hops (its loop's bookkeeping) is on no hop, so
+    the path comes out a little below the measured time per step. None when a hop is missing.
+    """
+    def mean(*names: str) -> float:
+        return sum(float((hops.get(n) or [None, None, 0.0])[2] or 0.0) for n in names)
+    if not all(n in hops for n in LOCKSTEP_HOPS):
+        return None
+    return (mean('command_transport', 'command_wait', 'command_to_marker_published')
+            + max(mean('marker_to_state_published', 'state_transport', 'state_wait'),
+                  mean('marker_transport', 'marker_wait', 'marker_to_image_published', 'image_transport',
+                       'image_wait'))
+            + mean('step'))
