@@ -9,6 +9,7 @@ Short runs (1.5-2 s of simulated time) keep the file at about 80 s on two cores 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -96,13 +97,36 @@ class DaskCluster:
         self.wait_for_workers(n)
 
     def kill(self, p: subprocess.Popen[bytes], sig: int = signal.SIGKILL) -> None:
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            pass
+        """``sig`` to every process of ``p``'s group but multiprocessing's resource tracker: left alive, it unlinks
+        the semaphores (/dev/shm/sem.mp-*) of the processes killed when they are gone, and exits. Killed with them,
+        it left the 6 of each killed worker's nanny behind for good."""
+        for pid in _group(p.pid):
+            if b'resource_tracker' not in _cmdline(pid):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, sig)
 
     def logs(self) -> str:
         return '\n'.join(f.read_text()[-1500:] for f in sorted(self.root.glob('*/log')))
+
+
+def _group(pgid: int) -> list[int]:
+    """The processes of group ``pgid`` now."""
+    out = []
+    for d in os.listdir('/proc'):
+        if d.isdigit():
+            try:
+                if int(Path(f'/proc/{d}/stat').read_text().rsplit(')', 1)[1].split()[2]) == pgid:
+                    out.append(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f'/proc/{pid}/cmdline').read_bytes()
+    except OSError:
+        return b''
 
 
 @contextmanager
@@ -143,6 +167,12 @@ def dask_cluster(root: Path, n_workers: int = 2) -> Iterator[DaskCluster]:
                 p.wait(timeout=10)
         for p in cluster.procs:
             cluster.kill(p)    # a worker process its nanny left behind
+        end = time.monotonic() + 10.0
+        while any(_group(p.pid) for p in cluster.procs) and time.monotonic() < end:
+            time.sleep(0.1)    # the resource trackers unlink what the killed processes left, then exit
+        for p in cluster.procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
         for f in cluster.files:
             f.close()
 
