@@ -226,13 +226,7 @@ def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False,
                  in_process: bool = False) -> tuple[float, dict[str, Any]]:
     """Lockstep steps/s of the line scenario (the plant's own timing) and the nodes' hops (ms, [median, p99, mean]).
 
-    The hops: the command's transport to the plant's middleware and its wait until the plant took it, the plant's
-    turn (command taken to the marker published: its step and the marker's publish, which goes first), on to the
-    joint state published; the joint state's transport and wait into the controller; the marker's into the
-    camera, the camera's turn
-    (marker taken to image message published), the image message's transport and wait into the controller; the
-    controller's step (the input that completed the step's pair taken to the command published) and what it does
-    after the command (controller_state, desired points, markers).
+    The hops are the three nodes' ``hops_ms`` merged (their names and order: ``graph.LOCKSTEP_HOPS``).
     """
     scn = load_scenario('line')
     extra = [recorder_spec(run_dir / 'bag')] if recorder else []
@@ -246,12 +240,8 @@ def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False,
     return float(stats['steps_per_second']), hops
 
 
-def _ms(x: float | None) -> str:
-    return 'n/a' if x is None else f'{x:.3f} ms'
-
-
-def _num(x: float | None) -> str:
-    return 'n/a' if x is None else f'{x:.3f}'
+def _ms(x: float | None, unit: str = ' ms') -> str:
+    return 'n/a' if x is None else f'{x:.3f}{unit}'
 
 
 def _pct(x: float | None) -> str:
@@ -338,9 +328,9 @@ def main(argv: list[str] | None = None) -> int:
         for label, rate, hops in (('3 processes', multi, multi_hops), ('3 processes + recorder', multi_rec, rec_hops),
                                   ('in-process', inproc, in_hops)):
             path = lockstep_path(hops)
-            print(f'  {label}: ' + ', '.join(
-                f'{h.replace("_", " ")} {_num(hops[h][0])} / {_num(hops[h][2])}' for h in LOCKSTEP_HOPS if h in hops)
-                + (f'; critical path {path:.3f} of {1000 / rate:.3f} ms per step' if path is not None else ''))
+            print(f'  {label}: ' + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0], "")} / {_ms(hops[h][2], "")}'
+                                             for h in LOCKSTEP_HOPS if h in hops)
+                  + (f'; critical path {path:.3f} of {1000 / rate:.3f} ms per step' if path is not None else ''))
     out['load_average_end'] = os.getloadavg()[0]
     print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')
     if args.json:

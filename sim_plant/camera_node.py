@@ -65,7 +65,7 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival, summaries
 from dual_space_controller.ros.topics import (
     FRAME_IMAGE,
     INPUT_QOS,
@@ -182,8 +182,8 @@ class CameraNode(Node):
         if path:
             d = {'mode': self.mode, 'published': {TOPIC_IMAGE_POINTS: self.frames_published}, 'faults': self.counts,
                  'realtime': self.rt.as_dict(),
-                 'hops_ms': {'marker_transport': self.hop_transport.summary(), 'marker_wait': self.hop_wait.summary(),
-                             'marker_to_image_published': self.hop_turn.summary()}}
+                 'hops_ms': summaries(marker_transport=self.hop_transport, marker_wait=self.hop_wait,
+                                      marker_to_image_published=self.hop_turn)}
             try:
                 Path(path).write_text(json.dumps(d, indent=1))
             except OSError as e:

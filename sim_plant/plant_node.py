@@ -76,14 +76,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.core.errors import ConfigError, MeasurementError
-from dual_space_controller.ros import cdr
+from dual_space_controller.ros import cdr, realtime
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
 from dual_space_controller.ros.messages import period_ns
 from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
 from dual_space_controller.ros.process import run_node, running, spin_once_guarded
-from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node, record_arrival
+from dual_space_controller.ros.realtime import Histogram, LoopStats, RealtimeSetup, enter_for_node
 from dual_space_controller.ros.topics import (
     CLOCK_QOS,
     FRAME_BASE,
@@ -134,7 +134,6 @@ class PlantNode(Node):
         # marker goes first, see _publish_state) -> the joint state's publish
         self.hop_publish, self.hop_command, self.hop_command_wait, self.hop_turn, self.hop_marker_state = (
             Histogram(10_000_000) for _ in range(5))
-        self._t_marker = self._t_state = 0         # system ns when the last marker / joint state publish began
 
         self.js_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, LOOP_QOS)
         self.marker_pub = self.create_publisher(PointStamped, TOPIC_MARKER, LOOP_QOS)
@@ -267,11 +266,11 @@ class PlantNode(Node):
         if saturated:
             self.counts['commands_saturated'] += 1
         self._new_command = tau.copy()
-        record_arrival(self.hop_command, self.hop_command_wait, info, taken)
+        realtime.record_arrival(self.hop_command, self.hop_command_wait, info, taken)
         if self.lockstep:
-            if self._lockstep_update():
-                self.hop_turn.add(self._t_marker - taken)
-                self.hop_marker_state.add(self._t_state - self._t_marker)
+            if (published := self._lockstep_update()) is not None:
+                self.hop_turn.add(published[0] - taken)
+                self.hop_marker_state.add(published[1] - published[0])
         else:
             self._cmd_since_pub = True
             self.supervisor.command(time.monotonic_ns(), saturated)
@@ -350,35 +349,37 @@ class PlantNode(Node):
                 self.status.event(LEVEL_ERROR)
         return brake
 
-    def _publish_state(self, stamp: int) -> None:
+    def _publish_state(self, stamp: int) -> tuple[int, int]:
+        """Marker, joint state, /clock of ``stamp``; the system ns their publishes began (where the hops end)."""
         p = self.plant
         # the marker first: it starts the longest chain (camera -> image -> controller); /clock last (only
         # logs and timers of the sim-time nodes use it, not the computation)
         marker = self._marker_writer.fill(stamp, p.marker_position_3d())
-        self._t_marker = time.time_ns()                 # the hops end where a publish starts (its source stamp)
+        t_marker = time.time_ns()
         self.marker_pub.publish(marker)
         state = self._js_writer.fill(stamp, p.q, p.v, p.applied_effort)
-        self._t_state = time.time_ns()
+        t_state = time.time_ns()
         self.js_pub.publish(state)
         self.published[TOPIC_MARKER] += 1
         self.published[TOPIC_JOINT_STATES] += 1
         if self.clock_pub is not None:
             self.clock_pub.publish(cdr.clock_message(stamp))
             self.published[TOPIC_CLOCK] += 1
+        return t_marker, t_state
 
-    def _lockstep_update(self) -> bool:
-        """Step k with the new command and publish state k + 1; False when there is nothing to step."""
+    def _lockstep_update(self) -> tuple[int, int] | None:
+        """Step k, publish state k + 1: :meth:`_publish_state`'s times; None when there is nothing to step."""
         if not self.started or self.done or self._new_command is None:
-            return False
+            return None
         tau, self._new_command = self._new_command, None
         brake = self._supervise(self.k * self.dt_ns)   # lockstep: the supervisor's clock is sim time
         self._command = self._zero if brake else tau
         self._advance(self._command)
         self._last_cmd_time = time.monotonic()
-        self._publish_state(self.k * self.dt_ns)
+        published = self._publish_state(self.k * self.dt_ns)
         if self.last_k >= 0 and self.k > self.last_k:
             self.done = True
-        return True
+        return published
 
     # -- start-up ------------------------------------------------------------------------------------------
     def _missing(self) -> list[str]:
@@ -493,10 +494,9 @@ class PlantNode(Node):
         if self.done and self.last_k >= 0 and self.k > self.last_k:
             wall = time.monotonic() - t0
             d = {'steps': self.k, 'wall_s': wall, 'steps_per_second': self.k / wall if wall > 0 else None,
-                 'hops_ms': {'command_transport': self.hop_command.summary(),
-                             'command_wait': self.hop_command_wait.summary(),
-                             'command_to_marker_published': self.hop_turn.summary(),
-                             'marker_to_state_published': self.hop_marker_state.summary()}}
+                 'hops_ms': realtime.summaries(
+                     command_transport=self.hop_command, command_wait=self.hop_command_wait,
+                     command_to_marker_published=self.hop_turn, marker_to_state_published=self.hop_marker_state)}
             self.get_logger().info(f'lockstep run finished: {self.k} steps to t = {self.k * self.dt:.6f} s in '
                                    f'{wall:.3f} s ({self.k / wall:.0f} steps/s)')
             self._write_stats(d)
@@ -571,9 +571,8 @@ class PlantNode(Node):
 
     def _report_stats(self) -> None:
         d = self.stats.as_dict()
-        d['hops_ms'] = {'deadline_to_state_published': self.hop_publish.summary(),
-                        'command_transport': self.hop_command.summary(),
-                        'command_wait': self.hop_command_wait.summary()}
+        d['hops_ms'] = realtime.summaries(deadline_to_state_published=self.hop_publish,
+                                          command_transport=self.hop_command, command_wait=self.hop_command_wait)
         self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
         self._write_stats(d)
 

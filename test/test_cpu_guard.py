@@ -215,17 +215,20 @@ def test_the_guard_process_ends_with_the_guarded_process() -> None:
 
 
 def test_the_guard_reads_every_thread_of_a_process() -> None:
-    """cpu_ns sums the threads' schedstat; thread_cpu_ns tells each thread's policy; a process that is gone reads
-    None."""
+    """thread_cpu_ns reads every thread's schedstat and tells its policy; a process that is gone reads None."""
     from dual_space_controller.ros import cpu_guard
+
+    def cpu_ns(pid: int) -> int | None:
+        per = cpu_guard.thread_cpu_ns(pid)
+        return None if per is None else sum(ns for ns, _ in per.values())
 
     per = cpu_guard.thread_cpu_ns(os.getpid())
     assert per is not None and per[threading.get_native_id()][1] is (os.sched_getscheduler(0) == os.SCHED_FIFO)
-    a = cpu_guard.cpu_ns(os.getpid())
+    a = cpu_ns(os.getpid())
     sum(range(2_000_000))
-    b = cpu_guard.cpu_ns(os.getpid())
+    b = cpu_ns(os.getpid())
     assert a is not None and b is not None and b > a
-    assert cpu_guard.cpu_ns(2 ** 22 + 12345) is None
+    assert cpu_guard.thread_cpu_ns(2 ** 22 + 12345) is None
     assert realtime.CpuGuard(0.5, 0.2, 5, print).tripped is None
 
 

@@ -109,7 +109,7 @@ from dual_space_controller.ros.params import (
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
-from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival
+from dual_space_controller.ros.realtime import Histogram, RealtimeSetup, enter_for_node, record_arrival, summaries
 from dual_space_controller.ros.tables import CONTROLLER_NODE_TABLE
 from dual_space_controller.ros.topics import (
     DIAGNOSTICS_QOS,
@@ -129,8 +129,6 @@ NODE_TABLE = CONTROLLER_NODE_TABLE   #: every parameter of the node (plain data,
 
 #: Lockstep: a queue this long means the other input stopped; the node logs an error (once).
 QUEUE_ALARM = 10 * LOOP_DEPTH
-#: The controller's hops in its stats file (``hops_ms``; see tools/graph.py, LOCKSTEP_HOPS).
-HOP_NAMES = ('state_transport', 'state_wait', 'image_transport', 'image_wait', 'step', 'after_command')
 
 
 
@@ -204,8 +202,8 @@ class ControllerNode(Node):
         # period when their command went out
         self.overruns = {'unanswered_states': 0, 'late_inputs': 0}
         self.input_age = Histogram()                    # ns from the joint state's stamp to the command's publish
-        # hops (system clock, HOP_NAMES): per input, its publish -> this middleware -> taken; the step: the input
-        # that completed it taken -> the command's publish starts; after: the command sent -> diagnostics done
+        # hops (system clock): per input, its publish -> this middleware -> taken; the step: the input that
+        # completed it taken -> the command's publish starts; after: the command sent -> diagnostics done
         self.hop_transport, self.hop_wait, self.hop_img_transport, self.hop_img_wait, self.step_time, \
             self.hop_after = (Histogram(10_000_000) for _ in range(6))
         self._overruns_at_status = 0
@@ -317,8 +315,9 @@ class ControllerNode(Node):
              'withheld': self.withheld, 'rejected_joint_states': self.js_rejects, 'rejected_images': self.img_rejects,
              'step_time_median_ms': self.step_time.percentile(50), 'step_time_p99_ms': self.step_time.percentile(99),
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
-             'hops_ms': dict(zip(HOP_NAMES, map(Histogram.summary, (self.hop_transport, self.hop_wait,
-                 self.hop_img_transport, self.hop_img_wait, self.step_time, self.hop_after)), strict=True)),
+             'hops_ms': summaries(state_transport=self.hop_transport, state_wait=self.hop_wait,
+                                  image_transport=self.hop_img_transport, image_wait=self.hop_img_wait,
+                                  step=self.step_time, after_command=self.hop_after),
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))

@@ -34,11 +34,6 @@ _PR_SET_PDEATHSIG = 1
 _REALTIME_POLICIES = (os.SCHED_FIFO, os.SCHED_RR)
 
 
-def cpu_ns(pid: int) -> int | None:
-    """CPU time (ns) of every thread of ``pid`` so far; None once the process is gone."""
-    return None if (per := thread_cpu_ns(pid)) is None else sum(ns for ns, _ in per.values())
-
-
 def thread_cpu_ns(pid: int) -> dict[int, tuple[int, bool]] | None:
     """Each thread of ``pid``: (CPU time so far in ns, whether it runs under SCHED_FIFO or SCHED_RR now).
 
@@ -60,18 +55,19 @@ def thread_cpu_ns(pid: int) -> dict[int, tuple[int, bool]] | None:
 
 
 def demote(pid: int) -> int:
-    """Every thread of ``pid`` under SCHED_OTHER; how many threads were changed."""
+    """SCHED_OTHER for every SCHED_FIFO/RR thread of ``pid``; how many were demoted."""
     n = 0
     try:
-        tids = os.listdir(f'/proc/{pid}/task')
+        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
     except OSError:
         return 0
     for tid in tids:
         try:
-            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
-            n += 1
-        except OSError:
-            pass
+            if os.sched_getscheduler(tid) in _REALTIME_POLICIES:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                n += 1
+        except OSError:   # a thread that ended meanwhile
+            continue
     return n
 
 

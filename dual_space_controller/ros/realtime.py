@@ -337,6 +337,11 @@ class Histogram:
         return float((head + int(self.blocks[b:].sum()) + self.overflow) / self.count)
 
 
+def summaries(**hops: Histogram) -> dict[str, list[float | None]]:
+    """``{name: [median, p99, mean] ms}`` of the named histograms (a node's ``hops_ms`` in its stats file)."""
+    return {name: h.summary() for name, h in hops.items()}
+
+
 def record_arrival(transport: Histogram, wait: Histogram, info: Any, taken_ns: int) -> None:
     """A message's two hops into a node, system clock (one machine): ``transport`` and ``wait``.
 

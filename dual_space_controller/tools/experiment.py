@@ -346,9 +346,8 @@ def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, st
     from sim_plant.camera_node import CameraNode
     from sim_plant.plant_node import PlantNode
 
-    p = node_params(mode, duration, subscribers)
-    for name in ('scara_plant', 'psd_camera', 'controller'):
-        p[name]['stats_file'] = str(stats_dir / f'{name}_stats.json')
+    p = node_params(mode, duration, subscribers, stats_dir=stats_dir)
+
     def overrides(name: str) -> list[Parameter]:
         return [Parameter(k, value=v) for k, v in p[name].items()]
 

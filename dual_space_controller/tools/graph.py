@@ -166,10 +166,12 @@ def lockstep_path(hops: dict[str, Any]) -> float | None:
     sending is the next hop's transport). What a node does between hops (its loop's bookkeeping) is on no hop, so
     the path comes out a little below the measured time per step. None when a hop is missing.
     """
-    def mean(*names: str) -> float:
-        return sum(float((hops.get(n) or [None, None, 0.0])[2] or 0.0) for n in names)
     if not all(n in hops for n in LOCKSTEP_HOPS):
         return None
+
+    def mean(*names: str) -> float:
+        return sum(float(hops[n][2] or 0.0) for n in names)
+
     return (mean('command_transport', 'command_wait', 'command_to_marker_published')
             + max(mean('marker_to_state_published', 'state_transport', 'state_wait'),
                   mean('marker_transport', 'marker_wait', 'marker_to_image_published', 'image_transport',

@@ -35,6 +35,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
+from dual_space_controller.ros.cpu_guard import demote
 from dual_space_controller.tools.dds_profile import default_profile_file
 from dual_space_controller.tools.hosts import NetnsHosts, host_of
 
@@ -253,23 +254,6 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 
-def _demote(pid: int) -> int:
-    """SCHED_OTHER for every SCHED_FIFO/RR thread of ``pid``; how many were demoted."""
-    n = 0
-    try:
-        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
-    except OSError:
-        return 0
-    for tid in tids:
-        try:
-            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-                n += 1
-        except OSError:
-            continue
-    return n
-
-
 def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) -> list[str]:
     """Demote a child that used more than ``cpu_limit`` of a core over the last ``window`` s (see the module)."""
     out = []
@@ -287,7 +271,7 @@ def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) 
             continue
         share = (cpu - c._cpu[0]) / (now - c._cpu[1])
         c._cpu = (cpu, now)
-        if share > cpu_limit and _demote(c.proc.pid):
+        if share > cpu_limit and demote(c.proc.pid):
             c.demoted = (f'{c.name} used {100 * share:.0f} % of a core over {window:g} s under SCHED_FIFO: put back '
                          'to normal scheduling by the runner')
             out.append(c.demoted)
