@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import sys
 import time
+import weakref
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -36,9 +38,16 @@ class PolledSubscription:
         check_is_valid_msg_type(msg_type)
         self.msg_type = msg_type
         self.topic = node.resolve_topic_name(topic)
+        self._bus = _BUSES.get(node.context)
+        if self._bus is not None:      # the middleware's copies are never taken: keep one (a full history is slow)
+            qos = QoSProfile(depth=1, history=qos.history, reliability=qos.reliability, durability=qos.durability)
         with node.handle:
             self.handle = _rclpy.Subscription(node.handle, msg_type, self.topic, qos.get_c_qos_profile())
         self._destroyed = False
+        #: in-process delivery (:class:`LocalBus`): the messages of this process's publishers, taken from here
+        self.local: deque[tuple[bytes, dict[str, Any]]] | None = None
+        if self._bus is not None:
+            self._bus.add(self)
 
     def take(self) -> tuple[bytes, dict[str, Any]] | None:
         """The oldest message not taken yet (serialized) and its MessageInfo, or None."""
@@ -62,7 +71,91 @@ class PolledSubscription:
         """Release the rcl subscription (before the node is destroyed)."""
         if not self._destroyed:
             self._destroyed = True
+            if self._bus is not None:
+                self._bus.remove(self)
             self.handle.destroy_when_not_in_use()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# In-process delivery
+
+_BUSES: weakref.WeakKeyDictionary[Any, LocalBus] = weakref.WeakKeyDictionary()
+#: How often a tapped publisher counts its subscriptions again (a new one elsewhere waits at most this long, ns).
+REMOTE_RECOUNT_NS = 5_000_000
+
+
+class LocalBus:
+    """Hands a message published in this process straight to the polled subscriptions of this process.
+
+    In-process runs (``experiment --in-process``) put plant, camera, controller and collector on one loop; through
+    the middleware every message then cost its receiver a wake-up of that loop, the wait set and a take (in
+    lockstep, half of a step's time: README, benchmarks). With a bus on the context, a tapped publisher
+    (:meth:`tap`) still publishes to DDS (recorders and tools elsewhere see everything) and also appends the
+    serialized message, with a MessageInfo of its own (source = received = the publish time, the publication
+    sequence number counted per publisher from 1 as the DDS writer counts it), to every polled subscription of the
+    topic in the context; :func:`run_loop` takes those instead of the middleware's copies. As rclcpp's intra-process
+    publish, the message goes through the middleware only while the topic has subscriptions the bus does not serve
+    (recounted every :data:`REMOTE_RECOUNT_NS`). The subscriptions stay in DDS (the graph, the matching and the peer
+    checks see them as before) with a history of one (their copies are never taken, and a full deep history made
+    every publish slow), so a publisher in another process is not heard on such a topic.
+    """
+
+    def __init__(self) -> None:
+        self.subs: dict[str, list[PolledSubscription]] = {}
+        self.delivered = 0                       #: messages handed over (to every subscription: once each)
+
+    def add(self, sub: PolledSubscription) -> None:
+        """Serve ``sub`` from here (a polled subscription made in the bus's context registers itself)."""
+        sub.local = deque()
+        self.subs.setdefault(sub.topic, []).append(sub)
+
+    def remove(self, sub: PolledSubscription) -> None:
+        """No more messages for ``sub`` (destroyed)."""
+        subs = self.subs.get(sub.topic, [])
+        if sub in subs:
+            subs.remove(sub)
+
+    def tap(self, node: Node) -> None:
+        """Every publisher of ``node`` delivers here too (call before the node publishes on a loop topic)."""
+        for pub in node.publishers:
+            if getattr(pub, '_dsc_tapped', False):
+                continue
+            pub.publish = self._tapped(pub)         # type: ignore[method-assign]
+            pub._dsc_tapped = True                  # type: ignore[attr-defined]
+
+    def _tapped(self, pub: Any) -> Any:
+        from rclpy.serialization import serialize_message
+
+        publish, topic, subs, count = pub.publish, pub.topic_name, self.subs, [0]
+        remote = [0, 0]                  # subscriptions not served here, and when to count them again (ns)
+        monotonic_ns, time_ns = time.monotonic_ns, time.time_ns
+
+        def tapped(msg: Any) -> None:
+            targets = subs.get(topic) or ()
+            now = monotonic_ns()
+            if now >= remote[1]:
+                remote[0], remote[1] = pub.get_subscription_count() - len(targets), now + REMOTE_RECOUNT_NS
+            # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere
+            if remote[0] > 0:
+                publish(msg)
+            count[0] += 1
+            if targets:
+                stamp = time_ns()
+                raw = msg if isinstance(msg, bytes) else serialize_message(msg)
+                info = {'source_timestamp': stamp, 'received_timestamp': stamp,
+                        'publication_sequence_number': count[0], 'reception_sequence_number': count[0]}
+                for s in targets:
+                    s.local.append((raw, info))     # type: ignore[union-attr]
+                self.delivered += len(targets)
+        return tapped
+
+
+def enable_local_delivery(context: Any) -> LocalBus:
+    """The :class:`LocalBus` of ``context`` (made on the first call): subscriptions made from now on use it."""
+    bus = _BUSES.get(context)
+    if bus is None:
+        bus = _BUSES[context] = LocalBus()
+    return bus
 
 
 class WaitSet:
@@ -186,18 +279,31 @@ def _drain(inputs: Sequence[Input], until_ns: int) -> int:
     """
     n = 0
     monotonic_ns = time.monotonic_ns
-    for i in inputs:
-        take = i.sub.handle.take_message
-        msg_type = i.sub.msg_type
-        while True:
-            got = take(msg_type, True)
-            if got is None:
-                break
-            i.handler(got[0], got[1])
-            n += 1
-            if n % DRAIN_CHECK_EVERY == 0 and monotonic_ns() >= until_ns:
-                return n
-    return n
+    local = [i.sub.local for i in inputs if i.sub.local is not None]
+    while True:
+        for i in inputs:
+            q = i.sub.local
+            if q is not None:                  # in-process delivery (LocalBus)
+                while q:
+                    raw, info = q.popleft()
+                    i.handler(raw, info)
+                    n += 1
+                    if n % DRAIN_CHECK_EVERY == 0 and monotonic_ns() >= until_ns:
+                        return n
+                continue
+            take = i.sub.handle.take_message
+            msg_type = i.sub.msg_type
+            while True:
+                got = take(msg_type, True)
+                if got is None:
+                    break
+                i.handler(got[0], got[1])
+                n += 1
+                if n % DRAIN_CHECK_EVERY == 0 and monotonic_ns() >= until_ns:
+                    return n
+        # a handler's publish may have handed a message to an input served earlier in this pass
+        if not any(local) or monotonic_ns() >= until_ns:
+            return n
 
 
 def _earliest_deadline(nodes: Sequence[LoopNode]) -> int | None:
@@ -283,7 +389,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         # a turn that waits for the next deadline's slack does not shorten the wait (that would poll)
         service_wait = MAX_WAIT_NS if service_now else next_service - now
         timeout = min(MAX_WAIT_NS, service_wait, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
-        if timeout <= 0:
+        if timeout <= 0 or any(i.sub.local for i in inputs):   # in-process messages not taken yet
             continue
         if waitset is not None:
             waitset.wait(timeout)

@@ -34,10 +34,10 @@ import subprocess
 import sys
 import threading
 import time
+from bisect import bisect_right
 from collections.abc import Callable, Iterator, Sequence
+from itertools import accumulate
 from typing import Any
-
-import numpy as np
 
 from dual_space_controller.ros.cpu_guard import demote
 
@@ -285,8 +285,10 @@ class Histogram:
 
     def __init__(self, ceiling_ns: int = 100_000_000) -> None:
         n = ceiling_ns // 1000 + 1
-        self.bins = np.zeros(n, dtype=np.int64)
-        self.blocks = np.zeros(-(-n // self.BLOCK), dtype=np.int64)
+        # Python lists, not numpy arrays: an add is on every hop of every message, and a list item's increment
+        # costs a fraction of a numpy scalar's (the adds were ~10 % of an in-process lockstep step)
+        self.bins = [0] * n
+        self.blocks = [0] * -(-n // self.BLOCK)
         self.count = 0
         self.overflow = 0
         self.max_ns = 0
@@ -294,9 +296,9 @@ class Histogram:
 
     def add(self, ns: int) -> None:
         """One duration (ns; negative values count as 0)."""
-        ns = max(0, int(ns))
+        ns = int(ns) if ns > 0 else 0
         i = ns // 1000
-        if i < self.bins.shape[0]:
+        if i < len(self.bins):
             self.bins[i] += 1
             self.blocks[i // self.BLOCK] += 1
         else:
@@ -311,14 +313,13 @@ class Histogram:
         if not self.count:
             return None
         rank = q / 100.0 * (self.count - 1)
-        cb = np.cumsum(self.blocks)
-        b = int(np.searchsorted(cb, rank, side='right'))
-        if b >= self.blocks.shape[0]:
+        cb = list(accumulate(self.blocks))
+        b = bisect_right(cb, rank)
+        if b >= len(self.blocks):
             return self.max_ns * 1e-6
-        before = int(cb[b - 1]) if b else 0
+        before = cb[b - 1] if b else 0
         lo = b * self.BLOCK
-        c = np.cumsum(self.bins[lo:lo + self.BLOCK])
-        i = lo + int(np.searchsorted(c, rank - before, side='right'))
+        i = lo + bisect_right(list(accumulate(self.bins[lo:lo + self.BLOCK])), rank - before)
         return min((i + 0.5) * 1e-3, self.max_ns * 1e-6)
 
     def summary(self) -> list[float | None]:
@@ -330,11 +331,11 @@ class Histogram:
         if not self.count:
             return None
         i = ns // 1000 + 1
-        if i >= self.bins.shape[0]:
+        if i >= len(self.bins):
             return self.overflow / self.count
         b = -(-i // self.BLOCK)                       # first whole block at or after bin i
-        head = int(self.bins[i:min(b * self.BLOCK, self.bins.shape[0])].sum())
-        return float((head + int(self.blocks[b:].sum()) + self.overflow) / self.count)
+        head = sum(self.bins[i:min(b * self.BLOCK, len(self.bins))])
+        return float((head + sum(self.blocks[b:]) + self.overflow) / self.count)
 
 
 def summaries(**hops: Histogram) -> dict[str, list[float | None]]:

@@ -10,10 +10,10 @@ first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad fi
 The three nodes then run as separate processes (``python -m sim_plant.plant_node --ros-args --params-file F1
 ... -p mode:=... -p duration:=...``, likewise ``sim_plant.camera_node`` and
 ``dual_space_controller.ros.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
-runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--in-process`` runs the three nodes on
-one executor in this process instead. In realtime mode the node processes (and this process while it
-collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal scheduling; refused without the
-privilege: a warning): on this 2-core machine that cut the missed control periods about fourfold.
+runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--in-process``: the three nodes on one
+loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the node
+processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
+scheduling; refused without the privilege: a warning).
 
 An in-process collector node records what the nodes publish (joint states, marker, image points, controller
 state, commands). The plant ends the run itself after ``duration`` (it is given ``-p duration:=``); then the
@@ -36,10 +36,8 @@ controller, the recorder (or this process's collector) each in a network namespa
 links; ``--netem SPEC``: the controller's link through the relay of
 :mod:`~dual_space_controller.tools.netem_relay`. ``metrics.json: hosts`` has what crossed each link.
 
-Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. the recorder of
-:func:`recorder_spec`); they are started first and, when ``subscribes`` is set, counted in the nodes'
-``wait_for_subscribers``.
-Exit status 0 on success, 1 on any error, 2 on bad usage.
+Extending: :func:`run_experiment` takes ``extra`` child processes (:class:`ChildSpec`, e.g. :func:`recorder_spec`),
+started first and, with ``subscribes``, counted in ``wait_for_subscribers``. Exit status 0, 1 on errors, 2 on usage.
 """
 
 from __future__ import annotations
@@ -302,15 +300,17 @@ def _link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: 
 
 def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
                     extra: Sequence[ChildSpec]) -> tuple[Any, dict[str, int], list[str]]:
-    """Controller, camera and plant on one executor in this process, with the collector."""
+    """Controller, camera and plant on one loop in this process, with the collector (messages via a LocalBus)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.utilities import try_shutdown
 
+    from dual_space_controller.ros.polling import enable_local_delivery
     from dual_space_controller.ros.process import make_executor
 
     ctx = Context()
     rclpy.init(args=['experiment', *ros_args(list(scn.files), {})], context=ctx)
+    bus = enable_local_delivery(ctx)
     executor = make_executor('events', context=ctx)
     collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
     executor.add_node(collector)
@@ -320,6 +320,7 @@ def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
     try:
         nodes = _in_process_nodes(ctx, mode, duration, sum(1 for s in extra if s.subscribes), run_dir)
         for n in nodes:
+            bus.tap(n)
             executor.add_node(n)
         plant = nodes[-1]
         status = plant.run(executor)

@@ -1,0 +1,107 @@
+"""In-process delivery (ros/polling.LocalBus): a message published in the process reaches the polled subscriptions
+of the process without the middleware, in order, with its own MessageInfo, and reaches other processes' (here:
+another context's) subscriptions through the middleware only while they exist."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import rclpy
+import rclpy.executors
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64MultiArray
+
+from dual_space_controller.ros import cdr
+from dual_space_controller.ros.polling import Input, PolledSubscription, _drain, enable_local_delivery
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+TOPIC = '/local_bus_test'
+
+
+@pytest.fixture
+def contexts(ros_domain: int) -> Iterator[tuple[rclpy.Context, rclpy.Context]]:
+    a, b = rclpy.Context(), rclpy.Context()
+    rclpy.init(context=a)
+    rclpy.init(context=b)
+    try:
+        yield a, b
+    finally:
+        rclpy.try_shutdown(context=a)
+        rclpy.try_shutdown(context=b)
+
+
+def _wait(cond: Any, seconds: float = 10.0) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_others(contexts):
+    here, elsewhere = contexts
+    bus = enable_local_delivery(here)
+    assert enable_local_delivery(here) is bus                  # one bus per context
+    pub_node, sub_node = Node('bus_pub', context=here), Node('bus_sub', context=here)
+    other = Node('bus_other', context=elsewhere)
+    try:
+        pub = pub_node.create_publisher(Float64MultiArray, TOPIC, QOS)
+        bus.tap(pub_node)
+        bus.tap(pub_node)                                      # tapping twice does not deliver twice
+        sub = PolledSubscription(sub_node, Float64MultiArray, TOPIC, QOS)
+        got: list[tuple[list[float], dict[str, Any]]] = []
+        inputs = [Input(sub, lambda raw, info: got.append((list(cdr.read_command(raw)), info)), wakes=True)]
+        assert _wait(lambda: pub.get_subscription_count() == 1)
+
+        t0 = time.time_ns()
+        for k in range(3):
+            pub.publish(Float64MultiArray(data=[float(k), 0.5]))   # a message object: serialized once
+        assert _drain(inputs, time.monotonic_ns() + 10**9) == 3
+        assert [v for v, _ in got] == [[0.0, 0.5], [1.0, 0.5], [2.0, 0.5]]
+        assert [i['publication_sequence_number'] for _, i in got] == [1, 2, 3]
+        assert all(t0 <= i['source_timestamp'] == i['received_timestamp'] <= time.time_ns() for _, i in got)
+        assert bus.delivered == 3
+        # the middleware copy is neither taken by the loop nor sent while every subscription is local
+        assert sub.handle.take_message(sub.msg_type, True) is None
+
+        # a subscription in another participant: from now on the middleware carries the messages as well
+        heard: list[bytes] = []
+        other.create_subscription(Float64MultiArray, TOPIC, heard.append, QOS, raw=True)
+        assert _wait(lambda: pub.get_subscription_count() == 2)
+        ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
+        ex.add_node(other)
+        pub.publish(serialize_message(Float64MultiArray(data=[3.0, 0.5])))
+        assert _wait(lambda: (ex.spin_once(0.05), heard)[1] != [])
+        assert [list(cdr.read_command(r)) for r in heard] == [[3.0, 0.5]]
+        assert _drain(inputs, time.monotonic_ns() + 10**9) == 1
+        assert got[-1][0] == [3.0, 0.5] and got[-1][1]['publication_sequence_number'] == 4
+        ex.remove_node(other)
+        ex.shutdown()
+        sub.destroy()
+        assert bus.subs[TOPIC] == []                           # a destroyed subscription gets nothing more
+        pub.publish(serialize_message(Float64MultiArray(data=[4.0, 0.5])))
+        assert bus.delivered == 4
+    finally:
+        for n in (pub_node, sub_node, other):
+            n.destroy_node()
+
+
+def test_a_context_without_a_bus_delivers_through_the_middleware(contexts):
+    here, _ = contexts
+    node = Node('bus_none', context=here)
+    try:
+        pub = node.create_publisher(Float64MultiArray, TOPIC, QOS)
+        sub = PolledSubscription(node, Float64MultiArray, TOPIC, QOS)
+        assert sub.local is None
+        assert _wait(lambda: pub.get_subscription_count() == 1)
+        pub.publish(serialize_message(Float64MultiArray(data=[1.0])))
+        assert _wait(lambda: sub.take() is not None)
+        sub.destroy()
+    finally:
+        node.destroy_node()
