@@ -4,6 +4,7 @@ Usage::
 
     .venv/bin/python bench/bench_ros.py [--json FILE] [--realtime-periods N] [--lockstep-duration S]
                                         [--skip-realtime] [--skip-lockstep] [--priorities P ...] [--repeat R]
+                                        [--bare-lockstep-steps N]
 
 Prints, measured side by side in one run (the machine is shared: compare ratios, not single figures):
 
@@ -25,14 +26,18 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   with the recorder, the share of published messages the bag lacks;
 * lockstep steps/s (= x real time at 1 kHz) of the line scenario: three processes without and with the
   recorder, and the three nodes in one process, timed by the plant from its first published state to its last
-  (start-up excluded); and for each of those, where a step's time goes hop by hop (the nodes' histograms: median
-  and mean per hop, and the mean along the step's critical path beside the measured time per step).
+  (start-up excluded); beside each, the bare pattern of the same layout (plant -> camera -> controller -> plant
+  of small Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder process subscribed to
+  its four topics; the three in one process), the anchor measured in the same run; and for each, where a step's
+  time goes hop by hop (the nodes' histograms: median and mean per hop, and the mean along the step's critical
+  path beside the measured time per step).
 
 ``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "timer_wake": {"median_ms", "p99_ms",
 "over_0_5ms_share", ...}, "realtime": [{"priority", "recorder", "steal_share",
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
-{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s", "hops_ms":
-{"multi_process", "multi_process_recorder", "in_process"}}}`` (each hop ``[median, p99, mean]`` ms).
+{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s", "bare_steps_per_s":
+{"multi_process", "multi_process_recorder", "in_process"}, "hops_ms": {the same three}}}`` (each hop ``[median,
+p99, mean]`` ms).
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 229 if unset).
@@ -132,6 +137,96 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     ts = sorted(float(x) * 1e3 for x in out.split())
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
+
+_BARE_LOCKSTEP = r"""
+import sys, time, rclpy
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+rclpy.init()
+roles, n, readers = sys.argv[1].split(','), int(sys.argv[2]), int(sys.argv[3])
+q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+ex = EventsExecutor()
+def node(name):
+    nd = Node('bench_bare_' + name); ex.add_node(nd); return nd
+def msg(k, size):
+    return Float64MultiArray(data=[float(k)] * size)
+if 'camera' in roles:
+    cam = node('camera'); image = cam.create_publisher(Float64MultiArray, 'bare_image', q)
+    cam.create_subscription(Float64MultiArray, 'bare_marker', lambda m: image.publish(msg(m.data[0], 2)), q)
+if 'controller' in roles:
+    ctl = node('controller'); cmd = ctl.create_publisher(Float64MultiArray, 'bare_command', q); have = {}
+    def got(m):
+        k = m.data[0]; have[k] = have.get(k, 0) + 1
+        if have[k] == 2:
+            del have[k]; cmd.publish(msg(k, 2))
+    ctl.create_subscription(Float64MultiArray, 'bare_state', got, q)
+    ctl.create_subscription(Float64MultiArray, 'bare_image', got, q)
+if 'recorder' in roles:
+    rec = node('recorder')
+    for t in ('bare_state', 'bare_marker', 'bare_image', 'bare_command'):
+        rec.create_subscription(Float64MultiArray, t, lambda m: None, q, raw=True)
+if 'plant' in roles:
+    pl = node('plant'); state = pl.create_publisher(Float64MultiArray, 'bare_state', q)
+    marker = pl.create_publisher(Float64MultiArray, 'bare_marker', q); k = [0]; t0 = [0.0]
+    def step(m=None):
+        if m is not None:
+            if m.data[0] != k[0]:
+                return
+            k[0] += 1
+            if k[0] == 100:
+                t0[0] = time.perf_counter()
+            if k[0] == n + 100:
+                print((n / (time.perf_counter() - t0[0])), flush=True); raise SystemExit
+        marker.publish(msg(k[0], 3)); state.publish(msg(k[0], 6))
+    pl.create_subscription(Float64MultiArray, 'bare_command', step, q)
+    end = time.monotonic() + 30
+    while time.monotonic() < end and (state.get_subscription_count() < readers or marker.get_subscription_count()
+                                      < readers or pl.count_publishers('bare_command') < 1):
+        ex.spin_once(timeout_sec=0.05)
+    time.sleep(0.5); step()
+    last, last_k = time.monotonic(), 0
+    try:
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+            if k[0] == last_k and time.monotonic() - last > 1.0:
+                step()                                       # the first message went before a reader matched
+            if k[0] != last_k:
+                last, last_k = time.monotonic(), k[0]
+    except SystemExit:
+        pass
+else:
+    try:
+        while rclpy.ok(): ex.spin_once(timeout_sec=0.1)
+    except Exception: pass
+rclpy.try_shutdown()
+"""
+
+
+def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_process: bool = False) -> float:
+    """Steps/s of the bare lockstep pattern (plant -> camera -> controller -> plant, Float64MultiArray,
+    EventsExecutor callbacks): the anchor of the lockstep figures, measured in the same run."""
+    if in_process:
+        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'camera,controller,plant', str(n), '1'],
+                             env=env, capture_output=True, text=True, timeout=120, check=True).stdout
+        return float(out.split()[0])
+    others = ['camera', 'controller'] + (['recorder'] if recorder else [])
+    procs = [subprocess.Popen([sys.executable, '-c', _BARE_LOCKSTEP, r, '0', '0'], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for r in others]
+    try:
+        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'plant', str(n), str(2 if recorder else 1)],
+                             env=env, capture_output=True, text=True, timeout=120, check=True).stdout
+    finally:
+        for p in procs:
+            p.send_signal(2)
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    return float(out.split()[0])
 
 _TIMER = r'''
 import sys, time
@@ -255,6 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--realtime-periods', type=int, default=10_000, help='1 kHz periods of each realtime run')
     ap.add_argument('--repeat', type=int, default=1, help='repeat the lockstep runs, report the median')
     ap.add_argument('--bare-round-trips', type=int, default=2000)
+    ap.add_argument('--bare-lockstep-steps', type=int, default=3000, help='steps per bare lockstep run')
     ap.add_argument('--timer-periods', type=int, default=10_000, help='1 kHz periods of the platform-floor loop')
     ap.add_argument('--skip-lockstep', action='store_true')
     ap.add_argument('--skip-realtime', action='store_true')
@@ -314,16 +410,24 @@ def main(argv: list[str] | None = None) -> int:
         multi, multi_hops = median_of(0)
         multi_rec, rec_hops = median_of(1, recorder=True)
         inproc, in_hops = median_of(2, in_process=True)
+        bare = {key: statistics.median(bare_lockstep(args.bare_lockstep_steps, env, **kw) for _ in range(args.repeat))
+                for key, kw in (('multi_process', {}), ('multi_process_recorder', {'recorder': True}),
+                                ('in_process', {'in_process': True}))}
         out['lockstep'] = {'multi_process_steps_per_s': multi, 'multi_process_recorder_steps_per_s': multi_rec,
-                           'in_process_steps_per_s': inproc,
+                           'in_process_steps_per_s': inproc, 'bare_steps_per_s': bare,
                            'hops_ms': {'multi_process': multi_hops, 'multi_process_recorder': rec_hops,
                                        'in_process': in_hops}}
-        print(f'lockstep, 3 processes:              {multi:7.0f} steps/s = {multi / 1000:.2f}x real time')
+
+        def beside(rate: float, key: str) -> str:
+            return f'(bare pattern {bare[key]:.0f}: {rate / bare[key]:.2f}x)'
+        print(f'lockstep, 3 processes:              {multi:7.0f} steps/s = {multi / 1000:.2f}x real time '
+              + beside(multi, 'multi_process'))
         print(f'lockstep, 3 processes + recorder:   {multi_rec:7.0f} steps/s = {multi_rec / 1000:.2f}x real time '
-              f'(target >= {TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) '
+              f'{beside(multi_rec, "multi_process_recorder")} (target >= {TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) '
               f'{"ok" if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else "MISSED"}')
         print(f'lockstep, in-process:               {inproc:7.0f} steps/s = {inproc / 1000:.2f}x real time '
-              f'(target >= {TARGET_LOCKSTEP_IN:.0f}) {"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
+              f'{beside(inproc, "in_process")} (target >= {TARGET_LOCKSTEP_IN:.0f}) '
+              f'{"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
         print('lockstep, where a step goes, hop by hop (median / mean, ms; the means add up along the path):')
         for label, rate, hops in (('3 processes', multi, multi_hops), ('3 processes + recorder', multi_rec, rec_hops),
                                   ('in-process', inproc, in_hops)):
