@@ -17,8 +17,9 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -95,6 +96,16 @@ def ros_env(domain_id: int | None = None) -> dict[str, str]:
     env['ROS_DOMAIN_ID'] = str(domain_id if domain_id is not None else os.environ['ROS_DOMAIN_ID'])
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float = 10.0) -> bool:
+    """Poll ``predicate`` every 20 ms until it is truthy or ``timeout`` s passed; its last truth value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
 
 
 def _children() -> set[int]:

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
-from conftest import REPO, next_domain_id, ros_env
+from conftest import REPO, next_domain_id, ros_env, wait_until
 from mcap_ros2.reader import read_ros2_messages
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -451,15 +451,6 @@ class Listener:
         rclpy.try_shutdown(context=self.context)
 
 
-def _wait(predicate: Any, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return bool(predicate())
-
-
 def _stop(proc: subprocess.Popen[str]) -> str:
     """SIGINT, then SIGKILL after 10 s; the process's output."""
     if proc.poll() is None:
@@ -510,7 +501,7 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
             Parameter('queue_depth', value=2 * STEPS), Parameter('wait_for_all_acked', value=10.0)])
         stats = replayer.play()
         assert controller.poll() is None, _stop(controller)
-        assert _wait(lambda: len(listener.commands) >= STEPS and len(listener.states) >= STEPS, 30), \
+        assert wait_until(lambda: len(listener.commands) >= STEPS and len(listener.states) >= STEPS, 30), \
             (len(listener.commands), len(listener.states))
         time.sleep(0.2)      # nothing more may come
         clock_subscribers = {i.node_name for i in listener.node.get_subscriptions_info_by_topic('/clock')}

@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 import rclpy
 import rclpy.executors
+from conftest import wait_until
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -35,15 +36,6 @@ def contexts(ros_domain: int) -> Iterator[tuple[rclpy.Context, rclpy.Context]]:
         rclpy.try_shutdown(context=b)
 
 
-def _wait(cond: Any, seconds: float = 10.0) -> bool:
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return bool(cond())
-
-
 def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_others(contexts):
     here, elsewhere = contexts
     bus = enable_local_delivery(here)
@@ -57,7 +49,7 @@ def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_o
         sub = PolledSubscription(sub_node, Float64MultiArray, TOPIC, QOS)
         got: list[tuple[list[float], dict[str, Any]]] = []
         inputs = [Input(sub, lambda raw, info: got.append((list(cdr.read_command(raw)), info)), wakes=True)]
-        assert _wait(lambda: pub.get_subscription_count() == 1)
+        assert wait_until(lambda: pub.get_subscription_count() == 1)
 
         t0 = time.time_ns()
         for k in range(3):
@@ -73,11 +65,11 @@ def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_o
         # a subscription in another participant: from now on the middleware carries the messages as well
         heard: list[bytes] = []
         other.create_subscription(Float64MultiArray, TOPIC, heard.append, QOS, raw=True)
-        assert _wait(lambda: pub.get_subscription_count() == 2)
+        assert wait_until(lambda: pub.get_subscription_count() == 2)
         ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
         ex.add_node(other)
         pub.publish(serialize_message(Float64MultiArray(data=[3.0, 0.5])))
-        assert _wait(lambda: (ex.spin_once(0.05), heard)[1] != [])
+        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] != [])
         assert [list(cdr.read_command(r)) for r in heard] == [[3.0, 0.5]]
         assert _drain(inputs, time.monotonic_ns() + 10**9) == 1
         assert got[-1][0] == [3.0, 0.5] and got[-1][1]['publication_sequence_number'] == 4
@@ -99,9 +91,9 @@ def test_a_context_without_a_bus_delivers_through_the_middleware(contexts):
         pub = node.create_publisher(Float64MultiArray, TOPIC, QOS)
         sub = PolledSubscription(node, Float64MultiArray, TOPIC, QOS)
         assert sub.local is None
-        assert _wait(lambda: pub.get_subscription_count() == 1)
+        assert wait_until(lambda: pub.get_subscription_count() == 1)
         pub.publish(serialize_message(Float64MultiArray(data=[1.0])))
-        assert _wait(lambda: sub.take() is not None)
+        assert wait_until(lambda: sub.take() is not None)
         sub.destroy()
     finally:
         node.destroy_node()
