@@ -239,7 +239,7 @@ class CameraNode(Node):
         except cdr.CdrError as e:
             self._reject('rejected.malformed', str(e))
             return 0, None
-        if not np.isfinite(p).all():
+        if not all(map(math.isfinite, p.tolist())):
             self._reject('rejected.non_finite', f'non-finite marker position {tuple(p.tolist())}')
             return stamp, None
         return stamp, p[:2].copy()

@@ -61,6 +61,7 @@ Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=loc
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -254,15 +255,15 @@ class PlantNode(Node):
         if tau.shape != (self.n,):
             self._reject('wrong_length', f'need {self.n} efforts (N m), got {tau.shape[0]}')
             return
-        if not np.isfinite(tau).all():
-            self._reject('non_finite', f'efforts {tau.tolist()}')
+        if not all(map(math.isfinite, efforts := tau.tolist())):   # Python floats: a few us cheaper than numpy
+            self._reject('non_finite', f'efforts {efforts}')
             return
         if not self.cmd_lock.accept(info.get('publication_sequence_number')):
             self._reject('foreign_publisher', f'a command from another publisher than {self.cmd_lock.peer} '
                          f'(publishers: {", ".join(self.cmd_lock.foreign) or "not yet known"})')
             return
         self.counts['commands_received'] += 1
-        saturated = bool(np.any(np.abs(tau) > self.plant.torque_limit))
+        saturated = any(abs(e) > lim for e, lim in zip(efforts, self.plant.torque_limit.tolist(), strict=True))
         if saturated:
             self.counts['commands_saturated'] += 1
         self._new_command = tau.copy()
@@ -324,7 +325,7 @@ class PlantNode(Node):
                 p.step(tau)
             else:
                 p.step(tau, dt=periods * self.dt, substeps=1)
-            finite = bool(np.isfinite(p.q).all() and np.isfinite(p.v).all())
+            finite = all(map(math.isfinite, p.q.tolist())) and all(map(math.isfinite, p.v.tolist()))
         except (MeasurementError, ArithmeticError, ValueError):
             finite = False
         if not finite:

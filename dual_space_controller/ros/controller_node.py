@@ -513,7 +513,7 @@ class ControllerNode(Node):
         except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             self._withhold('step_error', f'{type(e).__name__}: {e}')
             return
-        if not (np.isfinite(tau).all() and np.isfinite(new_state.theta_hat).all()):
+        if not (all(map(math.isfinite, tau.tolist())) and all(map(math.isfinite, new_state.theta_hat.tolist()))):
             self._withhold('non_finite_output', f'tau = {tau.tolist()}, theta_hat = {new_state.theta_hat.tolist()}')
             return
         command = self._cmd_writer.fill(tau)
