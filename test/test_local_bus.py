@@ -13,7 +13,7 @@ import rclpy
 import rclpy.executors
 from conftest import wait_until
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
@@ -97,3 +97,27 @@ def test_a_context_without_a_bus_delivers_through_the_middleware(contexts):
         sub.destroy()
     finally:
         node.destroy_node()
+
+
+def test_a_transient_local_publisher_still_publishes_for_later_subscribers(contexts):
+    """Status and static markers are transient local: with nobody subscribed yet they still go to the middleware,
+    whose history gives the last one to a subscriber that comes later (a late RViz, ``ros2 topic echo``)."""
+    here, elsewhere = contexts
+    bus = enable_local_delivery(here)
+    node, other = Node('bus_latched', context=here), Node('bus_late', context=elsewhere)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    try:
+        pub = node.create_publisher(Float64MultiArray, TOPIC + '_latched', latched)
+        bus.tap(node)
+        pub.publish(Float64MultiArray(data=[7.0]))              # no subscriber anywhere yet
+        heard: list[bytes] = []
+        other.create_subscription(Float64MultiArray, TOPIC + '_latched', heard.append, latched, raw=True)
+        ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
+        ex.add_node(other)
+        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] != [])
+        assert [list(cdr.read_command(r)) for r in heard] == [[7.0]]
+        ex.remove_node(other)
+        ex.shutdown()
+    finally:
+        node.destroy_node()
+        other.destroy_node()

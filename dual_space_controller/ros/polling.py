@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 
 
@@ -90,14 +90,15 @@ class LocalBus:
     In-process runs (``experiment --in-process``) put plant, camera, controller and collector on one loop; through
     the middleware every message then cost its receiver a wake-up of that loop, the wait set and a take (in
     lockstep, half of a step's time: README, benchmarks). With a bus on the context, a tapped publisher
-    (:meth:`tap`) still publishes to DDS (recorders and tools elsewhere see everything) and also appends the
-    serialized message, with a MessageInfo of its own (source = received = the publish time, the publication
-    sequence number counted per publisher from 1 as the DDS writer counts it), to every polled subscription of the
-    topic in the context; :func:`run_loop` takes those instead of the middleware's copies. As rclcpp's intra-process
-    publish, the message goes through the middleware only while the topic has subscriptions the bus does not serve
-    (recounted every :data:`REMOTE_RECOUNT_NS`). The subscriptions stay in DDS (the graph, the matching and the peer
-    checks see them as before) with a history of one (their copies are never taken, and a full deep history made
-    every publish slow), so a publisher in another process is not heard on such a topic.
+    (:meth:`tap`) appends the serialized message, with a MessageInfo of its own (source = received = the publish
+    time, the publication sequence number counted per publisher from 1 as the DDS writer counts it), to every
+    polled subscription of the topic in the context; :func:`run_loop` takes those instead of the middleware's
+    copies. As rclcpp's intra-process publish, the message goes through the middleware only while the topic has
+    subscriptions the bus does not serve (recounted every :data:`REMOTE_RECOUNT_NS`: recorders and tools elsewhere
+    see everything), and always when the publisher is transient local (a later subscriber gets the last messages
+    from the middleware's history). The subscriptions stay in DDS (the graph, the matching and the peer checks see
+    them as before) with a history of one (their copies are never taken, and a full deep history made every
+    publish slow), so a publisher in another process is not heard on such a topic.
     """
 
     def __init__(self) -> None:
@@ -128,12 +129,17 @@ class LocalBus:
 
         publish, topic, subs, count = pub.publish, pub.topic_name, self.subs, [0]
         remote = [0, 0]                  # subscriptions not served here, and when to count them again (ns)
+        # transient local (status, static markers): always through the middleware, which keeps the last ones
+        # for subscribers that come later
+        latched = pub.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
         monotonic_ns, time_ns = time.monotonic_ns, time.time_ns
 
         def tapped(msg: Any) -> None:
             targets = subs.get(topic) or ()
             now = monotonic_ns()
-            if now >= remote[1]:
+            if latched:
+                remote[0] = 1
+            elif now >= remote[1]:
                 remote[0], remote[1] = pub.get_subscription_count() - len(targets), now + REMOTE_RECOUNT_NS
             # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere
             if remote[0] > 0:
