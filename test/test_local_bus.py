@@ -18,7 +18,13 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
 from dual_space_controller.ros import cdr
-from dual_space_controller.ros.polling import Input, PolledSubscription, _drain, enable_local_delivery
+from dual_space_controller.ros.polling import (
+    REMOTE_RECOUNT_NS,
+    Input,
+    PolledSubscription,
+    _drain,
+    enable_local_delivery,
+)
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 TOPIC = '/local_bus_test'
@@ -64,8 +70,9 @@ def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_o
 
         # a subscription in another participant: from now on the middleware carries the messages as well
         heard: list[bytes] = []
-        other.create_subscription(Float64MultiArray, TOPIC, heard.append, QOS, raw=True)
-        assert wait_until(lambda: pub.get_subscription_count() == 2)
+        late = other.create_subscription(Float64MultiArray, TOPIC, heard.append, QOS, raw=True)
+        assert wait_until(lambda: pub.get_subscription_count() == 2 and late.get_publisher_count() == 1)
+        time.sleep(REMOTE_RECOUNT_NS * 1e-9 + 0.01)           # the publisher looks at its count this often
         ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
         ex.add_node(other)
         pub.publish(serialize_message(Float64MultiArray(data=[3.0, 0.5])))
