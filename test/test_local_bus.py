@@ -128,3 +128,24 @@ def test_a_transient_local_publisher_still_publishes_for_later_subscribers(conte
     finally:
         node.destroy_node()
         other.destroy_node()
+
+
+def test_a_subscription_keeps_what_its_keep_last_depth_keeps(contexts):
+    """A loop that does not take its messages loses the oldest ones, as from the middleware's keep-last history."""
+    here, _ = contexts
+    bus = enable_local_delivery(here)
+    node = Node('bus_depth', context=here)
+    try:
+        pub = node.create_publisher(Float64MultiArray, TOPIC + '_depth', QOS)
+        bus.tap(node)
+        sub = PolledSubscription(node, Float64MultiArray, TOPIC + '_depth',
+                                 QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        got: list[list[float]] = []
+        for k in range(5):
+            pub.publish(Float64MultiArray(data=[float(k)]))
+        assert _drain([Input(sub, lambda raw, info: got.append(list(cdr.read_command(raw))), wakes=True)],
+                      time.monotonic_ns() + 10**9) == 2
+        assert got == [[3.0], [4.0]]
+        sub.destroy()
+    finally:
+        node.destroy_node()

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 
 
@@ -39,6 +39,8 @@ class PolledSubscription:
         self.msg_type = msg_type
         self.topic = node.resolve_topic_name(topic)
         self._bus = _BUSES.get(node.context)
+        # in-process delivery keeps what the middleware would (keep-last N: the newest N)
+        depth = int(qos.depth) if qos.history != HistoryPolicy.KEEP_ALL else None
         if self._bus is not None:      # the middleware's copies are never taken: keep one (a full history is slow)
             qos = QoSProfile(depth=1, history=qos.history, reliability=qos.reliability, durability=qos.durability)
         with node.handle:
@@ -47,7 +49,7 @@ class PolledSubscription:
         #: in-process delivery (:class:`LocalBus`): the messages of this process's publishers, taken from here
         self.local: deque[tuple[bytes, dict[str, Any]]] | None = None
         if self._bus is not None:
-            self._bus.add(self)
+            self._bus.add(self, depth)
 
     def take(self) -> tuple[bytes, dict[str, Any]] | None:
         """The oldest message not taken yet (serialized) and its MessageInfo, or None."""
@@ -105,9 +107,13 @@ class LocalBus:
         self.subs: dict[str, list[PolledSubscription]] = {}
         self.delivered = 0                       #: messages handed over (to every subscription: once each)
 
-    def add(self, sub: PolledSubscription) -> None:
-        """Serve ``sub`` from here (a polled subscription made in the bus's context registers itself)."""
-        sub.local = deque()
+    def add(self, sub: PolledSubscription, depth: int | None = None) -> None:
+        """Serve ``sub`` from here, keeping its newest ``depth`` messages (None: all).
+
+        A polled subscription made in the bus's context registers itself with its QoS depth: what the
+        middleware's keep-last history would keep for a loop that does not take its messages.
+        """
+        sub.local = deque(maxlen=depth)
         self.subs.setdefault(sub.topic, []).append(sub)
 
     def remove(self, sub: PolledSubscription) -> None:
