@@ -53,7 +53,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +120,18 @@ rclpy.try_shutdown()
 '''
 
 
+def _interrupt(procs: Sequence[subprocess.Popen[bytes]]) -> None:
+    """SIGINT to each of ``procs``, SIGKILL to those still running 10 s later; waits for all."""
+    for p in procs:
+        p.send_signal(2)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
     """Median and p99 round trip (ms) of the bare two-process pattern (one round trip per ms)."""
     echo = subprocess.Popen([sys.executable, '-c', _BARE, 'echo', '0'], env=env, stdout=subprocess.DEVNULL,
@@ -128,12 +140,7 @@ def bare_round_trip(n: int, env: dict[str, str]) -> tuple[float, float]:
         out = subprocess.run([sys.executable, '-c', _BARE, 'ping', str(n)], env=env, capture_output=True,
                              text=True, timeout=120, check=True).stdout
     finally:
-        echo.send_signal(2)
-        try:
-            echo.wait(10)
-        except subprocess.TimeoutExpired:
-            echo.kill()
-            echo.wait()
+        _interrupt([echo])
     ts = sorted(float(x) * 1e3 for x in out.split())
     return statistics.median(ts), ts[int(0.99 * (len(ts) - 1))]
 
@@ -218,14 +225,7 @@ def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_pro
         out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'plant', str(n), str(2 if recorder else 1)],
                              env=env, capture_output=True, text=True, timeout=120, check=True).stdout
     finally:
-        for p in procs:
-            p.send_signal(2)
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        _interrupt(procs)
     return float(out.split()[0])
 
 _TIMER = r'''

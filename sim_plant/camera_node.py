@@ -58,6 +58,7 @@ from rclpy.parameter import Parameter
 from dual_space_controller.core.errors import MeasurementError
 from dual_space_controller.ros import cdr
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
+from dual_space_controller.ros.messages import all_finite
 from dual_space_controller.ros.params import (
     declare_params,
     parameter_updates,
@@ -239,7 +240,7 @@ class CameraNode(Node):
         except cdr.CdrError as e:
             self._reject('rejected.malformed', str(e))
             return 0, None
-        if not all(map(math.isfinite, p.tolist())):
+        if not all_finite(p):
             self._reject('rejected.non_finite', f'non-finite marker position {tuple(p.tolist())}')
             return stamp, None
         return stamp, p[:2].copy()

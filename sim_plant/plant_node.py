@@ -61,7 +61,6 @@ Run: ``scara_plant --ros-args --params-file config/scara_plant.yaml -p mode:=loc
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -79,7 +78,7 @@ from std_msgs.msg import Float64MultiArray
 from dual_space_controller.core.errors import ConfigError, MeasurementError
 from dual_space_controller.ros import cdr, realtime
 from dual_space_controller.ros.diagnostics import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, StatusReporter
-from dual_space_controller.ros.messages import period_ns
+from dual_space_controller.ros.messages import all_finite, period_ns
 from dual_space_controller.ros.params import declare_params
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_loop
@@ -255,15 +254,15 @@ class PlantNode(Node):
         if tau.shape != (self.n,):
             self._reject('wrong_length', f'need {self.n} efforts (N m), got {tau.shape[0]}')
             return
-        if not all(map(math.isfinite, efforts := tau.tolist())):   # Python floats: a few us cheaper than numpy
-            self._reject('non_finite', f'efforts {efforts}')
+        if not all_finite(tau):
+            self._reject('non_finite', f'efforts {tau.tolist()}')
             return
         if not self.cmd_lock.accept(info.get('publication_sequence_number')):
             self._reject('foreign_publisher', f'a command from another publisher than {self.cmd_lock.peer} '
                          f'(publishers: {", ".join(self.cmd_lock.foreign) or "not yet known"})')
             return
         self.counts['commands_received'] += 1
-        saturated = any(abs(e) > lim for e, lim in zip(efforts, self.plant.torque_limit.tolist(), strict=True))
+        saturated = any(abs(e) > lim for e, lim in zip(tau.tolist(), self.plant.torque_limit.tolist(), strict=True))
         if saturated:
             self.counts['commands_saturated'] += 1
         self._new_command = tau.copy()
@@ -325,7 +324,7 @@ class PlantNode(Node):
                 p.step(tau)
             else:
                 p.step(tau, dt=periods * self.dt, substeps=1)
-            finite = all(map(math.isfinite, p.q.tolist())) and all(map(math.isfinite, p.v.tolist()))
+            finite = all_finite(p.q, p.v)
         except (MeasurementError, ArithmeticError, ValueError):
             finite = False
         if not finite:

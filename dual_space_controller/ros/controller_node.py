@@ -99,6 +99,7 @@ from dual_space_controller.ros.messages import (
     IMAGE_REJECTS,
     JOINT_STATE_REJECTS,
     JointOrder,
+    all_finite,
     check_image_points,
     period_ns,
 )
@@ -513,7 +514,7 @@ class ControllerNode(Node):
         except (DscError, ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             self._withhold('step_error', f'{type(e).__name__}: {e}')
             return
-        if not (all(map(math.isfinite, tau.tolist())) and all(map(math.isfinite, new_state.theta_hat.tolist()))):
+        if not all_finite(tau, new_state.theta_hat):
             self._withhold('non_finite_output', f'tau = {tau.tolist()}, theta_hat = {new_state.theta_hat.tolist()}')
             return
         command = self._cmd_writer.fill(tau)

@@ -6,9 +6,9 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
 
 Every ``WINDOW`` s it reads the CPU time of the threads of process ``PID`` that run under SCHED_FIFO (or
 SCHED_RR) (``/proc/PID/task/*/schedstat``, ns; a thread under normal scheduling cannot starve the machine) and
-prints ``ready`` once, then ``share S``
-(the share of one core those threads used over the window); when ``S > BUDGET``
-it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits.
+prints ``ready`` once, then ``share S`` (the share of one core those threads used over the window); when
+``S > BUDGET`` it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT``
+and exits.
 It runs at SCHED_FIFO ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded
 process's), so it runs while that process spins; it only sleeps and reads ``/proc``.
 

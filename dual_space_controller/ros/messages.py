@@ -51,6 +51,16 @@ def period_ns(dt: float) -> int:
     return ns
 
 
+def all_finite(*arrays: Array) -> bool:
+    """Every value of every array is finite.
+
+    On Python floats: for a handful of values several times cheaper than numpy's ``isfinite(...).all()``, and the
+    loops call it on every message.
+    """
+    isfinite = math.isfinite
+    return all(all(map(isfinite, a.tolist())) for a in arrays)
+
+
 def joint_state_msg(stamp: int, names: Sequence[str], q: Array, v: Array, effort: Array) -> JointState:
     """``sensor_msgs/JointState`` (rad, rad/s, N m), header stamped ``stamp`` ns, frame ''."""
     msg = JointState()

@@ -362,6 +362,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     lists: list[int] = []
     inputs: list[Input] = []
     needed: list[Input] = []
+    queues: list[deque[tuple[bytes, dict[str, Any]]]] = []
     waitset: WaitSet | None = None
     next_service = 0
     while running(ctx):
@@ -369,6 +370,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
             lists = [id(n.inputs) for n in nodes]
             inputs = [i for n in nodes for i in n.inputs]
             needed = [i for i in inputs if not i.deferred]
+            queues = [i.sub.local for i in inputs if i.sub.local is not None]     # in-process delivery
             waiting = [i.sub for i in inputs if i.wakes]
             waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
         due = _earliest_deadline(nodes)
@@ -401,7 +403,7 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         # a turn that waits for the next deadline's slack does not shorten the wait (that would poll)
         service_wait = MAX_WAIT_NS if service_now else next_service - now
         timeout = min(MAX_WAIT_NS, service_wait, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
-        if timeout <= 0 or any(i.sub.local for i in inputs):   # in-process messages not taken yet
+        if timeout <= 0 or any(queues):       # in-process messages not taken yet
             continue
         if waitset is not None:
             waitset.wait(timeout)
