@@ -12,6 +12,7 @@ ENTRY_POINTS = {
     'controller': 'dual_space_controller.ros.controller_node:main',
     'scara_plant': 'sim_plant.plant_node:main',
     'psd_camera': 'sim_plant.camera_node:main',
+    'sim_hardware': 'sim_plant.sim_hardware:main',
     'experiment': 'dual_space_controller.tools.experiment:main',
     'recorder': 'dual_space_controller.bag.recorder_node:main',
     'replay': 'dual_space_controller.bag.replay_node:main',

@@ -24,20 +24,23 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   it arriving in the plant's subscription), median and p99; the share of periods missed (the plant's step
   started > 0.5 ms late, or was skipped); the share of deadlines at which the previous state had no answer yet;
   with the recorder, the share of published messages the bag lacks;
-* lockstep steps/s (= x real time at 1 kHz) of the line scenario: three processes without and with the
-  recorder, and the three nodes in one process, timed by the plant from its first published state to its last
-  (start-up excluded); beside each, the bare pattern of the same layout (plant -> camera -> controller -> plant
-  of small Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder process subscribed to
-  its four topics; the three in one process), the anchor measured in the same run; and for each, where a step's
-  time goes hop by hop (the nodes' histograms: median and mean per hop, and the mean along the step's critical
-  path beside the measured time per step).
+* lockstep steps/s (= x real time at 1 kHz) of the line scenario, in each layout of ``experiment``: composed (its
+  default in lockstep: plant and camera in one ``sim_hardware`` process, the controller in another) without and
+  with the recorder process, separate (plant, camera and controller each a process) without and with it, and
+  the three nodes in one process; timed by the plant from its first published state to its last (start-up
+  excluded); beside each, the bare pattern of the same processes (plant -> camera -> controller -> plant of small
+  Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder process subscribed to its four
+  topics), the anchor measured in the same run; and for each, where a step's time goes hop by hop (the nodes'
+  histograms: median and mean per hop, and the mean along the step's critical path beside the measured time
+  per step).
 
 ``--json FILE`` writes ``{"bare_rtt_median_ms", "bare_rtt_p99_ms", "timer_wake": {"median_ms", "p99_ms",
 "over_0_5ms_share", ...}, "realtime": [{"priority", "recorder", "steal_share",
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
-{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s", "bare_steps_per_s":
-{"multi_process", "multi_process_recorder", "in_process"}, "hops_ms": {the same three}}}`` (each hop ``[median,
-p99, mean]`` ms).
+{"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s" (the default
+layout), "separate_steps_per_s", "separate_recorder_steps_per_s", "bare_steps_per_s": {"multi_process",
+"multi_process_recorder", "separate", "separate_recorder", "in_process"}, "hops_ms": {the same five}}}`` (each
+hop ``[median, p99, mean]`` ms).
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 229 if unset).
@@ -211,18 +214,22 @@ rclpy.try_shutdown()
 """
 
 
-def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_process: bool = False) -> float:
+def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_process: bool = False,
+                  layout: str = 'composed') -> float:
     """Steps/s of the bare lockstep pattern (plant -> camera -> controller -> plant, Float64MultiArray,
-    EventsExecutor callbacks): the anchor of the lockstep figures, measured in the same run."""
+    EventsExecutor callbacks) in the processes of ``layout`` (composed: plant and camera in one): the anchor of
+    the lockstep figures, measured in the same run."""
     if in_process:
         out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'camera,controller,plant', str(n), '1'],
                              env=env, capture_output=True, text=True, timeout=120, check=True).stdout
         return float(out.split()[0])
-    others = ['camera', 'controller'] + (['recorder'] if recorder else [])
+    composed = layout == 'composed'
+    others = ([] if composed else ['camera']) + ['controller'] + (['recorder'] if recorder else [])
     procs = [subprocess.Popen([sys.executable, '-c', _BARE_LOCKSTEP, r, '0', '0'], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for r in others]
     try:
-        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'plant', str(n), str(2 if recorder else 1)],
+        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'camera,plant' if composed else 'plant', str(n),
+                              str(2 if recorder else 1)],
                              env=env, capture_output=True, text=True, timeout=120, check=True).stdout
     finally:
         _interrupt(procs)
@@ -317,15 +324,16 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
     return out
 
 
-def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False,
-                 in_process: bool = False) -> tuple[float, dict[str, Any]]:
+def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_process: bool = False,
+                 layout: str = 'composed') -> tuple[float, dict[str, Any]]:
     """Lockstep steps/s of the line scenario (the plant's own timing) and the nodes' hops (ms, [median, p99, mean]).
 
     The hops are the three nodes' ``hops_ms`` merged (their names and order: ``graph.LOCKSTEP_HOPS``).
     """
     scn = load_scenario('line')
     extra = [recorder_spec(run_dir / 'bag')] if recorder else []
-    res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False)
+    res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False,
+                         layout=layout)
     stats = res.nodes.get('scara_plant') or {}
     if res.status != 0 or not stats.get('steps_per_second'):
         raise RuntimeError(f'lockstep run failed: {res.errors}; logs in {run_dir}')
@@ -407,34 +415,43 @@ def main(argv: list[str] | None = None) -> int:
             runs = sorted((lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
                            for j in range(args.repeat)), key=lambda r: r[0])
             return runs[(len(runs) - 1) // 2]           # the median run (the lower one of an even count)
-        multi, multi_hops = median_of(0)
-        multi_rec, rec_hops = median_of(1, recorder=True)
-        inproc, in_hops = median_of(2, in_process=True)
+        kinds: dict[str, dict[str, Any]] = {'multi_process': {}, 'multi_process_recorder': {'recorder': True},
+                 'separate': {'layout': 'separate'}, 'separate_recorder': {'layout': 'separate', 'recorder': True},
+                 'in_process': {'in_process': True}}
+        rate: dict[str, float] = {}
+        hops_of: dict[str, dict[str, Any]] = {}
+        for i, (key, kw) in enumerate(kinds.items()):
+            rate[key], hops_of[key] = median_of(i, **kw)
         bare = {key: statistics.median(bare_lockstep(args.bare_lockstep_steps, env, **kw) for _ in range(args.repeat))
-                for key, kw in (('multi_process', {}), ('multi_process_recorder', {'recorder': True}),
-                                ('in_process', {'in_process': True}))}
+                for key, kw in kinds.items()}
+        multi, multi_rec, inproc = rate['multi_process'], rate['multi_process_recorder'], rate['in_process']
         out['lockstep'] = {'multi_process_steps_per_s': multi, 'multi_process_recorder_steps_per_s': multi_rec,
-                           'in_process_steps_per_s': inproc, 'bare_steps_per_s': bare,
-                           'hops_ms': {'multi_process': multi_hops, 'multi_process_recorder': rec_hops,
-                                       'in_process': in_hops}}
+                           'in_process_steps_per_s': inproc,
+                           'separate_steps_per_s': rate['separate'],
+                           'separate_recorder_steps_per_s': rate['separate_recorder'],
+                           'bare_steps_per_s': bare, 'hops_ms': hops_of}
 
-        def beside(rate: float, key: str) -> str:
-            return f'(bare pattern {bare[key]:.0f}: {rate / bare[key]:.2f}x)'
-        print(f'lockstep, 3 processes:              {multi:7.0f} steps/s = {multi / 1000:.2f}x real time '
-              + beside(multi, 'multi_process'))
-        print(f'lockstep, 3 processes + recorder:   {multi_rec:7.0f} steps/s = {multi_rec / 1000:.2f}x real time '
-              f'{beside(multi_rec, "multi_process_recorder")} (target >= {TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) '
-              f'{"ok" if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else "MISSED"}')
-        print(f'lockstep, in-process:               {inproc:7.0f} steps/s = {inproc / 1000:.2f}x real time '
-              f'{beside(inproc, "in_process")} (target >= {TARGET_LOCKSTEP_IN:.0f}) '
+        def beside(key: str) -> str:
+            return f'{rate[key]:7.0f} steps/s = {rate[key] / 1000:.2f}x real time (bare pattern {bare[key]:.0f}: ' \
+                   f'{rate[key] / bare[key]:.2f}x)'
+        labels = {'multi_process': 'composed (sim_hardware | controller)', 'multi_process_recorder':
+                  'composed + recorder (3 processes)', 'separate': 'separate (3 processes)',
+                  'separate_recorder': 'separate + recorder (4 processes)', 'in_process': 'in-process'}
+        print(f'lockstep, {labels["multi_process"]:37} {beside("multi_process")}')
+        ok = 'ok' if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else 'MISSED'
+        print(f'lockstep, {labels["multi_process_recorder"]:37} {beside("multi_process_recorder")} (target >= '
+              f'{TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) {ok}')
+        print(f'lockstep, {labels["separate"]:37} {beside("separate")}')
+        print(f'lockstep, {labels["separate_recorder"]:37} {beside("separate_recorder")}')
+        print(f'lockstep, {labels["in_process"]:37} {beside("in_process")} (target >= {TARGET_LOCKSTEP_IN:.0f}) '
               f'{"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
         print('lockstep, where a step goes, hop by hop (median / mean, ms; the means add up along the path):')
-        for label, rate, hops in (('3 processes', multi, multi_hops), ('3 processes + recorder', multi_rec, rec_hops),
-                                  ('in-process', inproc, in_hops)):
+        for key, hops in hops_of.items():
+            label = labels[key]
             path = lockstep_path(hops)
             print(f'  {label}: ' + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0], "")} / {_ms(hops[h][2], "")}'
                                              for h in LOCKSTEP_HOPS if h in hops)
-                  + (f'; critical path {path:.3f} of {1000 / rate:.3f} ms per step' if path is not None else ''))
+                  + (f'; critical path {path:.3f} of {1000 / rate[key]:.3f} ms per step' if path is not None else ''))
     out['load_average_end'] = os.getloadavg()[0]
     print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')
     if args.json:

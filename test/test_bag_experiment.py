@@ -102,7 +102,8 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
         res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[recorder_spec(bag)])
     assert res.status == 0, (res.errors, (run_dir / 'recorder.log').read_text())
-    assert res.children == {'recorder': 0, 'scara_plant': 0, 'psd_camera': 0, 'controller': 0}, res.children
+    # the default lockstep layout: plant and camera in one process (the recorder gets the marker through DDS)
+    assert res.children == {'recorder': 0, 'sim_hardware': 0, 'controller': 0}, res.children
     with BagReader(bag) as reader:    # one publisher per topic: nothing else ran on this domain
         crowded = {t: k for t, k in bag_tools.publishers_per_topic(reader, bag_tools.PACKAGE_TOPICS).items() if k != 1}
     assert not crowded, f'publishers per topic {crowded}: another process used ROS_DOMAIN_ID {domain}'

@@ -198,7 +198,8 @@ def _lockstep_across_hosts(tmp_path: Path, duration: float, *extra: str) -> tupl
     out, off = tmp_path / 'netns', tmp_path / 'offline'
     rc = experiment.main(['--scenario', 'line', '--mode', 'lockstep', '--duration', str(duration), '--hosts',
                           'netns', '--no-record', '--no-plots', '--out', str(out), *extra])
-    assert rc == 0, (out / 'scara_plant.log').read_text() if (out / 'scara_plant.log').is_file() else rc
+    log = out / 'sim_hardware.log'           # plant and camera: one process on the robot's host (lockstep default)
+    assert rc == 0, log.read_text() if log.is_file() else rc
     assert simulate.main(['--scenario', 'line', '--duration', str(duration), '--out', str(off), '--no-plots']) == 0
     diff, n = max_abs_difference(out / 'timeseries.csv', off / 'timeseries.csv')
     return diff, n, json.loads((out / 'metrics.json').read_text())

@@ -76,16 +76,28 @@ def test_local_delivery_in_order_with_sequence_numbers_and_middleware_only_for_o
         ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
         ex.add_node(other)
         pub.publish(serialize_message(Float64MultiArray(data=[3.0, 0.5])))
-        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] != [])
-        assert [list(cdr.read_command(r)) for r in heard] == [[3.0, 0.5]]
-        assert _drain(inputs, time.monotonic_ns() + 10**9) == 1
-        assert got[-1][0] == [3.0, 0.5] and got[-1][1]['publication_sequence_number'] == 4
-        ex.remove_node(other)
-        ex.shutdown()
+        pub.publish(Float64MultiArray(data=[3.5, 0.5]))
+        # the middleware's copies wait until the loop has nothing else to do (run_loop: before it blocks)
+        assert len(bus.deferred) == 2
+        for _ in range(5):
+            ex.spin_once(0.02)
+        assert heard == []
+        assert bus.send_deferred() == 2 and not bus.deferred
+        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] and len(heard) == 2)
+        assert [list(cdr.read_command(r)) for r in heard] == [[3.0, 0.5], [3.5, 0.5]]
+        assert _drain(inputs, time.monotonic_ns() + 10**9) == 2
+        assert got[-1][0] == [3.5, 0.5] and got[-1][1]['publication_sequence_number'] == 5
+        pub.publish(Float64MultiArray(data=[4.0, 0.5]))         # deferred ...
         sub.destroy()
         assert bus.subs[TOPIC] == []                           # a destroyed subscription gets nothing more
-        pub.publish(serialize_message(Float64MultiArray(data=[4.0, 0.5])))
-        assert bus.delivered == 4
+        time.sleep(REMOTE_RECOUNT_NS * 1e-9 + 0.01)
+        # ... and sent before the next direct publish: the middleware keeps the publisher's order
+        pub.publish(serialize_message(Float64MultiArray(data=[5.0, 0.5])))
+        assert not bus.deferred and bus.delivered == 6
+        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] and len(heard) == 4)
+        assert [float(cdr.read_command(r)[0]) for r in heard] == [3.0, 3.5, 4.0, 5.0]
+        ex.remove_node(other)
+        ex.shutdown()
     finally:
         for n in (pub_node, sub_node, other):
             n.destroy_node()
@@ -149,3 +161,33 @@ def test_a_subscription_keeps_what_its_keep_last_depth_keeps(contexts):
         sub.destroy()
     finally:
         node.destroy_node()
+
+
+def test_a_bus_for_some_topics_leaves_the_others_to_the_middleware(contexts):
+    """``sim_hardware``: the marker handed over in the process, the commands (published elsewhere) heard from the
+    middleware by the same process."""
+    here, elsewhere = contexts
+    bus = enable_local_delivery(here, [TOPIC + '_mine'])
+    with pytest.raises(ValueError, match='LocalBus for topics'):
+        enable_local_delivery(here)                            # one bus per context, one set of topics
+    node, other = Node('bus_some', context=here), Node('bus_theirs', context=elsewhere)
+    try:
+        mine = node.create_publisher(Float64MultiArray, TOPIC + '_mine', QOS)
+        theirs = other.create_publisher(Float64MultiArray, TOPIC + '_theirs', QOS)
+        bus.tap(node)
+        local = PolledSubscription(node, Float64MultiArray, TOPIC + '_mine', QOS)
+        remote = PolledSubscription(node, Float64MultiArray, TOPIC + '_theirs', QOS)
+        assert local.local is not None and remote.local is None and bus.subs == {TOPIC + '_mine': [local]}
+        assert wait_until(lambda: theirs.get_subscription_count() == 1 and mine.get_subscription_count() == 1)
+        got: list[tuple[str, float]] = []
+        inputs = [Input(local, lambda raw, info: got.append(('mine', cdr.read_command(raw)[0])), wakes=True),
+                  Input(remote, lambda raw, info: got.append(('theirs', cdr.read_command(raw)[0])), wakes=True)]
+        mine.publish(Float64MultiArray(data=[1.0]))
+        theirs.publish(Float64MultiArray(data=[2.0]))
+        assert wait_until(lambda: (_drain(inputs, time.monotonic_ns() + 10**9), got)[1] and len(got) == 2)
+        assert sorted(got) == [('mine', 1.0), ('theirs', 2.0)]
+        local.destroy()
+        remote.destroy()
+    finally:
+        node.destroy_node()
+        other.destroy_node()

@@ -62,6 +62,46 @@ def test_bad_parameter_file_makes_each_node_exit_non_zero_naming_the_parameter(r
                 p.wait()
 
 
+def test_sim_hardware_refuses_realtime_and_a_bad_parameter_of_either_node(ros_domain, no_leftover_processes,
+                                                                         tmp_path):
+    """``sim_hardware`` (plant and camera in one process) checks each node's parameters as its own executable does."""
+    env = ros_env(ros_domain)
+    files = ['--params-file', str(CONFIG / 'scara_plant.yaml'), '--params-file', str(CONFIG / 'psd_camera.yaml')]
+    cases = [(['-p', 'mode:=realtime'], 'mode'),
+             (['--params-file', str(_write(tmp_path, 'cam.yaml', 'psd_camera', 'frame_rate: -5.0')),
+               '-p', 'mode:=lockstep'], 'frame_rate'),
+             (['-p', 'mode:=lockstep', '-p', 'scara_plant:control_period:=-0.001'], 'control_period')]
+    procs = [(param, subprocess.Popen([sys.executable, '-m', 'sim_plant.sim_hardware', '--ros-args', *files, *more],
+                                      cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+             for more, param in cases]
+    try:
+        for param, p in procs:
+            _out, err = p.communicate(timeout=NODE_TIMEOUT)
+            assert p.returncode == 1, (param, p.returncode, err[-2000:])
+            assert f"parameter '{param}'" in err and 'Traceback' not in err, (param, err[-2000:])
+    finally:
+        for _, p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def test_the_composed_layout_gives_each_node_its_own_overrides(tmp_path):
+    from dual_space_controller.tools.graph import node_specs
+
+    specs = node_specs([CONFIG / 'scara_plant.yaml'], 'lockstep', 2.5, 1, layout='composed', stats_dir=tmp_path)
+    assert [s.name for s in specs] == ['controller', 'sim_hardware']
+    argv = specs[1].argv
+    assert argv[argv.index('-m') + 1] == 'sim_plant.sim_hardware'
+    stats = tmp_path / 'psd_camera_stats.json'
+    assert 'scara_plant:duration:=2.5' in argv and f'psd_camera:stats_file:={stats}' in argv
+    assert not any(a.startswith(('mode:=', 'duration:=')) for a in argv)
+    with pytest.raises(ValueError, match='lockstep only'):
+        node_specs([], 'realtime', 1.0, layout='composed')
+    with pytest.raises(ValueError, match='layout must be one of'):
+        node_specs([], 'lockstep', 1.0, layout='together')
+
+
 def _experiment(args, env, timeout=240.0):
     return subprocess.run([sys.executable, '-m', 'dual_space_controller.tools.experiment', *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
@@ -74,13 +114,14 @@ def test_experiment_cli_lockstep_writes_the_report(ros_domain, no_leftover_proce
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads((out / 'metrics.json').read_text())
     assert metrics['mode'] == 'lockstep' and metrics['steps'] == 501 and not metrics['in_process']
+    assert metrics['layout'] == 'composed'                    # the default in lockstep: plant and camera one process
     with open(out / 'timeseries.csv', newline='') as f:
         rows = list(csv.reader(f))
     assert rows[0][:3] == ['t', 'q1', 'q2'] and len(rows) == 1 + 501
     assert float(rows[-1][0]) == pytest.approx(0.5)
     assert (out / 'meta.json').is_file()
-    for node in MODULES:
-        assert (out / f'{node}.log').is_file()
+    for process in ('controller', 'sim_hardware'):
+        assert (out / f'{process}.log').is_file()
     assert 'experiment: line (lockstep)' in r.stdout
 
 
@@ -99,6 +140,6 @@ def test_experiment_cli_fails_on_an_invalid_file_and_on_a_failing_node(ros_domai
     r = _experiment(['--mode', 'lockstep', '--duration', '0.2', '--out', str(tmp_path / 'b'), '--no-plots',
                      '--params-file', str(ros_only)], env)
     assert r.returncode == 1, r.stderr[-3000:]
-    assert 'scara_plant exited with status 1' in r.stderr, r.stderr[-3000:]
-    assert "parameter 'wait_timeout'" in (tmp_path / 'b' / 'scara_plant.log').read_text()
+    assert 'sim_hardware exited with status 1' in r.stderr, r.stderr[-3000:]
+    assert "parameter 'wait_timeout'" in (tmp_path / 'b' / 'sim_hardware.log').read_text()
     assert not (tmp_path / 'b' / 'metrics.json').exists()

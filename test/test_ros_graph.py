@@ -114,14 +114,21 @@ def test_lockstep_in_process_equals_offline(ros_domain, no_leftover_processes, t
     _check_equal_to_offline(res, f'lockstep in-process ({variant})', extra)
 
 
-def test_lockstep_multi_process_equals_offline(ros_domain, no_leftover_processes, tmp_path):
-    res = run_experiment(load_scenario('line'), 'lockstep', DURATION, tmp_path)
-    _check_equal_to_offline(res, 'lockstep 3 processes')
-    assert res.children == {'scara_plant': 0, 'psd_camera': 0, 'controller': 0}
+@pytest.mark.parametrize('layout', ['composed', 'separate'])
+def test_lockstep_multi_process_equals_offline(ros_domain, no_leftover_processes, tmp_path, layout):
+    # composed (the default in lockstep): plant and camera in one sim_hardware process, the marker handed over in it
+    res = run_experiment(load_scenario('line'), 'lockstep', DURATION, tmp_path,
+                         layout=None if layout == 'composed' else layout)
+    _check_equal_to_offline(res, f'lockstep multi-process ({layout})')
+    plant_process = 'sim_hardware' if layout == 'composed' else 'scara_plant'
+    assert res.children == ({'sim_hardware': 0, 'controller': 0} if layout == 'composed' else
+                            {'scara_plant': 0, 'psd_camera': 0, 'controller': 0})
     for name in res.children:
         log = (tmp_path / f'{name}.log').read_text()
         assert 'Traceback' not in log, log
-    assert 'lockstep run finished: 3001 steps' in (tmp_path / 'scara_plant.log').read_text()
+    assert 'lockstep run finished: 3001 steps' in (tmp_path / f'{plant_process}.log').read_text()
+    # the marker reached the camera in the process (no transport) and the collector through the middleware
+    assert (res.nodes['psd_camera']['hops_ms']['marker_transport'][2] == 0.0) == (layout == 'composed')
 
 
 def test_realtime_reaches_the_cartesian_region_and_sees(ros_domain, no_leftover_processes, tmp_path):

@@ -38,7 +38,8 @@ class PolledSubscription:
         check_is_valid_msg_type(msg_type)
         self.msg_type = msg_type
         self.topic = node.resolve_topic_name(topic)
-        self._bus = _BUSES.get(node.context)
+        bus = _BUSES.get(node.context)
+        self._bus = bus if bus is not None and bus.serves(self.topic, node) else None
         # in-process delivery keeps what the middleware would (keep-last N: the newest N)
         depth = int(qos.depth) if qos.history != HistoryPolicy.KEEP_ALL else None
         if self._bus is not None:      # the middleware's copies are never taken: keep one (a full history is slow)
@@ -98,14 +99,31 @@ class LocalBus:
     copies. As rclcpp's intra-process publish, the message goes through the middleware only while the topic has
     subscriptions the bus does not serve (recounted every :data:`REMOTE_RECOUNT_NS`: recorders and tools elsewhere
     see everything), and always when the publisher is transient local (a later subscriber gets the last messages
-    from the middleware's history). The subscriptions stay in DDS (the graph, the matching and the peer checks see
-    them as before) with a history of one (their copies are never taken, and a full deep history made every
-    publish slow), so a publisher in another process is not heard on such a topic.
+    from the middleware's history). That middleware copy of a message handed over here (not transient local) is
+    *deferred* (:meth:`send_deferred`): :func:`run_loop` sends it when it has nothing else to do, before it
+    blocks, so a recorder's copy of the plant's marker is not on the path of the step the camera's copy serves
+    (a publish to a subscriber in another process costs its publisher 50-80 us here, ``bench/bench_ros.py``);
+    each publisher's messages keep their order (a direct publish sends what it deferred first). The
+    subscriptions stay in DDS (the graph, the matching and the peer checks see them as before) with a history of
+    one (their copies are never taken, and a full deep history made every publish slow), so a publisher in
+    another process is not heard on such a topic.
+
+    ``topics``: serve only the polled subscriptions of these topics (names as the nodes write them; resolved by
+    each subscribing node); the others are ordinary middleware subscriptions. A process that hosts some nodes of
+    the graph (``sim_hardware``: the plant and the camera) hands over the topics it publishes itself and hears
+    the others (the commands) from the middleware. None: every topic (``experiment --in-process``).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, topics: Sequence[str] | None = None) -> None:
         self.subs: dict[str, list[PolledSubscription]] = {}
+        self.topics = None if topics is None else tuple(topics)
         self.delivered = 0                       #: messages handed over (to every subscription: once each)
+        #: the middleware's copies of handed-over messages, not sent yet: (publish, serialized, pending counter)
+        self.deferred: deque[tuple[Any, bytes, list[int]]] = deque()
+
+    def serves(self, topic: str, node: Node) -> bool:
+        """Whether a polled subscription of ``node`` on ``topic`` (resolved) is served from here."""
+        return self.topics is None or any(node.resolve_topic_name(t) == topic for t in self.topics)
 
     def add(self, sub: PolledSubscription, depth: int | None = None) -> None:
         """Serve ``sub`` from here, keeping its newest ``depth`` messages (None: all).
@@ -140,6 +158,9 @@ class LocalBus:
         latched = pub.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
         monotonic_ns, time_ns = time.monotonic_ns, time.time_ns
 
+        pending = [0]                    # this publisher's messages in self.deferred
+        deferred = self.deferred
+
         def tapped(msg: Any) -> None:
             targets = subs.get(topic) or ()
             now = monotonic_ns()
@@ -147,26 +168,52 @@ class LocalBus:
                 remote[0] = 1
             elif now >= remote[1]:
                 remote[0], remote[1] = pub.get_subscription_count() - len(targets), now + REMOTE_RECOUNT_NS
-            # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere
-            if remote[0] > 0:
-                publish(msg)
             count[0] += 1
-            if targets:
-                stamp = time_ns()
-                raw = msg if isinstance(msg, bytes) else serialize_message(msg)
-                info = {'source_timestamp': stamp, 'received_timestamp': stamp,
-                        'publication_sequence_number': count[0], 'reception_sequence_number': count[0]}
-                for s in targets:
-                    s.local.append((raw, info))     # type: ignore[union-attr]
-                self.delivered += len(targets)
+            if not targets:
+                if remote[0] > 0:
+                    if pending[0]:              # its deferred messages first: the middleware keeps their order
+                        self.send_deferred()
+                    publish(msg)
+                return
+            stamp = time_ns()
+            raw = msg if isinstance(msg, bytes) else serialize_message(msg)
+            info = {'source_timestamp': stamp, 'received_timestamp': stamp,
+                    'publication_sequence_number': count[0], 'reception_sequence_number': count[0]}
+            for s in targets:
+                s.local.append((raw, info))     # type: ignore[union-attr]
+            self.delivered += len(targets)
+            # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere;
+            # their copy waits until the loop has nothing else to do (send_deferred)
+            if remote[0] > 0:
+                if latched:
+                    publish(msg)
+                else:
+                    pending[0] += 1
+                    deferred.append((publish, raw, pending))
         return tapped
 
+    def send_deferred(self) -> int:
+        """Publish through the middleware what :meth:`tap`'s publishers deferred, oldest first; how many."""
+        n = 0
+        deferred = self.deferred
+        while deferred:
+            publish, raw, pending = deferred.popleft()
+            pending[0] -= 1
+            publish(raw)
+            n += 1
+        return n
 
-def enable_local_delivery(context: Any) -> LocalBus:
-    """The :class:`LocalBus` of ``context`` (made on the first call): subscriptions made from now on use it."""
+
+def enable_local_delivery(context: Any, topics: Sequence[str] | None = None) -> LocalBus:
+    """The :class:`LocalBus` of ``context`` (made on the first call, serving ``topics``; None: all).
+
+    Polled subscriptions made from now on in ``context`` use it (those of its topics).
+    """
     bus = _BUSES.get(context)
     if bus is None:
-        bus = _BUSES[context] = LocalBus()
+        bus = _BUSES[context] = LocalBus(topics)
+    elif bus.topics != (None if topics is None else tuple(topics)):
+        raise ValueError(f'the context has a LocalBus for topics {bus.topics}, not {topics}')
     return bus
 
 
@@ -349,8 +396,19 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     :data:`MAX_WAIT_NS`. The executor (services, timers) is spun without waiting every
     :data:`SERVICE_PERIOD_NS`, by a loop with deadlines only when the next one is :data:`SERVICE_SLACK_NS` away
     (so in practice right after acting on one). Nothing polls: with no input and no deadline the loop sleeps.
+    Before it blocks, and when it ends, it sends what the context's :class:`LocalBus` deferred.
     ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
     """
+    ctx = executor.context
+    bus = _BUSES.get(ctx)
+    try:
+        _run_loop(executor, nodes, margin_ns, idle, bus)
+    finally:
+        if bus is not None and ctx.ok():      # what the loop deferred (LocalBus.send_deferred)
+            bus.send_deferred()
+
+
+def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: Any, bus: LocalBus | None) -> None:
     import time as _time
 
     from dual_space_controller.ros.process import running, spin_once_guarded
@@ -405,6 +463,9 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
         timeout = min(MAX_WAIT_NS, service_wait, (due - margin_ns - now) if due is not None else MAX_WAIT_NS)
         if timeout <= 0 or any(queues):       # in-process messages not taken yet
             continue
+        if bus is not None and bus.deferred:  # the middleware's copies of what was handed over: nothing else to do
+            bus.send_deferred()
+            continue
         if waitset is not None:
             waitset.wait(timeout)
         else:
@@ -434,4 +495,7 @@ def spin_once(executor: Any, timeout_sec: float) -> int:
     more = _drain([i for n in nodes for i in n.inputs], time.monotonic_ns() + SERVICE_PERIOD_NS)
     if more:
         _after_inputs(nodes)
+    bus = _BUSES.get(executor.context)
+    if bus is not None:
+        bus.send_deferred()
     return took + more

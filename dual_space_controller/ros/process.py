@@ -223,13 +223,17 @@ class _Stop:
 
 
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
-             executor_kind: str = 'events') -> int:
+             executor_kind: str = 'events', companions: Sequence[Callable[[], Node]] = ()) -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
 
     ``factory()`` builds the node after ``rclpy.init(args)``; its ``executor`` parameter, if it has one,
     chooses the executor (else ``executor_kind``). A node with a ``run(executor)`` method drives its own loop
     and returns the status; otherwise the node is spun until SIGINT/SIGTERM (status 0). A ConfigError (or
     another DscError) from the constructor: error log naming the parameter, the same text on stderr, status 1.
+
+    ``companions``: factories of more nodes of the same process, built first and added to the same executor (the
+    main node's loop drives their polled inputs too, :func:`~dual_space_controller.ros.polling.run_loop`),
+    flushed, closed and destroyed with it (``sim_hardware``).
 
     Ending: SIGINT (Ctrl-C) and SIGTERM request a stop (:class:`_Stop`): the node's loop ends, the process waits
     (at most :data:`FLUSH_TIMEOUT`) until every reliable reader has acknowledged what the node published, as
@@ -253,6 +257,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
         return 1
     node: Node | None = None
+    nodes: list[Node] = []
     STOP.clear()
     stop = _Stop()
     executor: Executor | None = None
@@ -260,7 +265,10 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
     status = 0
     try:
         try:
+            for make in companions:
+                nodes.append(make())
             node = factory()
+            nodes.append(node)
         except DscError as e:
             rclpy.logging.get_logger(prog or 'dual_space_controller').error(str(e))
             print(f'{prog or "node"}: error: {e}', file=sys.stderr, flush=True)
@@ -276,7 +284,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         if node.has_parameter('executor'):
             executor_kind = str(node.get_parameter('executor').value)
         executor = make_executor(executor_kind)
-        executor.add_node(node)
+        for n in nodes:
+            executor.add_node(n)
         runner = getattr(node, 'run', None)
         profile = _profiler(prog or node.get_name())
         try:
@@ -285,7 +294,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
             else:
                 spin_until_shutdown(executor)
             if ok():
-                flush_publishers(node)      # the run ended (on its own or stopped): what it published is delivered
+                for n in nodes:             # the run ended (on its own or stopped): what it published is delivered
+                    flush_publishers(n)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except DscError as e:
@@ -302,12 +312,13 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         STOP.clear()          # a process that runs more nodes after this one (tests, in-process runs)
         if profile is not None:
             profile()
-        closer = getattr(node, 'close', None)
-        if callable(closer):
-            closer()
+        for n in nodes:
+            closer = getattr(n, 'close', None)
+            if callable(closer):
+                closer()
         if executor is not None:
             executor.shutdown()
-        if node is not None:
-            node.destroy_node()
+        for n in reversed(nodes):
+            n.destroy_node()
         try_shutdown()
     return status

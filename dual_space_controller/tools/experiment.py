@@ -2,7 +2,8 @@
 """``experiment``: run a scenario on the ROS 2 graph (plant, camera, controller) and report like ``simulate``.
 
     experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
-               [--params-file FILE ...] [--out DIR] [--in-process] [--priority N] [--no-plots] [--no-report]
+               [--params-file FILE ...] [--out DIR] [--in-process] [--layout composed|separate] [--priority N]
+               [--no-plots] [--no-report]
                [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
 
 The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
@@ -10,7 +11,9 @@ first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad fi
 The three nodes then run as separate processes (``python -m sim_plant.plant_node --ros-args --params-file F1
 ... -p mode:=... -p duration:=...``, likewise ``sim_plant.camera_node`` and
 ``dual_space_controller.ros.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
-runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--in-process``: the three nodes on one
+runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--layout composed`` (the default in
+lockstep): plant and camera as one process, ``sim_plant.sim_hardware`` (the marker handed over in it; two process
+boundaries a step instead of three), the controller as another. ``--in-process``: the three nodes on one
 loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the node
 processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
 scheduling; refused without the privilege: a warning).
@@ -69,6 +72,7 @@ from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD
 from dual_space_controller.tools.graph import (
     COLLECT_LOCKSTEP,
     COLLECT_REALTIME,
+    LAYOUTS,
     REALTIME_PRIORITY,
     RECORDER_NICE,
     RELAY_PRIORITY,
@@ -95,6 +99,7 @@ from dual_space_controller.tools.hosts import (
     HostsError,
     LinkCounters,
     NetnsHosts,
+    link_report,
     shared_memory_maps,
     wait_relay,
 )
@@ -140,14 +145,20 @@ class ExperimentResult:
     wall_time: float
     interrupted: str | None = None                 #: the signal that stopped the run, if one did
     nodes: dict[str, Any] = field(default_factory=dict)   #: each node's stats file (published counts, loop)
-    hosts: dict[str, Any] = field(default_factory=dict)   #: --hosts netns: what crossed each link (see _link_report)
+    hosts: dict[str, Any] = field(default_factory=dict)   #: --hosts netns: what crossed each link (link_report)
+    layout: str = ''                               #: the node processes: composed, separate or in-process
+
+
+def default_layout(mode: str) -> str:
+    """``composed`` in lockstep (two process boundaries a step instead of three), ``separate`` in realtime."""
+    return 'composed' if mode == 'lockstep' else 'separate'
 
 
 def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, in_process: bool = False,
                    extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
                    priority: int = REALTIME_PRIORITY, log: Any = None, collect: bool = True,
                    interruption: Interruption | None = None, hosts: NetnsHosts | None = None,
-                   netem: str = '') -> ExperimentResult:
+                   netem: str = '', layout: str | None = None) -> ExperimentResult:
     """Run the three nodes (processes, or in-process) with ``extra`` children; return what was recorded.
 
     ``collect``: an in-process collector records what the nodes publish and the table is built from it (else
@@ -159,12 +170,14 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     run's network namespaces (:mod:`~dual_space_controller.tools.hosts`, entered by the caller): each node
     process runs in its host's, the collector in this thread joined to the base namespace; ``netem``: the spec
     of the relay on the controller's link (``hosts`` made with ``relay=True``); the link counters and the
-    relay's counts are in ``metrics['hosts']``.
+    relay's counts are in ``metrics['hosts']``. ``layout``: the node processes (:func:`~.graph.node_specs`;
+    default: :func:`default_layout`).
     """
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # this process runs ROS 2 code too
     realtime = mode == 'realtime'
+    layout = 'in-process' if in_process else layout or default_layout(mode)
     for f in run_dir.glob('*_stats.json'):
         f.unlink()
     t_start = time.monotonic()
@@ -188,6 +201,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 s.cpus = s.cpus or other_cpus
         specs = [*extra, *node_specs(list(scn.files), mode, duration, len(subscribers),
                                      None if collect else (), priority if realtime else 0,
+                                     layout=layout,
                                      wait_for_nodes=[s.node for s in subscribers if s.node], loop_cpus=loop_cpus,
                                      other_cpus=other_cpus,
                                      stats_dir=run_dir, max_wall_time=limit + 2 * STOP_TIMEOUT)]
@@ -241,7 +255,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                 if rc != 0:
                     errors.append(f'netem_relay exited with status {rc} (see {run_dir / "netem_relay.log"})')
             if hosts is not None:
-                link = _link_report(hosts, before, run_dir / 'netem_relay.events' if relay else None, netem)
+                link = link_report(hosts, before, run_dir / 'netem_relay.events' if relay else None, netem)
                 link['shared_memory'] = shm
     wall = time.monotonic() - t_start
     interrupted = interruption.signal if interruption is not None else None
@@ -265,6 +279,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     if metrics is not None:
         metrics['mode'] = mode
         metrics['in_process'] = in_process
+        metrics['layout'] = layout
         metrics['wall_time_s'] = wall
         metrics['steps_per_second'] = metrics['steps'] / wall
         if 'scara_plant' in nodes:
@@ -274,28 +289,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     for text in errors:
         say(f'error: {text}')
     return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall, interrupted,
-                            nodes, link)
-
-
-def _link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: Path | None,
-                 netem: str) -> dict[str, Any]:
-    """Packets through each host's veth during the run and, with a relay, its counts and partitions."""
-    out: dict[str, Any] = {'namespaces': {h: hosts.ns(h) for h in HOSTS}, 'links': {}}
-    for h in HOSTS:
-        try:
-            now = hosts.counters(h)
-        except HostsError:
-            continue
-        b = before[h]
-        out['links'][h] = {'rx_packets': now.rx_packets - b.rx_packets, 'tx_packets': now.tx_packets - b.tx_packets,
-                           'rx_bytes': now.rx_bytes - b.rx_bytes, 'tx_bytes': now.tx_bytes - b.tx_bytes}
-    if events is not None:
-        out['netem'] = netem
-        lines = [json.loads(x) for x in events.read_text().splitlines() if x.strip()] if events.is_file() else []
-        out['partitions'] = [[e['start_ns'], e['end_ns']] for e in lines if e.get('event') == 'partition']
-        counts = [e['counts'] for e in lines if e.get('event') == 'counts']
-        out['relay'] = counts[-1] if counts else None
-    return out
+                            nodes, link, layout)
 
 
 def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
@@ -379,6 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='ROS 2 parameter file applied after the scenario (repeatable; later wins)')
     ap.add_argument('--out', default=None, help='output directory (default: out/<scenario>-<mode>)')
     ap.add_argument('--in-process', action='store_true', help='run the three nodes on one executor here')
+    ap.add_argument('--layout', choices=LAYOUTS, default=None,
+                    help='the node processes: composed (plant and camera in one sim_hardware process; lockstep '
+                         'only) or separate (each node its own); default: composed in lockstep, else separate')
     ap.add_argument('--priority', type=int, default=REALTIME_PRIORITY,
                     help=f'realtime: SCHED_FIFO priority of the nodes, 0: normal (default {REALTIME_PRIORITY})')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
@@ -470,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                   else contextlib.nullcontext()) as hosts:
                 res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
                                      priority=args.priority, extra=extra, collect=not record,
-                                     interruption=interruption, hosts=hosts, netem=args.netem)
+                                     interruption=interruption, hosts=hosts, netem=args.netem, layout=args.layout)
         except HostsError as e:
             print(f'experiment: error: --hosts netns: {e}', file=sys.stderr)
             return 1
@@ -578,6 +575,7 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
         meta = dict(meta) | {'notes': [*meta.get('notes', []), f"incomplete recording: {recording['summary']}"]}
     metrics['mode'] = mode
     metrics['in_process'] = False           # a recorded run is a multi-process one
+    metrics['layout'] = res.layout
     metrics['wall_time_s'] = res.wall_time
     metrics['steps_per_second'] = metrics['steps'] / res.wall_time if res.wall_time > 0 else None
     if 'scara_plant' in res.nodes:

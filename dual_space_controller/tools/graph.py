@@ -41,6 +41,9 @@ RECORDER_NICE = -10
 PLANT_MODULE = 'sim_plant.plant_node'
 CAMERA_MODULE = 'sim_plant.camera_node'
 CONTROLLER_MODULE = 'dual_space_controller.ros.controller_node'
+SIM_HARDWARE_MODULE = 'sim_plant.sim_hardware'
+#: How the nodes of a multi-process run are spread over processes (:func:`node_specs`).
+LAYOUTS = ('separate', 'composed')
 
 #: What a collector (the runner's in-process subscriber) takes: every loop topic (lockstep), the three the time
 #: series needs (realtime: x and tau come from controller_state).
@@ -74,11 +77,18 @@ def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
     return cpus[-1:], cpus[:-1]
 
 
-def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
-    """``--ros-args --params-file F ... -p name:=value ...``."""
+def ros_args(files: Sequence[Path], params: Mapping[str, Any], *, node: str = '') -> list[str]:
+    """``--ros-args --params-file F ... -p name:=value ...`` (``node``: ``-p node:name:=value``, that node only)."""
     out = ['--ros-args']
     for f in files:
         out += ['--params-file', str(f)]
+    return out + param_args(params, node=node)
+
+
+def param_args(params: Mapping[str, Any], *, node: str = '') -> list[str]:
+    """``-p name:=value ...`` (``node``: ``-p node:name:=value``, for one node of a process that has several)."""
+    out: list[str] = []
+    prefix = f'{node}:' if node else ''
     for k, v in params.items():
         if isinstance(v, bool):
             text = 'true' if v else 'false'
@@ -90,7 +100,7 @@ def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
             text = '[' + ', '.join(repr(x) if isinstance(x, float) else str(x) for x in v) + ']'
         else:
             text = str(v)
-        out += ['-p', f'{k}:={text}']
+        out += ['-p', f'{prefix}{k}:={text}']
     return out
 
 
@@ -141,11 +151,25 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
 
 def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
                collect: Sequence[str] | None = None, priority: int = 0, executor: str = 'events',
-               **kwargs: Any) -> list[ChildSpec]:
-    """The three node processes of a run (plant last in the list: it starts the loop); see :func:`node_params`."""
+               layout: str = 'separate', **kwargs: Any) -> list[ChildSpec]:
+    """The node processes of a run (the plant's last in the list: it starts the loop); see :func:`node_params`.
+
+    ``layout``: ``separate``, the three nodes as three processes; ``composed`` (lockstep only), the plant and the
+    camera as one process (:mod:`sim_plant.sim_hardware`, each node's overrides as ``-p node:name:=value``)
+    and the controller.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f'layout must be one of {", ".join(LAYOUTS)}, not {layout!r}')
+    if layout == 'composed' and mode != 'lockstep':
+        raise ValueError("layout 'composed' runs lockstep only (the realtime plant owns its CPU)")
     p = node_params(mode, duration, extra, collect, priority, executor, **kwargs)
     py = [sys.executable, '-m']
-    return [ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])]),
+    controller = ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])])
+    if layout == 'composed':
+        return [controller, ChildSpec('sim_hardware', [
+            *py, SIM_HARDWARE_MODULE, *ros_args(files, p['psd_camera'], node='psd_camera'),
+            *param_args(p['scara_plant'], node='scara_plant')])]
+    return [controller,
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
             ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]
 

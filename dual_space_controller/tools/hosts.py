@@ -50,7 +50,7 @@ from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD, write_prof
 SUBNET = '10.231.0.0/24'
 #: Each host namespace: its address on the subnet and the node processes (log names) it runs.
 HOSTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    'robot': ('10.231.0.2', ('scara_plant', 'psd_camera')),
+    'robot': ('10.231.0.2', ('scara_plant', 'psd_camera', 'sim_hardware')),
     'ctrl': ('10.231.0.3', ('controller',)),
     'base': ('10.231.0.4', ('recorder',)),
 }
@@ -372,3 +372,24 @@ class NetnsHosts:
         hosts = ', '.join(f'{self.ns(h)} {a} ({" ".join(n)})' for h, (a, n) in HOSTS.items())
         return f'{hosts}; links through the bridge in {self.ns("lan")}' + (
             f', the {FAULTED_HOST} link through the relay' if self.relay else '')
+
+
+def link_report(hosts: NetnsHosts, before: Mapping[str, LinkCounters], events: Path | None,
+                 netem: str) -> dict[str, Any]:
+    """Packets through each host's veth during the run and, with a relay, its counts and partitions."""
+    out: dict[str, Any] = {'namespaces': {h: hosts.ns(h) for h in HOSTS}, 'links': {}}
+    for h in HOSTS:
+        try:
+            now = hosts.counters(h)
+        except HostsError:
+            continue
+        b = before[h]
+        out['links'][h] = {'rx_packets': now.rx_packets - b.rx_packets, 'tx_packets': now.tx_packets - b.tx_packets,
+                           'rx_bytes': now.rx_bytes - b.rx_bytes, 'tx_bytes': now.tx_bytes - b.tx_bytes}
+    if events is not None:
+        out['netem'] = netem
+        lines = [json.loads(x) for x in events.read_text().splitlines() if x.strip()] if events.is_file() else []
+        out['partitions'] = [[e['start_ns'], e['end_ns']] for e in lines if e.get('event') == 'partition']
+        counts = [e['counts'] for e in lines if e.get('event') == 'counts']
+        out['relay'] = counts[-1] if counts else None
+    return out
