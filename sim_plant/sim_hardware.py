@@ -6,7 +6,9 @@ process), this executable runs the ``scara_plant`` and ``psd_camera`` nodes (:mo
 :mod:`sim_plant.camera_node`, unchanged: the same node names, parameters, topics, services and status) on one
 loop in one process, and hands the marker position from the plant to the camera in the process
 (:class:`~dual_space_controller.ros.polling.LocalBus`); the marker still goes through the middleware to every
-subscriber elsewhere (a recorder, RViz). The commands come from the controller through the middleware.
+subscriber elsewhere (a recorder, RViz), as does ``/clock``, both when the loop has nothing else to do (after the
+camera's frame is out: they are not what the controller waits for). The commands come from the controller
+through the middleware.
 
 Why: in lockstep a step crosses a process boundary for each hop on its path; with the camera in a process of its
 own there are three (plant -> camera -> controller -> plant), here two, as on a robot whose camera is read by the
@@ -35,16 +37,18 @@ from rclpy.utilities import get_default_context
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.polling import LocalBus, enable_local_delivery
 from dual_space_controller.ros.process import run_node
-from dual_space_controller.ros.topics import TOPIC_MARKER
+from dual_space_controller.ros.topics import TOPIC_CLOCK, TOPIC_MARKER
 from sim_plant.camera_node import CameraNode
 from sim_plant.plant_node import PlantNode
 
 #: The topics handed over in the process (everything else goes through the middleware).
 LOCAL_TOPICS = (TOPIC_MARKER,)
+#: Topics sent to the middleware when the loop has nothing else to do (read by recorders and tools only).
+DEFERRED_TOPICS = (TOPIC_CLOCK,)
 
 
 def _bus() -> LocalBus:
-    return enable_local_delivery(get_default_context(), LOCAL_TOPICS)
+    return enable_local_delivery(get_default_context(), LOCAL_TOPICS, DEFERRED_TOPICS)
 
 
 def _camera() -> CameraNode:
@@ -73,4 +77,4 @@ if __name__ == '__main__':
     sys.exit(main())
 
 
-__all__ = ['LOCAL_TOPICS', 'main']
+__all__ = ['DEFERRED_TOPICS', 'LOCAL_TOPICS', 'main']

@@ -191,3 +191,32 @@ def test_a_bus_for_some_topics_leaves_the_others_to_the_middleware(contexts):
     finally:
         node.destroy_node()
         other.destroy_node()
+
+
+def test_a_deferred_topic_waits_for_the_loop_even_without_local_subscribers(contexts):
+    """``sim_hardware`` defers ``/clock``: only recorders and tools read it, not the step's next hop."""
+    here, elsewhere = contexts
+    bus = enable_local_delivery(here, [], defer=[TOPIC + '_clock'])
+    node, other = Node('bus_defer', context=here), Node('bus_reader', context=elsewhere)
+    try:
+        pub = node.create_publisher(Float64MultiArray, TOPIC + '_clock', QOS)
+        bus.tap(node)
+        heard: list[bytes] = []
+        other.create_subscription(Float64MultiArray, TOPIC + '_clock', heard.append, QOS, raw=True)
+        assert wait_until(lambda: pub.get_subscription_count() == 1)
+        time.sleep(REMOTE_RECOUNT_NS * 1e-9 + 0.01)
+        ex = rclpy.executors.SingleThreadedExecutor(context=elsewhere)
+        ex.add_node(other)
+        for k in range(3):
+            pub.publish(Float64MultiArray(data=[float(k)]))
+        for _ in range(5):
+            ex.spin_once(0.02)
+        assert heard == [] and len(bus.deferred) == 3 and bus.delivered == 0
+        assert bus.send_deferred() == 3
+        assert wait_until(lambda: (ex.spin_once(0.05), heard)[1] and len(heard) == 3)
+        assert [float(cdr.read_command(r)[0]) for r in heard] == [0.0, 1.0, 2.0]
+        ex.remove_node(other)
+        ex.shutdown()
+    finally:
+        node.destroy_node()
+        other.destroy_node()

@@ -112,11 +112,14 @@ class LocalBus:
     each subscribing node); the others are ordinary middleware subscriptions. A process that hosts some nodes of
     the graph (``sim_hardware``: the plant and the camera) hands over the topics it publishes itself and hears
     the others (the commands) from the middleware. None: every topic (``experiment --in-process``).
+    ``defer``: topics whose messages go to the middleware only when the loop has nothing else to do, whoever
+    subscribes (``sim_hardware``: ``/clock``, which only recorders and tools read, not the step's next hop).
     """
 
-    def __init__(self, topics: Sequence[str] | None = None) -> None:
+    def __init__(self, topics: Sequence[str] | None = None, defer: Sequence[str] = ()) -> None:
         self.subs: dict[str, list[PolledSubscription]] = {}
         self.topics = None if topics is None else tuple(topics)
+        self.defer = tuple(defer)
         self.delivered = 0                       #: messages handed over (to every subscription: once each)
         #: the middleware's copies of handed-over messages, not sent yet: (publish, serialized, pending counter)
         self.deferred: deque[tuple[Any, bytes, list[int]]] = deque()
@@ -145,10 +148,11 @@ class LocalBus:
         for pub in node.publishers:
             if getattr(pub, '_dsc_tapped', False):
                 continue
-            pub.publish = self._tapped(pub)         # type: ignore[method-assign]
+            defer = any(node.resolve_topic_name(t) == pub.topic_name for t in self.defer)
+            pub.publish = self._tapped(pub, defer)  # type: ignore[method-assign]
             pub._dsc_tapped = True                  # type: ignore[attr-defined]
 
-    def _tapped(self, pub: Any) -> Any:
+    def _tapped(self, pub: Any, defer: bool) -> Any:
         from rclpy.serialization import serialize_message
 
         publish, topic, subs, count = pub.publish, pub.topic_name, self.subs, [0]
@@ -171,6 +175,10 @@ class LocalBus:
             count[0] += 1
             if not targets:
                 if remote[0] > 0:
+                    if defer and not latched:
+                        pending[0] += 1
+                        deferred.append((publish, msg if isinstance(msg, bytes) else serialize_message(msg), pending))
+                        return
                     if pending[0]:              # its deferred messages first: the middleware keeps their order
                         self.send_deferred()
                     publish(msg)
@@ -204,16 +212,17 @@ class LocalBus:
         return n
 
 
-def enable_local_delivery(context: Any, topics: Sequence[str] | None = None) -> LocalBus:
-    """The :class:`LocalBus` of ``context`` (made on the first call, serving ``topics``; None: all).
+def enable_local_delivery(context: Any, topics: Sequence[str] | None = None, defer: Sequence[str] = ()) -> LocalBus:
+    """The :class:`LocalBus` of ``context`` (made on the first call, with ``topics`` and ``defer``).
 
     Polled subscriptions made from now on in ``context`` use it (those of its topics).
     """
     bus = _BUSES.get(context)
     if bus is None:
-        bus = _BUSES[context] = LocalBus(topics)
-    elif bus.topics != (None if topics is None else tuple(topics)):
-        raise ValueError(f'the context has a LocalBus for topics {bus.topics}, not {topics}')
+        bus = _BUSES[context] = LocalBus(topics, defer)
+    elif (bus.topics, bus.defer) != (None if topics is None else tuple(topics), tuple(defer)):
+        raise ValueError(f'the context has a LocalBus for topics {bus.topics} deferring {bus.defer}, not {topics} '
+                         f'deferring {tuple(defer)}')
     return bus
 
 
