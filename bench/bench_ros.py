@@ -4,7 +4,7 @@ Usage::
 
     .venv/bin/python bench/bench_ros.py [--json FILE] [--realtime-periods N] [--lockstep-duration S]
                                         [--skip-realtime] [--skip-lockstep] [--priorities P ...] [--repeat R]
-                                        [--bare-lockstep-steps N]
+                                        [--bare-lockstep-steps N] [--cpu-latency US]
 
 Prints, measured side by side in one run (the machine is shared: compare ratios, not single figures):
 
@@ -42,6 +42,10 @@ layout), "separate_steps_per_s", "separate_recorder_steps_per_s", "bare_steps_pe
 "multi_process_recorder", "separate", "separate_recorder", "in_process"}, "hops_ms": {the same five}}}`` (each
 hop ``[median, p99, mean]`` ms).
 
+The whole bench runs under the CPU wake-up latency request ``experiment`` makes (``--cpu-latency``, default 0 us:
+idle CPUs poll instead of halting; ``ros/realtime.CpuLatency``), so the anchors and the runs see the same
+machine; ``-1`` measures without it.
+
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the ROS_DOMAIN_ID of this process
 (default 229 if unset).
 """
@@ -68,6 +72,7 @@ os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='bench-ros-log-'))
 if sys.prefix not in os.environ.get('AMENT_PREFIX_PATH', '').split(':'):
     os.environ['AMENT_PREFIX_PATH'] = ':'.join(p for p in (sys.prefix, os.environ.get('AMENT_PREFIX_PATH')) if p)
 
+from dual_space_controller.ros.realtime import CpuLatency, current_cpu_latency  # noqa: E402
 from dual_space_controller.tools.bag_tools import recording_completeness  # noqa: E402
 from dual_space_controller.tools.experiment import recorder_spec, run_experiment  # noqa: E402
 from dual_space_controller.tools.graph import (  # noqa: E402
@@ -286,7 +291,8 @@ def stress(n: int) -> Iterator[None]:
             p.wait()
 
 
-def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, stressed: int) -> dict[str, Any]:
+def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, stressed: int,
+                 cpu_latency_us: int = 0) -> dict[str, Any]:
     """One realtime experiment run (as ``experiment`` starts it); the plant's loop figures and the bag's."""
     scn = load_scenario('line')
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -295,7 +301,8 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
     ticks0 = _cpu_ticks()
     with stress(stressed):
         res = run_experiment(scn, 'realtime', periods / 1000.0, run_dir, priority=priority, extra=extra,
-                             collect=False, log=lambda text: print(f'  {text}', file=sys.stderr))
+                             collect=False, cpu_latency_us=cpu_latency_us,
+                             log=lambda text: print(f'  {text}', file=sys.stderr))
     ticks1 = _cpu_ticks()
     plant = res.nodes.get('scara_plant') or {}
     out: dict[str, Any] = {
@@ -325,7 +332,7 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
 
 
 def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_process: bool = False,
-                 layout: str = 'composed') -> tuple[float, dict[str, Any]]:
+                 layout: str = 'composed', cpu_latency_us: int = 0) -> tuple[float, dict[str, Any]]:
     """Lockstep steps/s of the line scenario (the plant's own timing) and the nodes' hops (ms, [median, p99, mean]).
 
     The hops are the three nodes' ``hops_ms`` merged (their names and order: ``graph.LOCKSTEP_HOPS``).
@@ -333,7 +340,7 @@ def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_p
     scn = load_scenario('line')
     extra = [recorder_spec(run_dir / 'bag')] if recorder else []
     res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False,
-                         layout=layout)
+                         layout=layout, cpu_latency_us=cpu_latency_us)
     stats = res.nodes.get('scara_plant') or {}
     if res.status != 0 or not stats.get('steps_per_second'):
         raise RuntimeError(f'lockstep run failed: {res.errors}; logs in {run_dir}')
@@ -360,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--bare-round-trips', type=int, default=2000)
     ap.add_argument('--bare-lockstep-steps', type=int, default=3000, help='steps per bare lockstep run')
     ap.add_argument('--timer-periods', type=int, default=10_000, help='1 kHz periods of the platform-floor loop')
+    ap.add_argument('--cpu-latency', type=int, default=0, metavar='US',
+                    help='CPU wake-up latency asked for during the whole bench, as experiment does (PM QoS; '
+                         '-1: none)')
     ap.add_argument('--skip-lockstep', action='store_true')
     ap.add_argument('--skip-realtime', action='store_true')
     ap.add_argument('--priorities', type=int, nargs='+', default=[REALTIME_PRIORITY, 0],
@@ -367,12 +377,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-extra-runs', action='store_true',
                     help='only the --priorities runs (not the run without recorder nor the stressed one)')
     args = ap.parse_args(argv)
+    with CpuLatency(args.cpu_latency) as latency:     # the anchors and the runs under the same request
+        return _main(args, latency)
+
+
+def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
     env = child_env()
     run_dir = Path(tempfile.mkdtemp(prefix='bench-ros-'))
     print(f'bench_ros: ROS_DOMAIN_ID={os.environ["ROS_DOMAIN_ID"]}, logs in {run_dir}, load average '
-          f'{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores')
+          f'{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU wake-up latency request '
+          + (f'{latency.us} us' + (f' refused ({latency.refused})' if latency.refused else '') if latency.us >= 0
+             else 'none') + f' (in force: {current_cpu_latency()} us)')
     med, p99 = bare_round_trip(args.bare_round_trips, env)
-    out: dict[str, Any] = {'bare_rtt_median_ms': med, 'bare_rtt_p99_ms': p99, 'realtime': [], 'lockstep': {}}
+    out: dict[str, Any] = {'bare_rtt_median_ms': med, 'bare_rtt_p99_ms': p99, 'realtime': [], 'lockstep': {},
+                           'cpu_latency': latency.as_dict()}
     print(f'bare round trip, 2 processes, EventsExecutor: median {med:.3f} ms, p99 {p99:.3f} ms')
     if not args.skip_realtime:
         tw = timer_wakes(args.timer_periods, REALTIME_PRIORITY, env)
@@ -387,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
             configs += [(REALTIME_PRIORITY, False, 0), (REALTIME_PRIORITY, True, 2)]
         for i, (prio, rec, st) in enumerate(configs):
             d = realtime_run(args.realtime_periods, run_dir / f'realtime{i}', priority=prio, recorder=rec,
-                             stressed=st)
+                             stressed=st, cpu_latency_us=args.cpu_latency)
             out['realtime'].append(d)
             label = (f"{'SCHED_FIFO ' + str(prio) if prio else 'normal scheduling'}, "
                      f"{'recorder' if rec else 'no recorder'}" + (f', {st} busy processes beside it' if st else ''))
@@ -412,7 +430,8 @@ def main(argv: list[str] | None = None) -> int:
                                                       for h in order if h in hops))
     if not args.skip_lockstep:
         def median_of(i: int, **kw: Any) -> tuple[float, dict[str, Any]]:
-            runs = sorted((lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw)
+            runs = sorted((lockstep_run(args.lockstep_duration, run_dir / f'lockstep{i}-{j}', **kw,
+                                        cpu_latency_us=args.cpu_latency)
                            for j in range(args.repeat)), key=lambda r: r[0])
             return runs[(len(runs) - 1) // 2]           # the median run (the lower one of an even count)
         kinds: dict[str, dict[str, Any]] = {'multi_process': {}, 'multi_process_recorder': {'recorder': True},

@@ -115,6 +115,7 @@ def test_experiment_cli_lockstep_writes_the_report(ros_domain, no_leftover_proce
     metrics = json.loads((out / 'metrics.json').read_text())
     assert metrics['mode'] == 'lockstep' and metrics['steps'] == 501 and not metrics['in_process']
     assert metrics['layout'] == 'composed'                    # the default in lockstep: plant and camera one process
+    assert metrics['cpu_latency']['requested_us'] == 0        # idle CPUs poll while the nodes run (PM QoS)
     with open(out / 'timeseries.csv', newline='') as f:
         rows = list(csv.reader(f))
     assert rows[0][:3] == ['t', 'q1', 'q2'] and len(rows) == 1 + 501

@@ -20,6 +20,14 @@ Affinity
     created later inherit it. The experiment puts the loop's three nodes on the last CPU and everything else (the
     recorder, the runner) on the others, so that even a runaway realtime thread leaves a CPU to the rest.
 
+Wake-up latency of the CPUs (PM QoS)
+    An idle CPU of this virtual machine halts (cpuidle's ``haltpoll`` state), and waking it costs a trip through
+    the hypervisor: every message that wakes a blocked loop and every deadline pays it. :class:`CpuLatency` holds
+    a request on ``/dev/cpu_dma_latency`` (the kernel's PM QoS, what ``cyclictest`` and tuned's realtime profiles
+    use) that the CPUs wake within N us; at 0 cpuidle keeps an idle CPU in its polling state (the kernel's idle
+    loop, which gives way to any runnable thread at once: it cannot starve anything). The request lasts while
+    the file is open and ends with the process, however it ends. Needs root; refused: a note, nothing else.
+
 Bounded statistics
     :class:`Histogram` keeps a distribution of durations in 1 us bins up to a ceiling (plus an overflow count and the
     maximum): constant memory however long a node runs, percentiles exact to 1 us.
@@ -201,6 +209,75 @@ class CpuGuard:
             proc.wait(timeout=5.0)
 
 
+#: The kernel's PM QoS device for the CPUs' wake-up latency (an int32, us; the lowest open request wins).
+CPU_LATENCY_DEVICE = '/dev/cpu_dma_latency'
+
+
+class CpuLatency:
+    """A PM QoS request that every CPU wakes within ``us`` microseconds, held from :meth:`open` to :meth:`close`.
+
+    ``us < 0``: no request. ``refused``: why the request could not be made (no such device, not root), else None.
+    A context manager; closing twice is harmless.
+    """
+
+    def __init__(self, us: int, device: str = CPU_LATENCY_DEVICE) -> None:
+        self.us = int(us)
+        self.device = device
+        self.refused: str | None = None
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        """The request is in force."""
+        return self._fd is not None
+
+    def open(self) -> CpuLatency:
+        """Make the request (if ``us >= 0`` and not held yet)."""
+        if self.us < 0 or self._fd is not None:
+            return self
+        try:
+            fd = os.open(self.device, os.O_WRONLY | os.O_CLOEXEC)
+        except OSError as e:
+            self.refused = f'{self.device}: {e.strerror}'
+            return self
+        try:
+            os.write(fd, self.us.to_bytes(4, sys.byteorder, signed=True))
+        except OSError as e:
+            os.close(fd)
+            self.refused = f'{self.device}: {e.strerror}'
+            return self
+        self._fd = fd
+        return self
+
+    def close(self) -> None:
+        """End the request."""
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)
+
+    def __enter__(self) -> CpuLatency:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: what was asked and whether it holds."""
+        return {'requested_us': self.us, 'held': self.held, 'refused': self.refused}
+
+
+def current_cpu_latency(device: str = CPU_LATENCY_DEVICE) -> int | None:
+    """The CPUs' wake-up latency limit in force (us; the lowest request), or None when it cannot be read."""
+    try:
+        fd = os.open(device, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return int.from_bytes(os.read(fd, 4), sys.byteorder, signed=True)
+    finally:
+        os.close(fd)
+
+
 class RealtimeSetup:
     """What :func:`enter_realtime` did: priority and CPUs granted, the guard (None without SCHED_FIFO)."""
 
@@ -209,17 +286,19 @@ class RealtimeSetup:
         self.cpus: list[int] = []
         self.refused: str | None = None
         self.guard: CpuGuard | None = None
+        self.latency = CpuLatency(-1)
 
     def stop(self) -> None:
-        """Stop the guard (the process keeps its scheduling)."""
+        """Stop the guard and end the wake-up latency request (the process keeps its scheduling)."""
         if self.guard is not None:
             self.guard.stop()
+        self.latency.close()
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for stats files)."""
         g = self.guard
         return {'priority': self.priority, 'cpus': self.cpus, 'refused': self.refused,
-                'guard_tripped': None if g is None else g.tripped,
+                'cpu_latency': self.latency.as_dict(), 'guard_tripped': None if g is None else g.tripped,
                 'peak_cpu_share': None if g is None else round(g.peak_share, 4)}
 
 
@@ -257,6 +336,11 @@ def enter_for_node(values: Any, logger: Any) -> RealtimeSetup:
                             lambda text: logger.error(text))
     except ValueError as e:
         raise ConfigError('realtime.cpus', list(values['realtime.cpus']), str(e)) from None
+    rt.latency = CpuLatency(int(values['realtime.cpu_latency_us'])).open()
+    if rt.latency.refused:
+        logger.warning(f"realtime.cpu_latency_us = {rt.latency.us}: not requested ({rt.latency.refused})")
+    elif rt.latency.held:
+        logger.info(f'CPU wake-up latency limited to {rt.latency.us} us while the node runs (PM QoS)')
     if rt.refused:
         logger.warning(f"realtime.priority = {values['realtime.priority']}: SCHED_FIFO refused ({rt.refused}); "
                        'normal scheduling')

@@ -58,6 +58,10 @@ def realtime_specs() -> list[ParamSpec]:
                   max=1.0, read_only=True),
         ParamSpec('realtime.budget_window', 'double', 1.0, 'window of the CPU budget', 's', min=0.05, max=10.0,
                   read_only=True),
+        ParamSpec('realtime.cpu_latency_us', 'integer', -1, 'realtime: while the node runs, ask the kernel (PM QoS, '
+                  '/dev/cpu_dma_latency, needs root; refused: a warning) that the CPUs wake within this many us; 0: '
+                  'an idle CPU polls instead of halting (on a virtual machine every wake-up from a halt goes '
+                  'through the hypervisor); -1: no request', 'us', min=-1, max=1_000_000, read_only=True),
     ]
 
 

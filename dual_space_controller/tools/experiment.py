@@ -1,38 +1,32 @@
 # mypy: allow-untyped-calls
 """``experiment``: run a scenario on the ROS 2 graph (plant, camera, controller) and report like ``simulate``.
 
-    experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S]
-               [--params-file FILE ...] [--out DIR] [--in-process] [--layout composed|separate] [--priority N]
-               [--no-plots] [--no-report]
-               [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
+    experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S] [--params-file FILE ...]
+               [--out DIR] [--in-process] [--layout composed|separate] [--priority N] [--cpu-latency US]
+               [--no-plots] [--no-report] [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
 
 The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
 first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
-The three nodes then run as separate processes (``python -m sim_plant.plant_node --ros-args --params-file F1
-... -p mode:=... -p duration:=...``, likewise ``sim_plant.camera_node`` and
-``dual_space_controller.ros.controller_node``), each with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the
-runner's ``ROS_DOMAIN_ID``; their output goes to ``DIR/<node>.log``. ``--layout composed`` (the default in
-lockstep): plant and camera as one process, ``sim_plant.sim_hardware`` (the marker handed over in it; two process
-boundaries a step instead of three), the controller as another. ``--in-process``: the three nodes on one
-loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the node
-processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
-scheduling; refused without the privilege: a warning).
+The nodes then run as processes (``python -m sim_plant.plant_node --ros-args --params-file F1 ... -p mode:=...
+-p duration:=...``, likewise ``sim_plant.camera_node`` and ``dual_space_controller.ros.controller_node``), each
+with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the runner's ``ROS_DOMAIN_ID``, output in
+``DIR/<process>.log``. ``--layout composed`` (the default in lockstep): plant and camera as one process,
+``sim_plant.sim_hardware`` (two process boundaries a step instead of three). ``--in-process``: the three nodes
+on one loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the
+node processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
+scheduling; refused without the privilege: a warning). While they run, the CPUs are asked to wake within
+``--cpu-latency`` us (PM QoS; default 0: idle CPUs poll; :class:`~dual_space_controller.ros.realtime.CpuLatency`).
 
-An in-process collector node records what the nodes publish (joint states, marker, image points, controller
-state, commands). The plant ends the run itself after ``duration`` (it is given ``-p duration:=``); then the
-camera and the controller are stopped with SIGINT, SIGTERM after 5 s, SIGKILL after 5 s more. The exit status
-is 1 if any node failed (non-zero exit, a crash, or no end within the time limit), else 0.
-
-Outputs (as ``simulate``): ``DIR/metrics.json``, ``DIR/timeseries.csv`` (one row per control step, the
-columns of :func:`~dual_space_controller.tools.offline.timeseries_columns`), ``DIR/meta.json``, the plots and
-``DIR/summary.md``, computed from the published messages; the true Lyapunov function uses the plant model of
-the scenario's plant parameters and θ_true, as the offline loop does. ``metrics.json`` also has the plant's
-loop statistics (key ``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime).
-Default DIR: ``out/<scenario>-<mode>``.
-
-The time series is :func:`~dual_space_controller.tools.run_table.scenario_table` of the collector's
-:class:`~dual_space_controller.tools.recording.Recording` (the same builder reads a bag); with a recording,
-the report comes from the bag (:func:`report_from_bag`) and the collector's table is its cross-check.
+The plant ends the run itself after ``duration``; then the other processes are stopped with SIGINT, SIGTERM
+after 5 s, SIGKILL after 5 s more. The exit status is 1 if any node failed (non-zero exit, a crash, or no end
+within the time limit), else 0. Outputs (as ``simulate``): ``DIR/metrics.json``, ``DIR/timeseries.csv`` (one row
+per control step, the columns of :func:`~dual_space_controller.tools.offline.timeseries_columns`),
+``DIR/meta.json``, the plots and ``DIR/summary.md``, computed from the published messages (the true Lyapunov
+function from the scenario's plant model, as the offline loop does); ``metrics.json`` also has the plant's loop
+statistics (``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime). Default DIR:
+``out/<scenario>-<mode>``. The time series is :func:`~dual_space_controller.tools.run_table.scenario_table` of
+the recording: the bag's (:func:`report_from_bag`), or that of an in-process collector node (``--no-record``,
+``--in-process``; with both, the collector's table is the bag's cross-check).
 
 ``--hosts netns``: the graph across hosts (:mod:`~dual_space_controller.tools.hosts`): plant and camera, the
 controller, the recorder (or this process's collector) each in a network namespace of the run, DDS over veth
@@ -59,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from dual_space_controller.core.errors import DscError
+from dual_space_controller.ros.realtime import CpuLatency
 from dual_space_controller.ros.realtime import pinned as realtime_pinned
 from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS, bag_to_run, recording_completeness, write_run_meta
 from dual_space_controller.tools.collector import (
@@ -120,10 +115,9 @@ def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PA
     ``subscribes=True``: the nodes count it in ``wait_for_subscribers``, so it receives the first messages.
     ``discovery_period`` (s) is short so the recorder subscribes to every topic as soon as it has a publisher.
     """
-    argv = [sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args',
-            '-p', f'output:={Path(bag_dir)}', '-p', f'topics:=[{",".join(topics)}]',
-            '-p', f'discovery_period:={float(discovery_period)!r}',
-            '-p', f'max_chunk_duration:={float(max_chunk_duration)!r}']
+    argv = [sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args', '-p',
+            f'output:={Path(bag_dir)}', '-p', f'topics:=[{",".join(topics)}]', '-p',
+            f'discovery_period:={float(discovery_period)!r}', '-p', f'max_chunk_duration:={max_chunk_duration!r}']
     return ChildSpec(name, argv, subscribes=True, node=f'/{name}')
 
 
@@ -147,6 +141,7 @@ class ExperimentResult:
     nodes: dict[str, Any] = field(default_factory=dict)   #: each node's stats file (published counts, loop)
     hosts: dict[str, Any] = field(default_factory=dict)   #: --hosts netns: what crossed each link (link_report)
     layout: str = ''                               #: the node processes: composed, separate or in-process
+    cpu_latency: dict[str, Any] = field(default_factory=dict)  #: the CPU wake-up latency request (CpuLatency)
 
 
 def default_layout(mode: str) -> str:
@@ -158,7 +153,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                    extra: Sequence[ChildSpec] = (), env: Mapping[str, str] | None = None,
                    priority: int = REALTIME_PRIORITY, log: Any = None, collect: bool = True,
                    interruption: Interruption | None = None, hosts: NetnsHosts | None = None,
-                   netem: str = '', layout: str | None = None) -> ExperimentResult:
+                   netem: str = '', layout: str | None = None, cpu_latency_us: int = 0) -> ExperimentResult:
     """Run the three nodes (processes, or in-process) with ``extra`` children; return what was recorded.
 
     ``collect``: an in-process collector records what the nodes publish and the table is built from it (else
@@ -171,7 +166,8 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     process runs in its host's, the collector in this thread joined to the base namespace; ``netem``: the spec
     of the relay on the controller's link (``hosts`` made with ``relay=True``); the link counters and the
     relay's counts are in ``metrics['hosts']``. ``layout``: the node processes (:func:`~.graph.node_specs`;
-    default: :func:`default_layout`).
+    default: :func:`default_layout`). ``cpu_latency_us``: the CPUs' wake-up latency asked for while the node
+    processes run (:class:`~dual_space_controller.ros.realtime.CpuLatency`; -1: none), ``metrics['cpu_latency']``.
     """
     say = log or (lambda text: print(f'experiment: {text}', file=sys.stderr, flush=True))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -188,6 +184,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     link: dict[str, Any] = {}
     before: dict[str, LinkCounters] = {}
     shm: dict[str, list[str]] = {}
+    cpu_latency: dict[str, Any] = {}
     if in_process:
         if hosts is not None:
             raise DscError('--hosts netns runs the nodes as processes: not with --in-process')
@@ -209,7 +206,9 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         ctx: Any = None
         executor: Any = None
         relay: Child | None = None
-        joined = contextlib.ExitStack()      # the realtime lock and the base namespace: closed in the finally
+        joined = contextlib.ExitStack()      # the realtime lock, the base namespace: closed in the finally
+        if (cpu_latency := joined.enter_context(CpuLatency(cpu_latency_us)).as_dict())['refused']:
+            say(f"note: --cpu-latency {cpu_latency_us}: not requested ({cpu_latency['refused']})")
         if collect and hosts is not None:
             joined.enter_context(hosts.joined('base'))
         try:
@@ -277,9 +276,8 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
         metrics['messages'] = {'joint_states': len(rec.joint_states), 'image_points': len(rec.images),
                                'controller_state': len(rec.states), 'commands': len(rec.commands)}
     if metrics is not None:
-        metrics['mode'] = mode
-        metrics['in_process'] = in_process
-        metrics['layout'] = layout
+        # cpu_latency: what the runner asked for while the nodes ran
+        metrics |= {'mode': mode, 'in_process': in_process, 'layout': layout, 'cpu_latency': cpu_latency}
         metrics['wall_time_s'] = wall
         metrics['steps_per_second'] = metrics['steps'] / wall
         if 'scara_plant' in nodes:
@@ -289,7 +287,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     for text in errors:
         say(f'error: {text}')
     return ExperimentResult(1 if errors else 0, table, metrics, meta, rec, statuses, errors, wall, interrupted,
-                            nodes, link, layout)
+                            nodes, link, layout, cpu_latency)
 
 
 def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
@@ -376,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--layout', choices=LAYOUTS, default=None,
                     help='the node processes: composed (plant and camera in one sim_hardware process; lockstep '
                          'only) or separate (each node its own); default: composed in lockstep, else separate')
+    ap.add_argument('--cpu-latency', type=int, default=0, metavar='US', help='while the nodes run, CPUs wake '
+                    'within US us (PM QoS; default 0: idle CPUs poll instead of halting; -1: no request; needs root)')
     ap.add_argument('--priority', type=int, default=REALTIME_PRIORITY,
                     help=f'realtime: SCHED_FIFO priority of the nodes, 0: normal (default {REALTIME_PRIORITY})')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
@@ -467,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
                   else contextlib.nullcontext()) as hosts:
                 res = run_experiment(scn, args.mode, duration, out.resolve(), in_process=args.in_process,
                                      priority=args.priority, extra=extra, collect=not record,
-                                     interruption=interruption, hosts=hosts, netem=args.netem, layout=args.layout)
+                                     interruption=interruption, hosts=hosts, netem=args.netem, layout=args.layout,
+                                     cpu_latency_us=args.cpu_latency)
         except HostsError as e:
             print(f'experiment: error: --hosts netns: {e}', file=sys.stderr)
             return 1
@@ -573,9 +574,8 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     metrics['recording'] = recording
     if not recording['complete']:
         meta = dict(meta) | {'notes': [*meta.get('notes', []), f"incomplete recording: {recording['summary']}"]}
-    metrics['mode'] = mode
-    metrics['in_process'] = False           # a recorded run is a multi-process one
-    metrics['layout'] = res.layout
+    # a recorded run is a multi-process one
+    metrics |= {'mode': mode, 'in_process': False, 'layout': res.layout, 'cpu_latency': res.cpu_latency}
     metrics['wall_time_s'] = res.wall_time
     metrics['steps_per_second'] = metrics['steps'] / res.wall_time if res.wall_time > 0 else None
     if 'scara_plant' in res.nodes:
