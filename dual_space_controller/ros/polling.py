@@ -102,7 +102,8 @@ class LocalBus:
     from the middleware's history). That middleware copy of a message handed over here (not transient local) is
     *deferred* (:meth:`send_deferred`): :func:`run_loop` sends it when it has nothing else to do, before it
     blocks, so a recorder's copy of the plant's marker is not on the path of the step the camera's copy serves
-    (a publish to a subscriber in another process costs its publisher 50-80 us here, ``bench/bench_ros.py``);
+    (a publish to a subscriber in another process is the dearest thing a node does in a step here: the
+    plant's ``marker_to_state_published`` hop, ``bench/bench_ros.py``);
     each publisher's messages keep their order (a direct publish sends what it deferred first). The
     subscriptions stay in DDS (the graph, the matching and the peer checks see them as before) with a history of
     one (their copies are never taken, and a full deep history made every publish slow), so a publisher in
