@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((scenario, json.loads((ros_dir / 'metrics.json').read_text()),
                      json.loads((off_dir / 'metrics.json').read_text()), diff, n, bag))
     lines = ['# Reach then see: the two experiments', '',
-             'Lockstep ROS 2 graph (three processes, recorded; metrics from the bag) and the offline loop.'
+             'Lockstep ROS 2 graph (the controller and sim_hardware processes, recorded; metrics from the bag) and '
+             'the offline loop.'
              + (' The ROS runs across hosts: plant and camera, controller, recorder each in a network namespace '
                 'of the run, DDS over veth links.' if hosts else ''), '',
              '| scenario | t_v (s) | t_r (s) | image error RMS last 2 s (V) | max last 2 s (V) | peak torque (N m) '
