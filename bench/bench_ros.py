@@ -443,12 +443,8 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
             rate[key], hops_of[key] = median_of(i, **kw)
         bare = {key: statistics.median(bare_lockstep(args.bare_lockstep_steps, env, **kw) for _ in range(args.repeat))
                 for key, kw in kinds.items()}
-        multi, multi_rec, inproc = rate['multi_process'], rate['multi_process_recorder'], rate['in_process']
-        out['lockstep'] = {'multi_process_steps_per_s': multi, 'multi_process_recorder_steps_per_s': multi_rec,
-                           'in_process_steps_per_s': inproc,
-                           'separate_steps_per_s': rate['separate'],
-                           'separate_recorder_steps_per_s': rate['separate_recorder'],
-                           'bare_steps_per_s': bare, 'hops_ms': hops_of}
+        out['lockstep'] = {f'{key}_steps_per_s': r for key, r in rate.items()} | {'bare_steps_per_s': bare,
+                                                                                 'hops_ms': hops_of}
 
         def beside(key: str) -> str:
             return f'{rate[key]:7.0f} steps/s = {rate[key] / 1000:.2f}x real time (bare pattern {bare[key]:.0f}: ' \
@@ -456,20 +452,17 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
         labels = {'multi_process': 'composed (sim_hardware | controller)', 'multi_process_recorder':
                   'composed + recorder (3 processes)', 'separate': 'separate (3 processes)',
                   'separate_recorder': 'separate + recorder (4 processes)', 'in_process': 'in-process'}
-        print(f'lockstep, {labels["multi_process"]:37} {beside("multi_process")}')
-        ok = 'ok' if multi_rec >= TARGET_LOCKSTEP_MULTI_RECORDER else 'MISSED'
-        print(f'lockstep, {labels["multi_process_recorder"]:37} {beside("multi_process_recorder")} (target >= '
-              f'{TARGET_LOCKSTEP_MULTI_RECORDER:.0f}) {ok}')
-        print(f'lockstep, {labels["separate"]:37} {beside("separate")}')
-        print(f'lockstep, {labels["separate_recorder"]:37} {beside("separate_recorder")}')
-        print(f'lockstep, {labels["in_process"]:37} {beside("in_process")} (target >= {TARGET_LOCKSTEP_IN:.0f}) '
-              f'{"ok" if inproc >= TARGET_LOCKSTEP_IN else "MISSED"}')
+        targets = {'multi_process_recorder': TARGET_LOCKSTEP_MULTI_RECORDER, 'in_process': TARGET_LOCKSTEP_IN}
+        for key in kinds:
+            target = targets.get(key)
+            print(f'lockstep, {labels[key]:37} {beside(key)}' + ('' if target is None else
+                  f' (target >= {target:.0f}) {"ok" if rate[key] >= target else "MISSED"}'))
         print('lockstep, where a step goes, hop by hop (median / mean, ms; the means add up along the path):')
         for key, hops in hops_of.items():
-            label = labels[key]
             path = lockstep_path(hops)
-            print(f'  {label}: ' + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0], "")} / {_ms(hops[h][2], "")}'
-                                             for h in LOCKSTEP_HOPS if h in hops)
+            print(f'  {labels[key]}: '
+                  + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0], "")} / {_ms(hops[h][2], "")}'
+                              for h in LOCKSTEP_HOPS if h in hops)
                   + (f'; critical path {path:.3f} of {1000 / rate[key]:.3f} ms per step' if path is not None else ''))
     out['load_average_end'] = os.getloadavg()[0]
     print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')

@@ -166,6 +166,9 @@ class LocalBus:
         pending = [0]                    # this publisher's messages in self.deferred
         deferred = self.deferred
 
+        def serialized(msg: Any) -> bytes:
+            return msg if isinstance(msg, bytes) else serialize_message(msg)
+
         def tapped(msg: Any) -> None:
             targets = subs.get(topic) or ()
             now = monotonic_ns()
@@ -174,31 +177,27 @@ class LocalBus:
             elif now >= remote[1]:
                 remote[0], remote[1] = pub.get_subscription_count() - len(targets), now + REMOTE_RECOUNT_NS
             count[0] += 1
-            if not targets:
-                if remote[0] > 0:
-                    if defer and not latched:
-                        pending[0] += 1
-                        deferred.append((publish, msg if isinstance(msg, bytes) else serialize_message(msg), pending))
-                        return
-                    if pending[0]:              # its deferred messages first: the middleware keeps their order
-                        self.send_deferred()
-                    publish(msg)
+            raw = None
+            if targets:
+                stamp = time_ns()
+                raw = serialized(msg)
+                info = {'source_timestamp': stamp, 'received_timestamp': stamp,
+                        'publication_sequence_number': count[0], 'reception_sequence_number': count[0]}
+                for s in targets:
+                    s.local.append((raw, info))     # type: ignore[union-attr]
+                self.delivered += len(targets)
+            # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere; the
+            # copy of a message handed over here (or of a deferred topic) waits until the loop has nothing else to
+            # do (send_deferred), a transient-local one never waits
+            if remote[0] <= 0:
                 return
-            stamp = time_ns()
-            raw = msg if isinstance(msg, bytes) else serialize_message(msg)
-            info = {'source_timestamp': stamp, 'received_timestamp': stamp,
-                    'publication_sequence_number': count[0], 'reception_sequence_number': count[0]}
-            for s in targets:
-                s.local.append((raw, info))     # type: ignore[union-attr]
-            self.delivered += len(targets)
-            # as rclcpp's intra-process publish: through the middleware only for the subscriptions elsewhere;
-            # their copy waits until the loop has nothing else to do (send_deferred)
-            if remote[0] > 0:
-                if latched:
-                    publish(msg)
-                else:
-                    pending[0] += 1
-                    deferred.append((publish, raw, pending))
+            if latched or not (targets or defer):
+                if pending[0]:                  # its deferred messages first: the middleware keeps their order
+                    self.send_deferred()
+                publish(msg)
+                return
+            pending[0] += 1
+            deferred.append((publish, raw if raw is not None else serialized(msg), pending))
         return tapped
 
     def send_deferred(self) -> int:
@@ -211,6 +210,13 @@ class LocalBus:
             publish(raw)
             n += 1
         return n
+
+
+def send_deferred(context: Any) -> None:
+    """What the :class:`LocalBus` of ``context`` deferred, sent now (nothing without a bus)."""
+    bus = _BUSES.get(context)
+    if bus is not None:
+        bus.send_deferred()
 
 
 def enable_local_delivery(context: Any, topics: Sequence[str] | None = None, defer: Sequence[str] = ()) -> LocalBus:
@@ -348,7 +354,6 @@ def _drain(inputs: Sequence[Input], until_ns: int) -> int:
     """
     n = 0
     monotonic_ns = time.monotonic_ns
-    local = [i.sub.local for i in inputs if i.sub.local is not None]
     while True:
         for i in inputs:
             q = i.sub.local
@@ -371,7 +376,7 @@ def _drain(inputs: Sequence[Input], until_ns: int) -> int:
                 if n % DRAIN_CHECK_EVERY == 0 and monotonic_ns() >= until_ns:
                     return n
         # a handler's publish may have handed a message to an input served earlier in this pass
-        if not any(local) or monotonic_ns() >= until_ns:
+        if not any(i.sub.local for i in inputs) or monotonic_ns() >= until_ns:
             return n
 
 
@@ -410,12 +415,11 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
     """
     ctx = executor.context
-    bus = _BUSES.get(ctx)
     try:
-        _run_loop(executor, nodes, margin_ns, idle, bus)
+        _run_loop(executor, nodes, margin_ns, idle, _BUSES.get(ctx))
     finally:
-        if bus is not None and ctx.ok():      # what the loop deferred (LocalBus.send_deferred)
-            bus.send_deferred()
+        if ctx.ok():
+            send_deferred(ctx)
 
 
 def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: Any, bus: LocalBus | None) -> None:
@@ -505,7 +509,5 @@ def spin_once(executor: Any, timeout_sec: float) -> int:
     more = _drain([i for n in nodes for i in n.inputs], time.monotonic_ns() + SERVICE_PERIOD_NS)
     if more:
         _after_inputs(nodes)
-    bus = _BUSES.get(executor.context)
-    if bus is not None:
-        bus.send_deferred()
+    send_deferred(executor.context)
     return took + more

@@ -235,15 +235,13 @@ class CpuLatency:
         """Make the request (if ``us >= 0`` and not held yet)."""
         if self.us < 0 or self._fd is not None:
             return self
+        fd = -1
         try:
             fd = os.open(self.device, os.O_WRONLY | os.O_CLOEXEC)
-        except OSError as e:
-            self.refused = f'{self.device}: {e.strerror}'
-            return self
-        try:
             os.write(fd, self.us.to_bytes(4, sys.byteorder, signed=True))
         except OSError as e:
-            os.close(fd)
+            if fd >= 0:
+                os.close(fd)
             self.refused = f'{self.device}: {e.strerror}'
             return self
         self._fd = fd

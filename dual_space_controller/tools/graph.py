@@ -77,12 +77,12 @@ def cpu_layout(n_cpus: int | None = None) -> tuple[list[int], list[int]]:
     return cpus[-1:], cpus[:-1]
 
 
-def ros_args(files: Sequence[Path], params: Mapping[str, Any], *, node: str = '') -> list[str]:
-    """``--ros-args --params-file F ... -p name:=value ...`` (``node``: ``-p node:name:=value``, that node only)."""
+def ros_args(files: Sequence[Path], params: Mapping[str, Any]) -> list[str]:
+    """``--ros-args --params-file F ... -p name:=value ...``."""
     out = ['--ros-args']
     for f in files:
         out += ['--params-file', str(f)]
-    return out + param_args(params, node=node)
+    return out + param_args(params)
 
 
 def param_args(params: Mapping[str, Any], *, node: str = '') -> list[str]:
@@ -167,7 +167,7 @@ def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0
     controller = ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])])
     if layout == 'composed':
         return [controller, ChildSpec('sim_hardware', [
-            *py, SIM_HARDWARE_MODULE, *ros_args(files, p['psd_camera'], node='psd_camera'),
+            *py, SIM_HARDWARE_MODULE, *ros_args(files, {}), *param_args(p['psd_camera'], node='psd_camera'),
             *param_args(p['scara_plant'], node='scara_plant')])]
     return [controller,
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
