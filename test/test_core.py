@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from dual_space_controller.core.config import build_config
@@ -235,8 +235,12 @@ FLAG_FIELDS = ('phase', 'visible', 'in_image_region', 'running', 'theta_held')
 # In the damped zone of the singularity guard (never entered by the real runs above) B = J_m J_m^T + λ² I is
 # ill-conditioned: just below σ_0 = 0.02 m, λ is still ~0 and cond(B) ~ (0.65 / 0.02)² ~ 1e3. q_ddot_r holds
 # the inverse twice, so the two closed forms (and pinocchio's J_m against the planar one) differ by rounding
-# amplified by up to cond(B)² ~ 1e6, i.e. ~1e-10 relative (measured up to 3e-11); 1e-9 there.
-GUARD_TOL = 1e-9
+# amplified by up to cond(B)² ~ 1e6, i.e. ~1e-10 relative (measured up to 3e-11 at random states). Deep in the
+# zone, with the arm along q1 ~ -0.98 rad, it is more: 1.6e-9 at the example below (hypothesis found it in a run
+# of the suite on a fresh clone, 2026-12-21, and failed it at the earlier 1e-9), and at most 6.8e-9 over a grid of
+# the test's domain (129 q1 x 5 q2 from 1e-6 to 1e-4 x 9 speeds x visible or not) and a local search around its
+# worst point (4,000 states); 2e-8 there.
+GUARD_TOL = 2e-8
 
 #: (fast, general) controllers per trajectory: the step is a function of its arguments, so one pair serves
 #: every example.
@@ -333,6 +337,8 @@ def test_fast_models_equal_pinocchio_over_states_of_real_runs(run_states):
 @settings(max_examples=60, deadline=None)
 @given(st.floats(1e-6, 0.02), st.floats(-1.0, 1.0), st.floats(-0.5, 0.5), st.floats(-1.0, 1.0),
        st.booleans())
+@example(q2=1e-6, q1=-0.96875, v0=0.5, v1=0.0, visible=False)     # the example that failed at 1e-9
+@example(q2=1e-6, q1=-0.984375, v0=-0.5, v1=0.0, visible=False)   # the largest difference found: 6.8e-9
 def test_fast_path_equals_the_general_path_under_the_singularity_guard(q2, q1, v0, v1, visible):
     """Near the stretched arm (q2 -> 0) the damped inverse is used; the float law's closed form agrees."""
     fast, general = _PAIRS['line']
