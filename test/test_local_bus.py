@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 import rclpy
 import rclpy.executors
+import rclpy.experimental
 from conftest import wait_until
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -24,6 +25,7 @@ from dual_space_controller.ros.polling import (
     PolledSubscription,
     _drain,
     enable_local_delivery,
+    run_loop,
 )
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -217,6 +219,60 @@ def test_a_deferred_topic_waits_for_the_loop_even_without_local_subscribers(cont
         assert [float(cdr.read_command(r)[0]) for r in heard] == [0.0, 1.0, 2.0]
         ex.remove_node(other)
         ex.shutdown()
+    finally:
+        node.destroy_node()
+        other.destroy_node()
+
+
+class _IdleLoopNode:
+    """A loop node (ros/polling.LoopNode) with given inputs, no deadlines, finished after ``seconds``."""
+
+    def __init__(self, context: rclpy.Context, inputs: list[Input], seconds: float) -> None:
+        self.context = context          # the wait set's
+        self.inputs = inputs
+        self._end = time.monotonic() + seconds
+
+    def next_deadline(self) -> None:
+        return None
+
+    def on_deadline(self, now: int) -> None:
+        pass
+
+    def finished(self) -> bool:
+        return time.monotonic() >= self._end
+
+
+def test_a_loop_blocks_while_the_middleware_holds_a_copy_of_a_handed_over_message(contexts):
+    """The middleware's copy of a message handed over in the process (sent for a subscriber elsewhere: the
+    recorder's marker in ``sim_hardware``) also reaches the local subscription's reader, where nobody takes it; in
+    the loop's wait set it kept the loop from blocking (sim_hardware at 110 % CPU instead of 75 % in a recorded
+    lockstep run). The loop waits on such an input through its queue, not the middleware."""
+    here, elsewhere = contexts
+    bus = enable_local_delivery(here, [TOPIC + '_marker'])
+    node, other = Node('bus_block', context=here), Node('bus_block_rec', context=elsewhere)
+    try:
+        pub = node.create_publisher(Float64MultiArray, TOPIC + '_marker', QOS)
+        bus.tap(node)
+        sub = PolledSubscription(node, Float64MultiArray, TOPIC + '_marker', QOS)
+        got: list[float] = []
+        inputs = [Input(sub, lambda raw, info: got.append(cdr.read_command(raw)[0]), wakes=True)]
+        other.create_subscription(Float64MultiArray, TOPIC + '_marker', lambda m: None, QOS, raw=True)
+        assert wait_until(lambda: pub.get_subscription_count() == 2)
+        time.sleep(REMOTE_RECOUNT_NS * 1e-9 + 0.01)
+        pub.publish(Float64MultiArray(data=[7.0]))       # handed over, and deferred for the other context
+        assert bus.send_deferred() == 1
+        assert wait_until(lambda: sub.handle.take_message(sub.msg_type, True) is not None)   # the reader's copy
+        ex = rclpy.experimental.EventsExecutor(context=here)     # as the node processes' (make_executor)
+        ex.add_node(node)
+        run_loop(ex, [_IdleLoopNode(here, inputs, 0.0)])     # one pass (takes 7.0; the loop's imports are done)
+        pub.publish(Float64MultiArray(data=[8.0]))
+        cpu = time.thread_time()
+        run_loop(ex, [_IdleLoopNode(here, inputs, 0.5)])     # takes 8.0, sends its copy, then has nothing to do
+        cpu = time.thread_time() - cpu
+        ex.shutdown()
+        assert got == [7.0, 8.0], got
+        assert cpu < 0.15, f'the loop used {cpu:.2f} s of CPU in 0.5 s with nothing to do'
+        sub.destroy()
     finally:
         node.destroy_node()
         other.destroy_node()

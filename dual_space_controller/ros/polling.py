@@ -443,7 +443,10 @@ def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: An
             inputs = [i for n in nodes for i in n.inputs]
             needed = [i for i in inputs if not i.deferred]
             queues = [i.sub.local for i in inputs if i.sub.local is not None]     # in-process delivery
-            waiting = [i.sub for i in inputs if i.wakes]
+            # an input served by the LocalBus wakes the loop through its queue (filled in this thread); the
+            # middleware's copy of its message (sent for subscribers elsewhere) is never taken, and in the wait set
+            # it would keep the loop from ever blocking
+            waiting = [i.sub for i in inputs if i.wakes and i.sub.local is None]
             waitset = WaitSet(owner, waiting) if waiting else None   # type: ignore[arg-type]
         due = _earliest_deadline(nodes)
         # drain until the executor or the earliest deadline is due
