@@ -13,6 +13,7 @@ ENTRY_POINTS = {
     'scara_plant': 'sim_plant.plant_node:main',
     'psd_camera': 'sim_plant.camera_node:main',
     'sim_hardware': 'sim_plant.sim_hardware:main',
+    'controller_recorder': 'dual_space_controller.ros.controller_recorder:main',
     'experiment': 'dual_space_controller.tools.experiment:main',
     'recorder': 'dual_space_controller.bag.recorder_node:main',
     'replay': 'dual_space_controller.bag.replay_node:main',

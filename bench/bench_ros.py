@@ -25,12 +25,14 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   started > 0.5 ms late, or was skipped); the share of deadlines at which the previous state had no answer yet;
   with the recorder, the share of published messages the bag lacks;
 * lockstep steps/s (= x real time at 1 kHz) of the line scenario, in each layout of ``experiment``: composed (its
-  default in lockstep: plant and camera in one ``sim_hardware`` process, the controller in another) without and
-  with the recorder process, separate (plant, camera and controller each a process) without and with it, and
-  the three nodes in one process; timed by the plant from its first published state to its last (start-up
-  excluded); beside each, the bare pattern of the same processes (plant -> camera -> controller -> plant of small
-  Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder process subscribed to its four
-  topics), the anchor measured in the same run; and for each, where a step's time goes hop by hop (the nodes'
+  default in lockstep: plant and camera in one ``sim_hardware`` process, the controller in another) without the
+  recorder, with it in the controller's process (``controller_recorder``: what ``experiment`` records with) and
+  with it as a process of its own, separate (plant, camera and controller each a process) without and with the
+  recorder process, and the three nodes in one process; timed by the plant from its first published state to
+  its last (start-up excluded); beside each, the bare pattern of the same processes (plant -> camera ->
+  controller -> plant of small Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder node
+  subscribed to its four topics, in the controller's process or its own), the anchor measured in the same run;
+  and for each, where a step's time goes hop by hop (the nodes'
   histograms: median and mean per hop, and the mean along the step's critical path beside the measured time
   per step).
 
@@ -38,8 +40,9 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
 "over_0_5ms_share", ...}, "realtime": [{"priority", "recorder", "steal_share",
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
 {"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s" (the default
-layout), "separate_steps_per_s", "separate_recorder_steps_per_s", "bare_steps_per_s": {"multi_process",
-"multi_process_recorder", "separate", "separate_recorder", "in_process"}, "hops_ms": {the same five}}}`` (each
+layout), "recorder_process_steps_per_s", "separate_steps_per_s", "separate_recorder_steps_per_s",
+"bare_steps_per_s": {"multi_process", "multi_process_recorder", "recorder_process", "separate",
+"separate_recorder", "in_process"}, "hops_ms": {the same six}}}`` (each
 hop ``[median, p99, mean]`` ms).
 
 The whole bench runs under the CPU wake-up latency request ``experiment`` makes (``--cpu-latency``, default 0 us:
@@ -220,16 +223,18 @@ rclpy.try_shutdown()
 
 
 def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_process: bool = False,
-                  layout: str = 'composed') -> float:
+                  layout: str = 'composed', recorder_process: bool = False) -> float:
     """Steps/s of the bare lockstep pattern (plant -> camera -> controller -> plant, Float64MultiArray,
-    EventsExecutor callbacks) in the processes of ``layout`` (composed: plant and camera in one): the anchor of
-    the lockstep figures, measured in the same run."""
+    EventsExecutor callbacks) in the processes of ``layout`` (composed: plant and camera in one, the recorder in the
+    controller's unless ``recorder_process``): the anchor of the lockstep figures, measured in the same run."""
     if in_process:
         out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'camera,controller,plant', str(n), '1'],
                              env=env, capture_output=True, text=True, timeout=120, check=True).stdout
         return float(out.split()[0])
     composed = layout == 'composed'
-    others = ([] if composed else ['camera']) + ['controller'] + (['recorder'] if recorder else [])
+    inside = recorder and composed and not recorder_process
+    others = ([] if composed else ['camera']) + (['controller,recorder'] if inside else
+                                                 ['controller'] + (['recorder'] if recorder else []))
     procs = [subprocess.Popen([sys.executable, '-c', _BARE_LOCKSTEP, r, '0', '0'], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for r in others]
     try:
@@ -332,13 +337,14 @@ def realtime_run(periods: int, run_dir: Path, *, priority: int, recorder: bool, 
 
 
 def lockstep_run(duration: float, run_dir: Path, *, recorder: bool = False, in_process: bool = False,
-                 layout: str = 'composed', cpu_latency_us: int = 0) -> tuple[float, dict[str, Any]]:
+                 layout: str = 'composed', cpu_latency_us: int = 0,
+                 recorder_process: bool = False) -> tuple[float, dict[str, Any]]:
     """Lockstep steps/s of the line scenario (the plant's own timing) and the nodes' hops (ms, [median, p99, mean]).
 
     The hops are the three nodes' ``hops_ms`` merged (their names and order: ``graph.LOCKSTEP_HOPS``).
     """
     scn = load_scenario('line')
-    extra = [recorder_spec(run_dir / 'bag')] if recorder else []
+    extra = [recorder_spec(run_dir / 'bag', composable=not recorder_process)] if recorder else []
     res = run_experiment(scn, 'lockstep', duration, run_dir, in_process=in_process, extra=extra, collect=False,
                          layout=layout, cpu_latency_us=cpu_latency_us)
     stats = res.nodes.get('scara_plant') or {}
@@ -435,6 +441,7 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
                            for j in range(args.repeat)), key=lambda r: r[0])
             return runs[(len(runs) - 1) // 2]           # the median run (the lower one of an even count)
         kinds: dict[str, dict[str, Any]] = {'multi_process': {}, 'multi_process_recorder': {'recorder': True},
+                 'recorder_process': {'recorder': True, 'recorder_process': True},
                  'separate': {'layout': 'separate'}, 'separate_recorder': {'layout': 'separate', 'recorder': True},
                  'in_process': {'in_process': True}}
         rate: dict[str, float] = {}
@@ -450,7 +457,8 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
             return f'{rate[key]:7.0f} steps/s = {rate[key] / 1000:.2f}x real time (bare pattern {bare[key]:.0f}: ' \
                    f'{rate[key] / bare[key]:.2f}x)'
         labels = {'multi_process': 'composed (sim_hardware | controller)', 'multi_process_recorder':
-                  'composed + recorder (3 processes)', 'separate': 'separate (3 processes)',
+                  'composed + recorder in the controller', 'recorder_process': 'composed + recorder process',
+                  'separate': 'separate (3 processes)',
                   'separate_recorder': 'separate + recorder (4 processes)', 'in_process': 'in-process'}
         targets = {'multi_process_recorder': TARGET_LOCKSTEP_MULTI_RECORDER, 'in_process': TARGET_LOCKSTEP_IN}
         for key in kinds:

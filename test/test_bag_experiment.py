@@ -90,8 +90,10 @@ class Recorded:
     offline: RunResult
 
 
-@pytest.fixture(scope='module')
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
+@pytest.fixture(scope='module', params=['inside', 'process'])
+def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
+    """The recorder in the controller's process (``controller_recorder``, the default layout), or its own."""
+    inside = request.param == 'inside'
     run_dir = tmp_path_factory.mktemp('bag_experiment')
     bag = run_dir / 'bag'
     scn = load_scenario('line')
@@ -100,10 +102,13 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
         mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
-        res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[recorder_spec(bag)])
-    assert res.status == 0, (res.errors, (run_dir / 'recorder.log').read_text())
+        res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[recorder_spec(bag, composable=inside)])
+    log = run_dir / ('controller.log' if inside else 'recorder.log')
+    assert res.status == 0, (res.errors, log.read_text())
     # the default lockstep layout: plant and camera in one process (the recorder gets the marker through DDS)
-    assert res.children == {'recorder': 0, 'sim_hardware': 0, 'controller': 0}, res.children
+    assert res.children == ({'sim_hardware': 0, 'controller': 0} if inside else
+                            {'recorder': 0, 'sim_hardware': 0, 'controller': 0}), res.children
+    assert 'recorder' in log.read_text() and 'closed' in log.read_text()
     with BagReader(bag) as reader:    # one publisher per topic: nothing else ran on this domain
         crowded = {t: k for t, k in bag_tools.publishers_per_topic(reader, bag_tools.PACKAGE_TOPICS).items() if k != 1}
     assert not crowded, f'publishers per topic {crowded}: another process used ROS_DOMAIN_ID {domain}'

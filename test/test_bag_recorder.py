@@ -217,18 +217,26 @@ def _tmpfs_in_user_namespace() -> bool:
 
 
 @pytest.mark.skipif(not _tmpfs_in_user_namespace(), reason='needs unshare --user --mount (a tmpfs of its own)')
-def test_recorder_on_a_full_disk_exits_non_zero_naming_the_cause(tmp_path: Path, ros_domain: int,
+@pytest.mark.parametrize('executable', ['recorder', 'controller_recorder'])
+def test_recorder_on_a_full_disk_exits_non_zero_naming_the_cause(tmp_path: Path, ros_domain: int, executable: str,
                                                                   no_leftover_processes: None) -> None:
     """The bag's filesystem fills up while recording (a 256 KiB tmpfs in the recorder's own mount namespace,
     no root needed); on SIGINT the recorder cannot close the bag: exit status 1, one line naming the cause,
-    and recorder_failure() reads that cause back from the log."""
+    and recorder_failure() reads that cause back from the log. Likewise for a recorder in the controller's
+    process (``controller_recorder``; its controller waits for a plant that never comes)."""
     small = tmp_path / 'small'
     small.mkdir()
     bag_dir = small / 'bag'
     env = ros_env(ros_domain)
     env['PYTHONPATH'] = str(REPO)
-    recorder = (f'exec {sys.executable} -m dual_space_controller.bag.recorder_node --ros-args -p output:={bag_dir} '
-                f'-p "topics:=[/chatter]" -p max_chunk_duration:=0.05 -p compression:=none')
+    params = [f'output:={bag_dir}', '"topics:=[/chatter]"', 'max_chunk_duration:=0.05', 'compression:=none']
+    if executable == 'recorder':
+        recorder = (f'exec {sys.executable} -m dual_space_controller.bag.recorder_node --ros-args '
+                    + ' '.join(f'-p {p}' for p in params))
+    else:
+        recorder = (f'exec {sys.executable} -m dual_space_controller.ros.controller_recorder --ros-args '
+                    f'--params-file {REPO / "config" / "controller.yaml"} -p controller:mode:=lockstep '
+                    + ' '.join(f'-p recorder:{p}' for p in params))
     proc = subprocess.Popen(['unshare', '--user', '--map-root-user', '--mount', 'sh', '-c',
                              f'mount -t tmpfs -o size=256k tmpfs {small} && {recorder}'],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -86,6 +86,32 @@ def test_sim_hardware_refuses_realtime_and_a_bad_parameter_of_either_node(ros_do
                 p.wait()
 
 
+def test_controller_recorder_refuses_realtime_and_a_bad_parameter_of_either_node(ros_domain, no_leftover_processes,
+                                                                                tmp_path):
+    """``controller_recorder`` (the controller and a recorder in one process) checks both nodes' parameters, and
+    the recorder's bag comes out with the process."""
+    env = ros_env(ros_domain)
+    files = ['--params-file', str(CONFIG / 'controller.yaml')]
+    cases = [(['-p', 'mode:=realtime', '-p', f'recorder:output:={tmp_path / "a"}'], 'mode'),
+             (['-p', 'controller:mode:=lockstep', '-p', 'recorder:chunk_size:=-1'], 'chunk_size'),
+             (['-p', 'controller:mode:=lockstep', '-p', f'recorder:output:={tmp_path / "c"}',
+               '-p', 'controller:max_wall_time:=-2.0'], 'max_wall_time')]
+    procs = [(param, subprocess.Popen([sys.executable, '-m', 'dual_space_controller.ros.controller_recorder',
+                                       '--ros-args', *files, *more], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True))
+             for more, param in cases]
+    try:
+        for param, p in procs:
+            _out, err = p.communicate(timeout=NODE_TIMEOUT)
+            assert p.returncode == 1, (param, p.returncode, err[-2000:])
+            assert f"parameter '{param}'" in err and 'Traceback' not in err, (param, err[-2000:])
+    finally:
+        for _, p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 def test_the_composed_layout_gives_each_node_its_own_overrides(tmp_path):
     from dual_space_controller.tools.graph import node_specs
 
@@ -98,6 +124,13 @@ def test_the_composed_layout_gives_each_node_its_own_overrides(tmp_path):
     assert not any(a.startswith(('mode:=', 'duration:=')) for a in argv)
     with pytest.raises(ValueError, match='lockstep only'):
         node_specs([], 'realtime', 1.0, layout='composed')
+    # a recorder in the controller's process: each node's parameters prefixed with its name
+    specs = node_specs([CONFIG / 'controller.yaml'], 'lockstep', 2.5, 1, layout='composed', stats_dir=tmp_path,
+                       recorder={'output': str(tmp_path / 'bag'), 'topics': ['/joint_states', '/clock']})
+    argv = specs[0].argv
+    assert specs[0].name == 'controller' and argv[argv.index('-m') + 1].endswith('ros.controller_recorder')
+    assert f'recorder:output:={tmp_path / "bag"}' in argv and 'recorder:topics:=[/joint_states, /clock]' in argv
+    assert 'controller:mode:=lockstep' in argv and not any(a.startswith('mode:=') for a in argv)
     with pytest.raises(ValueError, match='layout must be one of'):
         node_specs([], 'lockstep', 1.0, layout='together')
 

@@ -76,7 +76,7 @@ from dual_space_controller.bag.tables import RECORDER_PARAMS
 from dual_space_controller.bag.writer import BagSummary, BagWriter
 from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.params import declare_params, validate_on_set
-from dual_space_controller.ros.polling import PolledSubscription
+from dual_space_controller.ros.polling import Input, PolledSubscription
 from dual_space_controller.ros.process import run_node, running, spin_once_guarded, spin_until_shutdown
 
 __all__ = ['RECORDER_PARAMS', 'Recorder', 'TopicCounters', 'default_output', 'main', 'qos_from_rclpy']
@@ -123,10 +123,15 @@ class Recorder(Node):
 
     _writer: BagWriter  # set in __init__ (which raises if it cannot be created)
 
-    def __init__(self, node_name: str = 'recorder', *, polled: bool = False, **node_kwargs: Any) -> None:
+    def __init__(self, node_name: str = 'recorder', *, polled: bool = False, trigger: str = '',
+                 **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
         self._polled = polled
-        self._inputs: list[tuple[str, PolledSubscription, TopicCounters]] = []
+        self._trigger = self.resolve_topic_name(trigger) if trigger else ''
+        self._polled_inputs: list[Input] = []     # every polled subscription, with the handler that holds its messages
+        #: what the loop of a process it rides along in (:func:`~dual_space_controller.ros.polling.run_loop`) takes:
+        #: every subscription, or, with a ``trigger`` topic, that one (its message takes and writes the others)
+        self.inputs: list[Input] = []
         self._last_log_time = 0
         self._lock = threading.Lock()
         self._subs: dict[str, Subscription] = {}
@@ -228,7 +233,12 @@ class Recorder(Node):
         sub: Any
         if self._polled:      # the executable: taken in batches by run() (ros/polling.py)
             sub = PolledSubscription(self, msg_class, topic, qos)
-            self._inputs.append((topic, sub, counters))
+            held = Input(sub, self._holder(topic, counters), wakes=False, deferred=True)
+            self._polled_inputs.append(held)
+            if not self._trigger:
+                self.inputs = [*self.inputs, held]
+            elif topic == self._trigger:
+                self.inputs = [Input(sub, self._on_trigger(held.handler), wakes=False, deferred=True)]
         else:
             sub = self.create_subscription(msg_class, topic, self._callback(topic, counters), qos, raw=True)
             # Ask for the MessageInfo with a callback that also accepts one argument (see the module docstring).
@@ -274,6 +284,46 @@ class Recorder(Node):
             self._write(topic, msg, log_time or time.time_ns(), publish_time, sequence, counters)
 
         return on_message
+
+    # -- riding along with another node's loop (ros/polling.run_loop) --------------------------------------
+    def _holder(self, topic: str, counters: TopicCounters) -> Any:
+        held = self._held
+
+        def on_message(raw: bytes, info: dict[str, Any]) -> None:
+            counters.received += 1
+            held.append(((info.get('received_timestamp') or time.time_ns()), topic, raw,
+                         info.get('source_timestamp') or 0,
+                         (info.get('publication_sequence_number') or 0) & _UINT32, counters))
+        return on_message
+
+    def _on_trigger(self, hold: Any) -> Any:
+        def on_trigger(raw: bytes, info: dict[str, Any]) -> None:
+            hold(raw, info)
+            for i in self._polled_inputs:
+                if i.handler is not hold:
+                    for m in i.sub.take_all():
+                        i.handler(*m)
+        return on_trigger
+
+    def after_inputs(self) -> None:
+        """After the loop took the inputs: write what it took, in receive-time order."""
+        if self._held:
+            self._write_held(len(self._held))
+
+    def next_deadline(self) -> None:
+        """No deadlines: the recorder takes what the loop's owner wakes for."""
+        return None
+
+    def finished(self) -> bool:
+        """Never: it records until the process ends."""
+        return False
+
+    def _write_held(self, cut: int) -> None:
+        batch = self._held
+        batch.sort(key=lambda m: m[0])
+        for log_time, topic, raw, publish_time, sequence, counters in batch[:cut]:
+            self._write(topic, raw, log_time, publish_time, sequence, counters)
+        del batch[:cut]
 
     # -- closing -----------------------------------------------------------------------------------------
     def close(self) -> BagSummary:
@@ -334,17 +384,12 @@ class Recorder(Node):
         """
         start = time.time_ns()
         batch = self._held
-        for topic, sub, counters in self._inputs:
-            for raw, info in sub.take_all():
-                counters.received += 1
-                batch.append(((info.get('received_timestamp') or time.time_ns()), topic, raw,
-                              info.get('source_timestamp') or 0,
-                              (info.get('publication_sequence_number') or 0) & _UINT32, counters))
+        for i in self._polled_inputs:
+            for raw, info in i.sub.take_all():
+                i.handler(raw, info)
         batch.sort(key=lambda m: m[0])
         cut = len(batch) if final else next((i for i, m in enumerate(batch) if m[0] > start), len(batch))
-        for log_time, topic, raw, publish_time, sequence, counters in batch[:cut]:
-            self._write(topic, raw, log_time, publish_time, sequence, counters)
-        self._held = batch[cut:]
+        self._write_held(cut)
         return cut
 
     def _run_batches(self, executor: Executor) -> None:
@@ -379,6 +424,14 @@ class Recorder(Node):
                 spin_until_shutdown(executor)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        return self.end_of_run()
+
+    def end_of_run(self) -> int:
+        """Close the bag; 0, or 1 after one line on stderr (``recorder: error: ...``) as :meth:`run` says.
+
+        :func:`~dual_space_controller.ros.process.run_node` calls it for a recorder that rides along with another
+        node of its process (``controller_recorder``).
+        """
         errors: list[str] = []
         try:
             self.close()

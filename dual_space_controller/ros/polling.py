@@ -54,11 +54,17 @@ class PolledSubscription:
 
     def take(self) -> tuple[bytes, dict[str, Any]] | None:
         """The oldest message not taken yet (serialized) and its MessageInfo, or None."""
+        if self.local is not None:           # served by a LocalBus: the middleware's copies are never taken
+            return self.local.popleft() if self.local else None
         got = self.handle.take_message(self.msg_type, True)
         return None if got is None else (got[0], got[1])
 
     def take_all(self) -> list[tuple[bytes, dict[str, Any]]]:
         """Every message waiting, oldest first."""
+        if self.local is not None:
+            out_local = list(self.local)
+            self.local.clear()
+            return out_local
         out: list[tuple[bytes, dict[str, Any]]] = []
         while True:
             got = self.handle.take_message(self.msg_type, True)
@@ -289,11 +295,12 @@ class WallLimit:
 def run_node_loop(executor: Any, node: Any, prog: str) -> int:
     """Drive one loop node until it is finished; the exit status (1 for a start-up failure).
 
-    Afterwards its realtime set-up (``node.rt``) is undone and a start-up failure (``node.failure``) is logged
-    and printed on stderr as ``PROG: error: ...``.
+    The other loop nodes of ``executor`` ride along (``controller_recorder``: the recorder). Afterwards the node's
+    realtime set-up (``node.rt``) is undone and a start-up failure (``node.failure``) is logged and printed on
+    stderr as ``PROG: error: ...``.
     """
     try:
-        run_loop(executor, [node])
+        run_loop(executor, [node, *(n for n in loop_nodes(executor) if n is not node)])
     finally:
         node.rt.stop()
     if node.failure is not None:

@@ -312,9 +312,11 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         STOP.clear()          # a process that runs more nodes after this one (tests, in-process runs)
         if profile is not None:
             profile()
-        for n in nodes:
-            closer = getattr(n, 'close', None)
-            if callable(closer):
+        for n in nodes:     # a companion's end_of_run() (a recorder's: its bag) may fail the process
+            end, closer = getattr(n, 'end_of_run', None), getattr(n, 'close', None)
+            if n is not node and callable(end):
+                status = int(end()) or status
+            elif callable(closer):
                 closer()
         if executor is not None:
             executor.shutdown()

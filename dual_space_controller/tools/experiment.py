@@ -2,8 +2,8 @@
 """``experiment``: run a scenario on the ROS 2 graph (plant, camera, controller) and report like ``simulate``.
 
     experiment --scenario line|ellipse|FILE.yaml --mode lockstep|realtime [--duration S] [--params-file FILE ...]
-               [--out DIR] [--in-process] [--layout composed|separate] [--priority N] [--cpu-latency US]
-               [--no-plots] [--no-report] [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
+               [--out DIR] [--in-process] [--layout composed|separate] [--recorder-process] [--priority N]
+               [--cpu-latency US] [--no-plots] [--no-report] [--hosts local|netns] [--netem SPEC] [--dds-heartbeat S]
 
 The parameter files are the scenario's (:func:`~dual_space_controller.tools.scenario.scenario_files`), validated
 first with :func:`~dual_space_controller.tools.scenario.load_scenario` (a bad file: the reason on stderr, exit 1).
@@ -11,7 +11,9 @@ The nodes then run as processes (``python -m sim_plant.plant_node --ros-args --p
 -p duration:=...``, likewise ``sim_plant.camera_node`` and ``dual_space_controller.ros.controller_node``), each
 with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the runner's ``ROS_DOMAIN_ID``, output in
 ``DIR/<process>.log``. ``--layout composed`` (the default in lockstep): plant and camera as one process,
-``sim_plant.sim_hardware`` (two process boundaries a step instead of three). ``--in-process``: the three nodes
+``sim_plant.sim_hardware`` (two process boundaries a step instead of three), and the recorder rides in the
+controller's process (``dual_space_controller.ros.controller_recorder``; ``--recorder-process``: a process of its
+own, as always in the separate layout and in realtime). ``--in-process``: the three nodes
 on one loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the
 node processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
 scheduling; refused without the privilege: a warning). While they run, the CPUs are asked to wake within
@@ -55,7 +57,7 @@ import numpy as np
 from dual_space_controller.core.errors import DscError
 from dual_space_controller.ros.realtime import CpuLatency
 from dual_space_controller.ros.realtime import pinned as realtime_pinned
-from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS, bag_to_run, recording_completeness, write_run_meta
+from dual_space_controller.tools.bag_tools import bag_to_run, recording_completeness, write_run_meta
 from dual_space_controller.tools.collector import (
     drain,
     make_collector,
@@ -74,6 +76,7 @@ from dual_space_controller.tools.graph import (
     cpu_layout,
     node_params,
     node_specs,
+    recorder_spec,
     ros_args,
     time_limit,
 )
@@ -105,21 +108,6 @@ from dual_space_controller.tools.recording import Recording
 from dual_space_controller.tools.report import write_report
 from dual_space_controller.tools.run_table import scenario_table
 from dual_space_controller.tools.scenario import Scenario, load_scenario
-
-
-def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PACKAGE_TOPICS,
-                  discovery_period: float = 0.05, max_chunk_duration: float = 0.5,
-                  name: str = 'recorder') -> ChildSpec:
-    """The ``recorder`` process of a run (a bag of ``topics``): a child for ``run_experiment(extra=...)``.
-
-    ``subscribes=True``: the nodes count it in ``wait_for_subscribers``, so it receives the first messages.
-    ``discovery_period`` (s) is short so the recorder subscribes to every topic as soon as it has a publisher.
-    """
-    argv = [sys.executable, '-m', 'dual_space_controller.bag.recorder_node', '--ros-args', '-p',
-            f'output:={Path(bag_dir)}', '-p', f'topics:=[{",".join(topics)}]', '-p',
-            f'discovery_period:={float(discovery_period)!r}', '-p', f'max_chunk_duration:={max_chunk_duration!r}']
-    return ChildSpec(name, argv, subscribes=True, node=f'/{name}')
-
 
 # ---------------------------------------------------------------------------------------------------------
 # The run
@@ -192,16 +180,18 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     else:
         loop_cpus, other_cpus = cpu_layout() if realtime else ([], [])
         subscribers = [s for s in extra if s.subscribes]
+        # the composed layout: a recorder in the controller's process (not across --hosts: it has a host of its own)
+        inside = next((s for s in extra if s.recorder is not None), None) if layout == 'composed' and not hosts \
+            else None
         for s in subscribers:
             if realtime:
                 s.nice = RECORDER_NICE if s.nice is None else s.nice
                 s.cpus = s.cpus or other_cpus
-        specs = [*extra, *node_specs(list(scn.files), mode, duration, len(subscribers),
-                                     None if collect else (), priority if realtime else 0,
-                                     layout=layout,
-                                     wait_for_nodes=[s.node for s in subscribers if s.node], loop_cpus=loop_cpus,
-                                     other_cpus=other_cpus,
-                                     stats_dir=run_dir, max_wall_time=limit + 2 * STOP_TIMEOUT)]
+        specs = [*(s for s in extra if s is not inside),
+                 *node_specs(list(scn.files), mode, duration, len(subscribers), None if collect else (),
+                             priority if realtime else 0, layout=layout, recorder=inside.recorder if inside else None,
+                             wait_for_nodes=[s.node for s in subscribers if s.node], loop_cpus=loop_cpus,
+                             other_cpus=other_cpus, stats_dir=run_dir, max_wall_time=limit + 2 * STOP_TIMEOUT)]
         children: list[Child] = []
         ctx: Any = None
         executor: Any = None
@@ -384,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
                          'bags/<scenario>-<mode>-<timestamp>); the report is computed from the bag')
     ap.add_argument('--no-record', action='store_true',
                     help='do not record (the report then comes from the in-process collector)')
+    ap.add_argument('--recorder-process', action='store_true', help='layout composed: the recorder as a process '
+                    "of its own (default: in the controller's, controller_recorder)")
     ap.add_argument('--hosts', choices=('local', 'netns'), default='local',
                     help='netns: the robot side (plant, camera), the controller and the recorder/collector each in '
                          'a network namespace of the run, DDS over veth links on a private subnet (needs root)')
@@ -460,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f'experiment: error: bag directory {bag} exists and is not empty', file=sys.stderr)
             return 1
         bag.parent.mkdir(parents=True, exist_ok=True)
-        extra.append(recorder_spec(bag))
+        extra.append(recorder_spec(bag, composable=not args.recorder_process))
     with Interruption() as interruption:
         try:
             with (NetnsHosts(relay=bool(args.netem), heartbeat=args.dds_heartbeat) if args.hosts == 'netns'

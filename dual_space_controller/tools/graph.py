@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from dual_space_controller.tools.bag_tools import PACKAGE_TOPICS
 from dual_space_controller.tools.harness import ChildSpec
 
 #: Realtime mode: SCHED_FIFO priority of the node processes (0: normal scheduling).
@@ -42,6 +43,8 @@ PLANT_MODULE = 'sim_plant.plant_node'
 CAMERA_MODULE = 'sim_plant.camera_node'
 CONTROLLER_MODULE = 'dual_space_controller.ros.controller_node'
 SIM_HARDWARE_MODULE = 'sim_plant.sim_hardware'
+CONTROLLER_RECORDER_MODULE = 'dual_space_controller.ros.controller_recorder'
+RECORDER_MODULE = 'dual_space_controller.bag.recorder_node'
 #: How the nodes of a multi-process run are spread over processes (:func:`node_specs`).
 LAYOUTS = ('separate', 'composed')
 
@@ -151,12 +154,14 @@ def node_params(mode: str, duration: float, extra: int = 0, collect: Sequence[st
 
 def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0,
                collect: Sequence[str] | None = None, priority: int = 0, executor: str = 'events',
-               layout: str = 'separate', **kwargs: Any) -> list[ChildSpec]:
+               layout: str = 'separate', recorder: Mapping[str, Any] | None = None,
+               **kwargs: Any) -> list[ChildSpec]:
     """The node processes of a run (the plant's last in the list: it starts the loop); see :func:`node_params`.
 
     ``layout``: ``separate``, the three nodes as three processes; ``composed`` (lockstep only), the plant and the
     camera as one process (:mod:`sim_plant.sim_hardware`, each node's overrides as ``-p node:name:=value``)
-    and the controller.
+    and the controller, with ``recorder`` (a recorder's parameters, :attr:`ChildSpec.recorder`) in its process
+    (:mod:`~dual_space_controller.ros.controller_recorder`; the process is still named ``controller``).
     """
     if layout not in LAYOUTS:
         raise ValueError(f'layout must be one of {", ".join(LAYOUTS)}, not {layout!r}')
@@ -165,6 +170,10 @@ def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0
     p = node_params(mode, duration, extra, collect, priority, executor, **kwargs)
     py = [sys.executable, '-m']
     controller = ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])])
+    if layout == 'composed' and recorder is not None:
+        controller = ChildSpec('controller', [*py, CONTROLLER_RECORDER_MODULE, *ros_args(files, {}),
+                                              *param_args(p['controller'], node='controller'),
+                                              *param_args(recorder, node='recorder')])
     if layout == 'composed':
         return [controller, ChildSpec('sim_hardware', [
             *py, SIM_HARDWARE_MODULE, *ros_args(files, {}), *param_args(p['psd_camera'], node='psd_camera'),
@@ -172,6 +181,23 @@ def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0
     return [controller,
             ChildSpec('psd_camera', [*py, CAMERA_MODULE, *ros_args(files, p['psd_camera'])]),
             ChildSpec('scara_plant', [*py, PLANT_MODULE, *ros_args(files, p['scara_plant'])])]
+
+
+def recorder_spec(bag_dir: str | os.PathLike[str], *, topics: Sequence[str] = PACKAGE_TOPICS,
+                  discovery_period: float = 0.05, max_chunk_duration: float = 0.5,
+                  name: str = 'recorder', composable: bool = True) -> ChildSpec:
+    """The ``recorder`` process of a run (a bag of ``topics``): a child for ``run_experiment(extra=...)``.
+
+    ``subscribes=True``: the nodes count it in ``wait_for_subscribers``, so it receives the first messages.
+    ``discovery_period`` (s) is short so the recorder subscribes to every topic as soon as it has a publisher.
+    ``composable``: the composed layout runs it in the controller's process (``controller_recorder``), not as a
+    process of its own.
+    """
+    params = {'output': str(Path(bag_dir)), 'topics': list(topics), 'discovery_period': float(discovery_period),
+              'max_chunk_duration': float(max_chunk_duration)}
+    argv = [sys.executable, '-m', RECORDER_MODULE, '--ros-args', *param_args(params)]
+    return ChildSpec(name, argv, subscribes=True, node=f'/{name}',
+                     recorder=params if composable and name == 'recorder' else None)
 
 
 #: The hops of one lockstep step, in the order a step passes them: the names in the nodes' stats files (``hops_ms``,

@@ -33,7 +33,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import IO
+from typing import IO, Any
 
 from dual_space_controller.ros.cpu_guard import demote
 from dual_space_controller.tools.dds_profile import default_profile_file
@@ -56,6 +56,8 @@ class ChildSpec:
     node: str = ''              #: its fully qualified ROS node name, when it subscribes (e.g. /recorder)
     nice: int | None = None     #: nice value set right after the start (before the child makes its threads)
     cpus: Sequence[int] = ()    #: CPU affinity set likewise (empty: no change)
+    #: a recorder's parameters: the composed layout runs it in the controller's process instead (graph.node_specs)
+    recorder: Mapping[str, Any] | None = None
 
 
 @dataclass
