@@ -245,6 +245,117 @@ def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_pro
         _interrupt(procs)
     return float(out.split()[0])
 
+_BARE_REALTIME = r"""
+import os, sys, time
+import rclpy
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+from dual_space_controller.ros.realtime import die_with_parent, set_affinity, set_fifo
+role, n, prio = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+cpus = [int(c) for c in sys.argv[4].split(',') if c]
+if not die_with_parent(int(sys.argv[5])):
+    raise SystemExit(1)
+set_affinity(cpus)
+if role == 'recorder':
+    try:
+        os.nice(-10)
+    except PermissionError:
+        pass
+elif prio:
+    set_fifo(prio)
+rclpy.init()
+q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+ex = EventsExecutor()
+nd = Node('bench_rt_' + role); ex.add_node(nd)
+def msg(k, size):
+    return Float64MultiArray(data=[float(k)] * size)
+end = time.monotonic() + n / 1000 + 90            # every role ends, whatever happens
+if role == 'camera':
+    image = nd.create_publisher(Float64MultiArray, 'rt_image', q)
+    nd.create_subscription(Float64MultiArray, 'rt_marker', lambda m: image.publish(msg(m.data[0], 2)), q)
+elif role == 'controller':
+    cmd = nd.create_publisher(Float64MultiArray, 'rt_command', q)
+    diag = nd.create_publisher(Float64MultiArray, 'rt_diag', q)
+    def on_state(m):
+        cmd.publish(msg(m.data[0], 2))               # the command first, then a controller_state-sized message
+        diag.publish(msg(m.data[0], 60))
+    nd.create_subscription(Float64MultiArray, 'rt_image', lambda m: None, q)
+    nd.create_subscription(Float64MultiArray, 'rt_state', on_state, q)
+elif role == 'recorder':
+    for t in ('rt_state', 'rt_marker', 'rt_image', 'rt_command', 'rt_diag'):
+        nd.create_subscription(Float64MultiArray, t, lambda m: None, q, raw=True)
+if role != 'plant':
+    while rclpy.ok() and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.1)
+    raise SystemExit(0)
+readers = int(sys.argv[6])
+state = nd.create_publisher(Float64MultiArray, 'rt_state', q)
+marker = nd.create_publisher(Float64MultiArray, 'rt_marker', q)
+answered, sent, latency = [-1], {}, []
+def on_command(m):
+    k = int(m.data[0])
+    answered[0] = max(answered[0], k)
+    if k in sent:
+        latency.append(time.monotonic_ns() - sent.pop(k))
+nd.create_subscription(Float64MultiArray, 'rt_command', on_command, q)
+while time.monotonic() < end - n / 1000 and (state.get_subscription_count() < readers
+                                              or marker.get_subscription_count() < readers):
+    ex.spin_once(timeout_sec=0.05)
+t0 = time.monotonic_ns() + 200_000_000
+missing = late = 0
+for k in range(n):
+    deadline = t0 + k * 1_000_000
+    while (rem := deadline - 100_000 - time.monotonic_ns()) > 0:   # as run_loop: messages until the margin,
+        ex.spin_once(timeout_sec=rem * 1e-9)
+    if (rem := deadline - time.monotonic_ns()) > 0:                 # then a sleep to the deadline itself
+        time.sleep(rem * 1e-9)
+    late += time.monotonic_ns() - deadline > 500_000
+    for _ in range(3):                          # what arrived at the deadline itself (one command a period)
+        ex.spin_once(timeout_sec=0)
+    if k > 0 and answered[0] < k - 1:
+        missing += 1
+    sent[k] = time.monotonic_ns()
+    marker.publish(msg(k, 3)); state.publish(msg(k, 6))
+latency.sort()
+print(missing / (n - 1), late / n, latency[len(latency) // 2] * 1e-6, latency[int(0.99 * (len(latency) - 1))] * 1e-6,
+      flush=True)
+rclpy.try_shutdown()
+"""
+
+
+def bare_realtime(n: int, priority: int, env: dict[str, str]) -> dict[str, Any]:
+    """The realtime graph's pattern without its work: the anchor of the realtime figures, same run.
+
+    Four processes as ``experiment --mode realtime`` lays them out (the plant alone on the loop's CPU at SCHED_FIFO
+    ``priority + 2``; controller ``+ 1``, camera ``+ 0`` and a recorder at nice -10 on the others): the plant sleeps
+    to 1 kHz deadlines (taking what arrives meanwhile, EventsExecutor) and publishes a state and a marker; the
+    camera answers the marker with an image; the controller answers the state with a command and a
+    controller_state-sized message; the recorder subscribes to all five. Small Float64MultiArrays, no maths. The
+    plant counts, as ours does, the deadlines at which the previous state had no command yet, and the periods begun
+    > 0.5 ms late; and the state-to-command latency.
+    """
+    loop_cpus, other_cpus = cpu_layout()
+    prios = {'plant': priority + PRIORITY_OFFSET['scara_plant'] if priority else 0,
+             'controller': priority + PRIORITY_OFFSET['controller'] if priority else 0,
+             'camera': priority + PRIORITY_OFFSET['psd_camera'] if priority else 0, 'recorder': 0}
+
+    def argv(role: str) -> list[str]:
+        return [sys.executable, '-c', _BARE_REALTIME, role, str(n), str(prios[role]),
+                ','.join(map(str, loop_cpus if role == 'plant' else other_cpus)), str(os.getpid()), '2']
+    procs = [subprocess.Popen(argv(r), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for r in ('recorder', 'camera', 'controller')]
+    try:
+        out = subprocess.run(argv('plant'), env=env, capture_output=True, text=True, timeout=n / 1000 + 120,
+                             check=True).stdout.split()
+    finally:
+        _interrupt(procs)
+    missing, missed, median, p99 = (float(x) for x in out[:4])
+    return {'priority': priority, 'missing_command_share': missing, 'missed_share': missed,
+            'latency_median_ms': median, 'latency_p99_ms': p99}
+
+
 _TIMER = r'''
 import sys, time
 from dual_space_controller.ros.realtime import set_affinity, set_fifo, sleep_until
@@ -405,6 +516,12 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
               f"{tw['cpus']}{', refused: ' + tw['refused'] if tw['refused'] else ''}): wakes late by median "
               f"{_ms(tw['median_ms'])}, p99 {_ms(tw['p99_ms'])}, p99.9 {_ms(tw['p999_ms'])}, max {_ms(tw['max_ms'])}; "
               f"> 0.5 ms late in {_pct(tw['over_0_5ms_share'])} of the periods, > 1 ms in {_pct(tw['over_1ms_share'])}")
+        br = bare_realtime(args.realtime_periods, REALTIME_PRIORITY, env)
+        out['bare_realtime'] = br
+        print(f"bare realtime pattern (plant, camera, controller, recorder as experiment lays them out, no work; "
+              f"SCHED_FIFO {br['priority']}): latency median {_ms(br['latency_median_ms'])}, p99 "
+              f"{_ms(br['latency_p99_ms'])}; missed periods {_pct(br['missed_share'])}, commands missing at a "
+              f"deadline {_pct(br['missing_command_share'])}")
     if not args.skip_realtime:
         configs = [(p, True, 0) for p in args.priorities]
         if not args.no_extra_runs:
