@@ -38,7 +38,11 @@ that line back for a runner. ``main()`` is :func:`~dual_space_controller.ros.pro
 the executor comes from :func:`~dual_space_controller.ros.process.make_executor` (parameter ``executor``,
 EventsExecutor by default, driven by ``spin_once(timeout)``), and :meth:`Recorder.run` spins until shutdown,
 then closes the bag. :class:`Recorder` can also be embedded in another process: add it to an executor, and
-call :meth:`Recorder.close` (or ``destroy_node``) at the end.
+call :meth:`Recorder.close` (or ``destroy_node``) at the end; or, with ``polled=True``, let it ride along with the
+loop of that process's node (:func:`~dual_space_controller.ros.polling.run_loop`: its subscriptions are ``inputs``
+that never wake the loop; with ``trigger``, only a message of that topic takes and writes the others, so the
+recorder works when the loop's owner has just published it), and call :meth:`Recorder.end_of_run` at the end
+(``controller_recorder`` does both).
 
 What a SIGKILL loses: the writer's open chunk (at most ``max_chunk_duration`` s of messages, see
 :mod:`~dual_space_controller.bag.writer`), plus what the middleware had received but the executor not yet

@@ -3,7 +3,7 @@
     scripts/dev.sh experiment [--out DIR] [--duration S] [--bags DIR] [--hosts netns]
 
 For the line and the ellipse scenario: ``experiment --mode lockstep`` (the controller and the simulated
-hardware, plant and camera, as two processes beside the recorder, every topic recorded to
+hardware, plant and camera, as two processes, the recorder in the controller's, every topic recorded to
 ``BAGS/<scenario>-lockstep-<timestamp>/``, the report computed from the bag) into ``DIR/<scenario>-lockstep``,
 then ``simulate`` (the offline loop) into ``DIR/<scenario>``; writes ``DIR/summary.md`` with both runs' figures
 and the largest difference between the lockstep ROS run and the offline run over every time-series column (0.0:
