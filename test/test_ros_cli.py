@@ -62,6 +62,24 @@ def test_bad_parameter_file_makes_each_node_exit_non_zero_naming_the_parameter(r
                 p.wait()
 
 
+def _each_exits_naming_its_parameter(module: str, files: list[str], cases: list[tuple[list[str], str]],
+                                     env: dict[str, str]) -> None:
+    """Start ``python -m module --ros-args files more`` for each case (at once); each exits 1 naming its parameter."""
+    procs = [(param, subprocess.Popen([sys.executable, '-m', module, '--ros-args', *files, *more], cwd=REPO, env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+             for more, param in cases]
+    try:
+        for param, p in procs:
+            _out, err = p.communicate(timeout=NODE_TIMEOUT)
+            assert p.returncode == 1, (param, p.returncode, err[-2000:])
+            assert f"parameter '{param}'" in err and 'Traceback' not in err, (param, err[-2000:])
+    finally:
+        for _, p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 def test_sim_hardware_refuses_realtime_and_a_bad_parameter_of_either_node(ros_domain, no_leftover_processes,
                                                                          tmp_path):
     """``sim_hardware`` (plant and camera in one process) checks each node's parameters as its own executable does."""
@@ -71,45 +89,19 @@ def test_sim_hardware_refuses_realtime_and_a_bad_parameter_of_either_node(ros_do
              (['--params-file', str(_write(tmp_path, 'cam.yaml', 'psd_camera', 'frame_rate: -5.0')),
                '-p', 'mode:=lockstep'], 'frame_rate'),
              (['-p', 'mode:=lockstep', '-p', 'scara_plant:control_period:=-0.001'], 'control_period')]
-    procs = [(param, subprocess.Popen([sys.executable, '-m', 'sim_plant.sim_hardware', '--ros-args', *files, *more],
-                                      cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-             for more, param in cases]
-    try:
-        for param, p in procs:
-            _out, err = p.communicate(timeout=NODE_TIMEOUT)
-            assert p.returncode == 1, (param, p.returncode, err[-2000:])
-            assert f"parameter '{param}'" in err and 'Traceback' not in err, (param, err[-2000:])
-    finally:
-        for _, p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    _each_exits_naming_its_parameter('sim_plant.sim_hardware', files, cases, env)
 
 
 def test_controller_recorder_refuses_realtime_and_a_bad_parameter_of_either_node(ros_domain, no_leftover_processes,
                                                                                 tmp_path):
-    """``controller_recorder`` (the controller and a recorder in one process) checks both nodes' parameters, and
-    the recorder's bag comes out with the process."""
+    """``controller_recorder`` (the controller and a recorder in one process) checks both nodes' parameters."""
     env = ros_env(ros_domain)
     files = ['--params-file', str(CONFIG / 'controller.yaml')]
     cases = [(['-p', 'mode:=realtime', '-p', f'recorder:output:={tmp_path / "a"}'], 'mode'),
              (['-p', 'controller:mode:=lockstep', '-p', 'recorder:chunk_size:=-1'], 'chunk_size'),
              (['-p', 'controller:mode:=lockstep', '-p', f'recorder:output:={tmp_path / "c"}',
                '-p', 'controller:max_wall_time:=-2.0'], 'max_wall_time')]
-    procs = [(param, subprocess.Popen([sys.executable, '-m', 'dual_space_controller.ros.controller_recorder',
-                                       '--ros-args', *files, *more], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.PIPE, text=True))
-             for more, param in cases]
-    try:
-        for param, p in procs:
-            _out, err = p.communicate(timeout=NODE_TIMEOUT)
-            assert p.returncode == 1, (param, p.returncode, err[-2000:])
-            assert f"parameter '{param}'" in err and 'Traceback' not in err, (param, err[-2000:])
-    finally:
-        for _, p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    _each_exits_naming_its_parameter('dual_space_controller.ros.controller_recorder', files, cases, env)
 
 
 def test_the_composed_layout_gives_each_node_its_own_overrides(tmp_path):
