@@ -16,7 +16,9 @@ Modes (parameter ``mode``)
     is never lost.
     ``realtime``: frames are captured on a timer at ``frame_rate`` from the latest marker position (none yet:
     no frame), with the camera's seeded noise, and each frame is published individually when
-    ``capture_time + latency`` is reached (a second timer at the frame rate, offset by the latency).
+    ``capture_time + latency`` is reached (a second timer at the frame rate, offset by the latency). Capturing
+    starts once the image topic has its subscribers, as in lockstep (a recorder that matched 20 ms after the
+    first frames lacked them: its bag was incomplete).
 
 Faults
     A marker message with a NaN or inf coordinate, or (lockstep) a stamp before the previous one, is rejected
@@ -126,6 +128,8 @@ class CameraNode(Node):
             self._queue: deque[Frame] = deque()      # captured, waiting for capture_time + latency
             self.marker_sub = PolledSubscription(self, PointStamped, TOPIC_MARKER, INPUT_QOS)
             self.inputs = [Input(self.marker_sub, self._on_marker_rt, wakes=False)]
+            self._capturing = False                  # until the image topic has its subscribers (_image_matched)
+            self._gate = self.create_timer(0.02, self._check_ready, clock=steady_clock())
             self._enter_realtime()
 
     # -- process --------------------------------------------------------------------------------------------
@@ -274,13 +278,23 @@ class CameraNode(Node):
         return level, text, values
 
     # -- lockstep -------------------------------------------------------------------------------------------
+    def _image_matched(self) -> bool:
+        v = self.values
+        return (self.image_pub.get_subscription_count() >= int(v['wait_for_subscribers'])
+                and not missing_subscribers(self, TOPIC_IMAGE_POINTS,
+                                            [str(v['peers.controller']), *(str(x) for x in v['wait_for_nodes'])]))
+
     def _check_ready(self) -> None:
+        """The start gate (a timer until it opens): the image topic's subscribers are there."""
+        if not self.lockstep:                 # realtime: capture from now on
+            if not self._capturing and self._image_matched():
+                self._capturing = True
+                self._gate.cancel()
+                self.get_logger().info('realtime: image topic matched, capturing frames')
+            return
         if self.marker_sub is not None or self._check_alone():
             return
-        v = self.values
-        if (self.image_pub.get_subscription_count() >= int(v['wait_for_subscribers'])
-                and not missing_subscribers(self, TOPIC_IMAGE_POINTS,
-                                            [str(v['peers.controller']), *(str(x) for x in v['wait_for_nodes'])])):
+        if self._image_matched():
             self.marker_sub = PolledSubscription(self, PointStamped, TOPIC_MARKER, LOOP_QOS)
             self.inputs = [Input(self.marker_sub, self._on_marker_lockstep, wakes=True)]
             self._gate.cancel()
@@ -341,7 +355,7 @@ class CameraNode(Node):
     def _capture(self, t: float) -> None:
         """Realtime: a frame at camera time ``t`` (s) from the latest marker position."""
         self._apply_pending_parameters()
-        if self._r is None:
+        if self._r is None or not self._capturing:
             return
         cam = self.camera
         n0 = cam.frames_captured

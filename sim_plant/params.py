@@ -129,8 +129,8 @@ CAMERA_NODE_PARAMS = [
     peer_spec('controller', '/controller', 'subscribes to the image points'),
     wait_for_nodes_spec('the image topic'),
     stats_file_spec(),
-    ParamSpec('wait_for_subscribers', 'integer', 1, 'lockstep: matched subscriptions the image topic must have '
-              'before the camera takes marker messages', min=0, read_only=True),
+    ParamSpec('wait_for_subscribers', 'integer', 1, 'matched subscriptions the image topic must have before the '
+              'camera takes marker messages (lockstep) or captures frames (realtime)', min=0, read_only=True),
     ParamSpec('fault.dropout_start', 'double', 0.0, 'fault injection: start of a camera dropout (camera time)',
               's', min=0.0),
     ParamSpec('fault.dropout_duration', 'double', 0.0, 'fault injection: length of the dropout (lockstep: '

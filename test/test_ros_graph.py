@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from conftest import no_peers
+from conftest import no_peers, wait_until
 from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
@@ -35,6 +35,7 @@ from dual_space_controller.ros.topics import (
     TOPIC_CONTROLLER_STATE,
     TOPIC_IMAGE_POINTS,
     TOPIC_JOINT_STATES,
+    TOPIC_MARKER,
 )
 from dual_space_controller.tools.experiment import run_experiment
 from dual_space_controller.tools.graph import LOCKSTEP_HOPS, lockstep_path
@@ -305,3 +306,63 @@ def test_plant_and_camera_parameters_are_validated_at_run_time(ros_domain, no_le
         for n in nodes:
             n.destroy_node()
         try_shutdown(context=ctx)
+
+
+#: Where the line scenario's marker ends (its last row, m): in the camera's view.
+MARKER_IN_VIEW = (0.400038639922, 0.170691825917, 0.0)
+
+
+def test_a_realtime_camera_captures_only_once_its_image_topic_has_its_subscribers(ros_domain, no_leftover_processes):
+    """Realtime: the camera captures (and publishes) frames only once the image topic has ``wait_for_subscribers``
+    matched subscriptions, as in lockstep; a recorder that matched after the first frames lacked them (its bag was
+    incomplete by 20 images). Here: markers flow, nobody subscribes to the images (nothing published), then a
+    subscriber in another context comes: it gets every frame from the camera's first (sequence number 1) on."""
+    from geometry_msgs.msg import PointStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from sim_plant.camera_node import CameraNode
+
+    files = scenario_files('line')
+    ctx, other = Context(), Context()
+    rclpy.init(args=['test', '--ros-args', *[a for f in files for a in ('--params-file', str(f))]], context=ctx)
+    rclpy.init(context=other)
+    nodes: list[Node] = []
+    sub = None
+    try:
+        camera = CameraNode(context=ctx, parameter_overrides=[
+            *no_peers('psd_camera'), Parameter('mode', value='realtime'), Parameter('wait_for_subscribers', value=1)])
+        talker, listener = Node('marker_talker', context=ctx), Node('image_listener', context=other)
+        nodes = [camera, talker, listener]
+        marker = talker.create_publisher(PointStamped, TOPIC_MARKER, 10)
+        msg = PointStamped()
+        msg.header.frame_id = 'base_link'
+        msg.point.x, msg.point.y, msg.point.z = MARKER_IN_VIEW
+        talker.create_timer(0.005, lambda: marker.publish(msg))
+        executor = make_executor('events', context=ctx)
+        for n in (camera, talker):
+            executor.add_node(n)
+
+        def run(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            polling.run_loop(executor, [camera], idle=lambda: time.monotonic() > end)
+
+        run(0.5)
+        assert camera.counts['markers_received'] > 0 and camera.frames_published == 0
+        sub = polling.PolledSubscription(listener, PoseArray, TOPIC_IMAGE_POINTS,
+                                         QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+        assert wait_until(lambda: camera.image_pub.get_subscription_count() == 1)
+        run(0.5)
+        published = camera.frames_published
+        assert published > 100, published
+        seqs: list[tuple[bytes, dict]] = []
+        assert wait_until(lambda: (seqs.extend(sub.take_all()), len(seqs))[1] >= published)
+        numbers = [int(info['publication_sequence_number']) for _, info in seqs]
+        assert numbers == list(range(1, published + 1))
+        executor.shutdown()
+    finally:
+        if sub is not None:
+            sub.destroy()
+        for n in nodes:
+            n.destroy_node()
+        try_shutdown(context=ctx)
+        try_shutdown(context=other)
