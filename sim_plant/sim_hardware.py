@@ -34,8 +34,7 @@ from collections.abc import Sequence
 
 from rclpy.utilities import get_default_context
 
-from dual_space_controller.core.errors import ConfigError
-from dual_space_controller.ros.polling import LocalBus, enable_local_delivery
+from dual_space_controller.ros.polling import LocalBus, enable_local_delivery, tap_lockstep_node
 from dual_space_controller.ros.process import run_node
 from dual_space_controller.ros.topics import TOPIC_CLOCK, TOPIC_MARKER
 from sim_plant.camera_node import CameraNode
@@ -59,13 +58,8 @@ def _camera() -> CameraNode:
 
 
 def _plant() -> PlantNode:
-    node = PlantNode()
-    if not node.lockstep:
-        node.destroy_node()
-        raise ConfigError('mode', node.mode, 'sim_hardware runs lockstep only; run scara_plant and psd_camera '
-                          'as processes of their own for realtime')
-    _bus().tap(node)
-    return node
+    return tap_lockstep_node(PlantNode(), _bus(), 'sim_hardware',
+                             'run scara_plant and psd_camera as processes of their own for realtime')
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -87,6 +87,14 @@ __all__ = ['RECORDER_PARAMS', 'Recorder', 'TopicCounters', 'default_output', 'ma
 
 _UINT32 = 0xFFFFFFFF
 
+def _times(info: dict[str, Any] | None) -> tuple[int, int, int]:
+    """(log time, publish time, sequence) of a message from its MessageInfo (see the module docstring)."""
+    if not info:
+        return time.time_ns(), 0, 0
+    return (info.get('received_timestamp') or time.time_ns(), info.get('source_timestamp') or 0,
+            (info.get('publication_sequence_number') or 0) & _UINT32)
+
+
 def default_output() -> str:
     """``bags/recording-<YYYYmmdd-HHMMSS>`` relative to the working directory."""
     return f'bags/recording-{datetime.now().strftime("%Y%m%d-%H%M%S")}'
@@ -279,13 +287,7 @@ class Recorder(Node):
             if info is None and type(msg) is tuple:
                 msg, info = msg
             counters.received += 1
-            log_time = publish_time = 0
-            sequence = 0
-            if info:
-                log_time = info.get('received_timestamp') or 0
-                publish_time = info.get('source_timestamp') or 0
-                sequence = (info.get('publication_sequence_number') or 0) & _UINT32
-            self._write(topic, msg, log_time or time.time_ns(), publish_time, sequence, counters)
+            self._write(topic, msg, *_times(info), counters)
 
         return on_message
 
@@ -295,9 +297,8 @@ class Recorder(Node):
 
         def on_message(raw: bytes, info: dict[str, Any]) -> None:
             counters.received += 1
-            held.append(((info.get('received_timestamp') or time.time_ns()), topic, raw,
-                         info.get('source_timestamp') or 0,
-                         (info.get('publication_sequence_number') or 0) & _UINT32, counters))
+            log_time, publish_time, sequence = _times(info)
+            held.append((log_time, topic, raw, publish_time, sequence, counters))
         return on_message
 
     def _on_trigger(self, hold: Any) -> Any:
@@ -312,7 +313,7 @@ class Recorder(Node):
     def after_inputs(self) -> None:
         """After the loop took the inputs: write what it took, in receive-time order."""
         if self._held:
-            self._write_held(len(self._held))
+            self._write_held()
 
     def next_deadline(self) -> None:
         """No deadlines: the recorder takes what the loop's owner wakes for."""
@@ -322,12 +323,16 @@ class Recorder(Node):
         """Never: it records until the process ends."""
         return False
 
-    def _write_held(self, cut: int) -> None:
+    def _write_held(self, received_by: int | None = None) -> int:
+        """Write the held messages received by ``received_by`` (ns; None: all) in receive-time order; how many."""
         batch = self._held
         batch.sort(key=lambda m: m[0])
+        cut = len(batch) if received_by is None else \
+            next((i for i, m in enumerate(batch) if m[0] > received_by), len(batch))
         for log_time, topic, raw, publish_time, sequence, counters in batch[:cut]:
             self._write(topic, raw, log_time, publish_time, sequence, counters)
         del batch[:cut]
+        return cut
 
     # -- closing -----------------------------------------------------------------------------------------
     def close(self) -> BagSummary:
@@ -387,14 +392,10 @@ class Recorder(Node):
         bag's log times (= receive times) never go back (``mcap doctor`` clean). ``final``: write everything.
         """
         start = time.time_ns()
-        batch = self._held
         for i in self._polled_inputs:
             for raw, info in i.sub.take_all():
                 i.handler(raw, info)
-        batch.sort(key=lambda m: m[0])
-        cut = len(batch) if final else next((i for i, m in enumerate(batch) if m[0] > start), len(batch))
-        self._write_held(cut)
-        return cut
+        return self._write_held(None if final else start)
 
     def _run_batches(self, executor: Executor) -> None:
         """Sleep a batch period, take and write a batch, let the executor serve discovery and parameters."""

@@ -44,9 +44,8 @@ from collections.abc import Sequence
 from rclpy.utilities import get_default_context
 
 from dual_space_controller.bag.recorder_node import Recorder
-from dual_space_controller.core.errors import ConfigError
 from dual_space_controller.ros.controller_node import ControllerNode
-from dual_space_controller.ros.polling import LocalBus, enable_local_delivery
+from dual_space_controller.ros.polling import LocalBus, enable_local_delivery, tap_lockstep_node
 from dual_space_controller.ros.process import run_node
 from dual_space_controller.ros.topics import TOPIC_COMMANDS, TOPIC_CONTROLLER_STATE, TOPIC_DESIRED_POINTS
 
@@ -64,13 +63,8 @@ def _recorder() -> Recorder:
 
 
 def _controller() -> ControllerNode:
-    node = ControllerNode()
-    if not node.lockstep:
-        node.destroy_node()
-        raise ConfigError('mode', node.mode, 'controller_recorder runs lockstep only; run the controller and the '
-                          'recorder as processes of their own for realtime')
-    _bus().tap(node)
-    return node
+    return tap_lockstep_node(ControllerNode(), _bus(), 'controller_recorder',
+                             'run the controller and the recorder as processes of their own for realtime')
 
 
 def main(args: Sequence[str] | None = None) -> int:

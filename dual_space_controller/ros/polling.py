@@ -23,12 +23,16 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
+
+from dual_space_controller.core.errors import ConfigError
+
+_N = TypeVar('_N')
 
 
 class PolledSubscription:
@@ -237,6 +241,20 @@ def enable_local_delivery(context: Any, topics: Sequence[str] | None = None, def
         raise ValueError(f'the context has a LocalBus for topics {bus.topics} deferring {bus.defer}, not {topics} '
                          f'deferring {tuple(defer)}')
     return bus
+
+
+def tap_lockstep_node(node: _N, bus: LocalBus, prog: str, instead: str) -> _N:
+    """``node`` with its publishers tapped into ``bus``, for an executable that composes lockstep nodes.
+
+    A node not in lockstep is destroyed and refused (ConfigError naming ``mode``: "PROG runs lockstep only;
+    INSTEAD"): in realtime each node owns its process, CPU and priority.
+    """
+    n: Any = node           # a plant, camera or controller node (``lockstep``, ``mode``)
+    if not n.lockstep:
+        n.destroy_node()
+        raise ConfigError('mode', n.mode, f'{prog} runs lockstep only; {instead}')
+    bus.tap(n)
+    return node
 
 
 class WaitSet:

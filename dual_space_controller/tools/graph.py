@@ -169,11 +169,12 @@ def node_specs(files: Sequence[Path], mode: str, duration: float, extra: int = 0
         raise ValueError("layout 'composed' runs lockstep only (the realtime plant owns its CPU)")
     p = node_params(mode, duration, extra, collect, priority, executor, **kwargs)
     py = [sys.executable, '-m']
-    controller = ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])])
     if layout == 'composed' and recorder is not None:
         controller = ChildSpec('controller', [*py, CONTROLLER_RECORDER_MODULE, *ros_args(files, {}),
                                               *param_args(p['controller'], node='controller'),
                                               *param_args(recorder, node='recorder')])
+    else:
+        controller = ChildSpec('controller', [*py, CONTROLLER_MODULE, *ros_args(files, p['controller'])])
     if layout == 'composed':
         return [controller, ChildSpec('sim_hardware', [
             *py, SIM_HARDWARE_MODULE, *ros_args(files, {}), *param_args(p['psd_camera'], node='psd_camera'),
