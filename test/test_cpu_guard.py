@@ -134,14 +134,27 @@ def _livelock(name: str, demote: bool = False) -> dict:
 
 
 def test_a_thread_polling_at_the_loops_priority_livelocks_it_until_the_guard_acts() -> None:
-    """What the guard is for, as Fast DDS's sender thread does it (README, "A Fast DDS thread that polls"): a
-    thread of the loop's priority, on its CPU, spins for a lock the loop holds; the loop wakes from a 50 ms sleep
-    to release it but cannot run (SCHED_FIFO does not preempt an equal priority) until the guard demotes the
-    process, one window (0.3 s) later."""
-    res = _livelock('dds.asyn.0.0')
+    """What the guard is for, as Fast DDS's sender thread did it at SCHED_FIFO (README, "A Fast DDS thread that
+    polls"): a thread of the loop's priority, on its CPU, spins for a lock the loop holds; the loop wakes from a
+    50 ms sleep to release it but cannot run (SCHED_FIFO does not preempt an equal priority) until the guard
+    demotes the process, one window (0.3 s) later."""
+    res = _livelock('poller')
     assert res['policy'] == [os.SCHED_FIFO, 10], res
     assert res['waited'] > 0.3 and len(res['trips']) == 1, res
     assert res['main'] == os.SCHED_OTHER, res
+
+
+def test_fast_dds_s_sender_thread_polls_under_sched_rr_and_gives_the_loop_its_turn_after_one_time_slice() -> None:
+    """The same spin by a thread named as Fast DDS names its flow-controller sender: ``set_fifo`` puts it under
+    SCHED_RR at the loop's priority, so after one time slice (100 ms by default) the woken loop runs and lets go
+    (measured here: 0.100 s), well inside the guard's window; the process keeps SCHED_FIFO."""
+    quantum = realtime.rr_quantum()
+    if quantum > 0.2:
+        pytest.skip(f'SCHED_RR time slice {quantum} s here: longer than the guard window')
+    res = _livelock('dds.asyn.0.0')
+    assert res['policy'] == [os.SCHED_RR, 10], res
+    assert 0.05 <= res['waited'] < quantum + 0.1, res
+    assert res['trips'] == [] and res['main'] == os.SCHED_FIFO, res
 
 
 def test_the_guard_counts_only_threads_under_sched_fifo() -> None:
