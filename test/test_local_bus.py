@@ -4,6 +4,7 @@ another context's) subscriptions through the middleware only while they exist.""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -272,6 +273,65 @@ def test_a_loop_blocks_while_the_middleware_holds_a_copy_of_a_handed_over_messag
         ex.shutdown()
         assert got == [7.0, 8.0], got
         assert cpu < 0.15, f'the loop used {cpu:.2f} s of CPU in 0.5 s with nothing to do'
+        sub.destroy()
+    finally:
+        node.destroy_node()
+        other.destroy_node()
+
+
+class _AnsweringLoopNode(_IdleLoopNode):
+    """A loop node that answers each input it takes (the controller's command: ``answered_ns``)."""
+
+    answered_ns = 0
+    answers: list[int]
+
+    def after_inputs(self) -> None:
+        self.answered_ns = time.monotonic_ns()
+        self.answers.append(self.answered_ns)
+
+
+def test_a_loop_that_answers_a_periodic_input_gives_the_executor_its_turn_right_after_an_answer(contexts):
+    """The controller has no deadlines; its executor's turn (status, markers, parameter services: 48 us median,
+    466 us p99 measured in a realtime run) came every 10 ms wherever the period was, also just before the next
+    joint state, which then waited for it. A node that says when it answered (``answered_ns``) gets the turn
+    right after an answer (polling.ANSWER_SLACK_NS), when the next input is most of a period away: with inputs
+    at 1 kHz from another context, the executor's timer runs within 0.5 ms of an answer (without the rule, 28
+    of 114 turns came later than that)."""
+    here, elsewhere = contexts
+    node, other = Node('answer_loop', context=here), Node('answer_src', context=elsewhere)
+    try:
+        pub = other.create_publisher(Float64MultiArray, TOPIC + '_periodic', QOS)
+        sub = PolledSubscription(node, Float64MultiArray, TOPIC + '_periodic', QOS)
+        loop = _AnsweringLoopNode(here, [Input(sub, lambda raw, info: None, wakes=True)], 1.5)
+        loop.answers = []
+        turns: list[int] = []
+        node.create_timer(0.001, lambda: turns.append(time.monotonic_ns()))
+        assert wait_until(lambda: pub.get_subscription_count() == 1)
+        stop = False
+
+        def publish() -> None:
+            t = time.monotonic()
+            while not stop:
+                pub.publish(Float64MultiArray(data=[1.0]))
+                t += 0.001
+                time.sleep(max(0.0, t - time.monotonic()))
+
+        th = threading.Thread(target=publish)
+        th.start()
+        ex = rclpy.experimental.EventsExecutor(context=here)
+        ex.add_node(node)
+        try:
+            run_loop(ex, [loop])
+        finally:
+            stop = True
+            th.join()
+            ex.shutdown()
+        answers = loop.answers
+        assert len(answers) > 500, len(answers)
+        after = [t - max(a for a in answers if a <= t) for t in turns[5:] if t >= answers[0]]
+        assert len(after) > 50, len(after)
+        late = [d for d in after if d > 500_000]
+        assert len(late) <= 0.1 * len(after), (len(late), len(after))
         sub.destroy()
     finally:
         node.destroy_node()

@@ -103,10 +103,7 @@ from dual_space_controller.ros.messages import (
     check_image_points,
     period_ns,
 )
-from dual_space_controller.ros.params import (
-    declare_params,
-    parameter_updates,
-)
+from dual_space_controller.ros.params import declare_params, parameter_updates
 from dual_space_controller.ros.peers import PublisherLock, another_run, missing_subscribers
 from dual_space_controller.ros.polling import Input, PolledSubscription, WallLimit, destroy_inputs, run_node_loop
 from dual_space_controller.ros.process import run_node, steady_clock
@@ -181,10 +178,11 @@ class ControllerNode(Node):
         self._js_queue: deque[tuple[int, np.ndarray, np.ndarray, int]] = deque()   # stamp, q, v, arrival (ns)
         self._img_queue: deque[tuple[np.ndarray, int | None]] = deque()   # x (V), capture stamp (ns) or None
         self._latest_img: tuple[np.ndarray, int | None] = (self._nan_x, None)
-        self._last_js_ns: int | None = None             # stamp of the last accepted joint state
-        self._last_img_ns: int | None = None            # capture stamp of the last accepted frame
+        self._last_js_ns: int | None = None             # stamps of the last accepted joint state and frame
+        self._last_img_ns: int | None = None
         self._t0_ns: int | None = None
         self._arrival = 0                               # monotonic ns when the input that completed the step came
+        self.answered_ns = 0      # monotonic ns of the last command (polling.run_loop: the executor's turn after it)
         self._js_reader, self._img_reader = cdr.JointStateReader(), cdr.ImagePointsReader()
         self._pending_cfg: ControllerConfig | None = None
         self._alarmed = False
@@ -520,7 +518,7 @@ class ControllerNode(Node):
         command = self._cmd_writer.fill(tau)
         self.step_time.add(time.monotonic_ns() - self._arrival)   # up to the publish (its source stamp)
         self.cmd_pub.publish(command)                       # the command first, then the diagnostics
-        t_command = time.monotonic_ns()
+        t_command = self.answered_ns = time.monotonic_ns()
         self.published[TOPIC_COMMANDS] += 1
         age = 0.0
         if not self.lockstep:

@@ -360,6 +360,12 @@ SERVICE_PERIOD_NS = 10_000_000
 SERVICE_SLACK_NS = 500_000
 #: ... unless the turn is this late (a period shorter than the slack would starve the services otherwise).
 SERVICE_OVERDUE_NS = 100_000_000
+#: A loop without deadlines whose node answers a periodic input (``answered_ns``: the controller's last command)
+#: has its slack right after an answer, when the next input is most of a period away: the turn comes within this
+#: long of an answer (ns; a turn took 48 us median, 466 us p99 in a realtime controller) ...
+ANSWER_SLACK_NS = 200_000
+#: ... or when the node has not answered for this long (no periodic input now: start-up, a stopped plant).
+ANSWER_IDLE_NS = 5_000_000
 #: Longest single wait (the loop looks at the context, deadlines and the executor at least this often).
 MAX_WAIT_NS = 50_000_000
 
@@ -414,6 +420,14 @@ def _earliest_deadline(nodes: Sequence[LoopNode]) -> int | None:
     return due
 
 
+def _in_slack(nodes: Sequence[LoopNode], due: int | None, margin_ns: int, now: int) -> bool:
+    """Whether the executor's turn may run now: far enough from the next deadline, or right after an answer."""
+    if due is not None:
+        return due - margin_ns - now >= SERVICE_SLACK_NS
+    return all(not ANSWER_SLACK_NS < now - a < ANSWER_IDLE_NS
+               for a in (getattr(n, 'answered_ns', None) for n in nodes) if a is not None)
+
+
 def _after_inputs(nodes: Sequence[LoopNode]) -> None:
     for n in nodes:
         hook = getattr(n, 'after_inputs', None)
@@ -435,7 +449,9 @@ def run_loop(executor: Any, nodes: Sequence[LoopNode], *, margin_ns: int = 100_0
     due, at most
     :data:`MAX_WAIT_NS`. The executor (services, timers) is spun without waiting every
     :data:`SERVICE_PERIOD_NS`, by a loop with deadlines only when the next one is :data:`SERVICE_SLACK_NS` away
-    (so in practice right after acting on one). Nothing polls: with no input and no deadline the loop sleeps.
+    (so in practice right after acting on one), by one whose node answers a periodic input (``answered_ns``) only
+    right after an answer (:data:`ANSWER_SLACK_NS`) or after a pause in its answers (:data:`ANSWER_IDLE_NS`).
+    Nothing polls: with no input and no deadline the loop sleeps.
     Before it blocks, and when it ends, it sends what the context's :class:`LocalBus` deferred.
     ``idle()``, if given, is called once a pass (e.g. to check a wall-clock limit; return True to stop).
     """
@@ -494,7 +510,7 @@ def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: An
                     n.on_deadline(now)
             continue
         service_now = now >= next_service
-        if service_now and (due is None or due - margin_ns - now >= SERVICE_SLACK_NS
+        if service_now and (_in_slack(nodes, due, margin_ns, now)
                             or now - next_service >= SERVICE_OVERDUE_NS):   # periods too short for the slack
             next_service = now + SERVICE_PERIOD_NS
             spin_once_guarded(executor, 0.0)
