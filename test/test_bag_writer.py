@@ -322,3 +322,30 @@ def test_empty_bag_is_readable_by_rosbags(tmp_path: Path) -> None:
     with AnyReader([tmp_path / 'empty']) as reader:
         assert [c.topic for c in reader.connections] == ['/a']
         assert list(reader.messages()) == []
+
+
+def test_the_message_appender_writes_what_mcaps_add_message_writes_byte_for_byte(tmp_path: Path) -> None:
+    """BagWriter appends message records itself (writer._MessageAppender: 5.9 -> ~2 us a message): the same writes,
+    three topics, log times out of order and equal, several chunks, make the same file as mcap's own add_message
+    (and the same metadata.yaml)."""
+    payloads = [serialize_message(_joint_state(3)), b'\x00\x01\x00\x00' + bytes(13), b'']
+    writes = [(('/a', '/b', '/c')[i % 3], payloads[i % 3], T0 + 1000 * i - (700 if i % 7 == 3 else 0), i % 5)
+              for i in range(400)]
+    files = []
+    for name, fast in (('fast', True), ('mcap', False)):
+        with BagWriter(tmp_path / name / 'bag', chunk_size=4096, max_chunk_duration_s=3600.0, auto_flush=False) as bag:
+            assert (bag._append is not None) is True, 'the appender did not attach to this mcap version'
+            if not fast:
+                bag._append = None
+            bag.add_topic('/a', 'sensor_msgs/msg/JointState')
+            bag.add_topic('/b', 'std_msgs/msg/Float64MultiArray')
+            bag.add_topic('/c', 'rosgraph_msgs/msg/Clock')
+            for topic, data, t, seq in writes:
+                bag.write(topic, data, t, publish_time_ns=t - 5, sequence=seq)
+        files.append(((tmp_path / name / 'bag' / 'bag_0.mcap').read_bytes(),
+                      (tmp_path / name / 'bag' / 'metadata.yaml').read_text()))
+    assert files[0][0] == files[1][0]
+    assert files[0][1] == files[1][1]
+    with (tmp_path / 'fast' / 'bag' / 'bag_0.mcap').open('rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) > 3 and summary.statistics.message_count == 400

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -49,6 +50,7 @@ from types import TracebackType
 from typing import IO, Any, cast
 
 import yaml
+from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 
@@ -102,6 +104,57 @@ class _Sink:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
+
+
+class _MessageAppender:
+    """What mcap's ``Writer.add_message`` does for a chunked writer, without its per-message objects.
+
+    mcap 1.6 builds a ``Message`` dataclass per message and writes it field by field (five ``struct.pack`` calls
+    and a seek back for the length): 5.9 us a message here, most of the recorder's work (seven messages a control
+    step). This appends the same record (opcode, length, channel, sequence, log and publish time, data) with one
+    pack into the open chunk, updates the chunk's message index and times and the file's statistics as
+    ``add_message`` does, and leaves chunk ends to :class:`BagWriter` (mcap's own size trigger is off). The file
+    is byte-identical to mcap's (``test/test_bag_writer.py``). :meth:`attach` returns None for an mcap whose
+    writer is not laid out as 1.6's; :class:`BagWriter` then calls ``add_message``.
+    """
+
+    _HEAD = struct.Struct('<BQHIQQ')   # opcode, record length, channel id, sequence, log time, publish time
+    _OPCODE = 0x05                     # Message
+    _FIELDS = 22                       # the record's bytes before the data
+
+    def __init__(self, stats: Any, chunk: Any) -> None:
+        self._stats, self._chunk, self._pack = stats, chunk, self._HEAD.pack
+
+    @classmethod
+    def attach(cls, writer: Any) -> _MessageAppender | None:
+        stats = getattr(writer, '_Writer__statistics', None)
+        chunk = getattr(writer, '_Writer__chunk_builder', None)
+        needed = ('num_messages', 'message_start_time', 'message_end_time', 'message_indices', 'record_writer')
+        if stats is None or chunk is None or not all(hasattr(chunk, a) for a in needed) \
+                or not hasattr(chunk.record_writer, '_buffer') or not hasattr(stats, 'channel_message_counts'):
+            return None
+        return cls(stats, chunk)
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        s, c = self._stats, self._chunk
+        if s.message_count == 0 or log_time < s.message_start_time:
+            s.message_start_time = log_time
+        if log_time > s.message_end_time:
+            s.message_end_time = log_time
+        s.channel_message_counts[channel_id] += 1
+        s.message_count += 1
+        if c.num_messages == 0 or log_time < c.message_start_time:
+            c.message_start_time = log_time
+        if log_time > c.message_end_time:
+            c.message_end_time = log_time
+        index = c.message_indices.get(channel_id)
+        if index is None:
+            index = c.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = c.record_writer._buffer
+        index.records.append((log_time, buf.tell()))
+        c.num_messages += 1
+        buf.write(self._pack(self._OPCODE, self._FIELDS + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
 
 
 @dataclass
@@ -226,6 +279,7 @@ class BagWriter:
             self.mcap_path.unlink(missing_ok=True)
             raise BagWriteError(f'cannot write bag {self.mcap_path}: {e.strerror}') from e
 
+        self._append = _MessageAppender.attach(self._mcap)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._topics: dict[str, _Topic] = {}
@@ -354,8 +408,11 @@ class BagWriter:
             if t is None:
                 raise BagWriteError(
                     f'topic {topic!r} was not added to bag {self.bag_dir} (call add_topic first)')
-            self._mcap.add_message(t.channel_id, log_time_ns, bytes(data) if not isinstance(data, bytes)
-                                   else data, publish_time_ns, sequence)
+            raw = data if isinstance(data, bytes) else bytes(data)
+            if self._append is not None:
+                self._append.add(t.channel_id, log_time_ns, raw, publish_time_ns, sequence)
+            else:
+                self._mcap.add_message(t.channel_id, log_time_ns, raw, publish_time_ns, sequence)
             t.count += 1
             if self._count == 0:
                 self._t_min = self._t_max = log_time_ns
