@@ -204,7 +204,7 @@ class ControllerNode(Node):
         # hops (system clock): per input, its publish -> this middleware -> taken; the step: the input that
         # completed it taken -> the command's publish starts; after: the command sent -> diagnostics done
         self.hop_transport, self.hop_wait, self.hop_img_transport, self.hop_img_wait, self.step_time, \
-            self.hop_after = (Histogram(10_000_000) for _ in range(6))
+            self.hop_after, self.executor_turns = (Histogram(10_000_000) for _ in range(7))   # turns: run_loop's
         self._overruns_at_status = 0
         self.failure: str | None = None
         self.wall = WallLimit(float(self.values['max_wall_time']))
@@ -316,7 +316,7 @@ class ControllerNode(Node):
              'input_age_median_ms': self.input_age.percentile(50), 'input_age_p99_ms': self.input_age.percentile(99),
              'hops_ms': summaries(state_transport=self.hop_transport, state_wait=self.hop_wait,
                                   image_transport=self.hop_img_transport, image_wait=self.hop_img_wait,
-                                  step=self.step_time, after_command=self.hop_after),
+                                  step=self.step_time, after_command=self.hop_after, executor_turn=self.executor_turns),
              'realtime': self.rt.as_dict()}
         try:
             Path(path).write_text(json.dumps(d, indent=1))

@@ -362,7 +362,7 @@ SERVICE_SLACK_NS = 500_000
 SERVICE_OVERDUE_NS = 100_000_000
 #: A loop without deadlines whose node answers a periodic input (``answered_ns``: the controller's last command)
 #: has its slack right after an answer, when the next input is most of a period away: the turn comes within this
-#: long of an answer (ns; a turn took 48 us median, 466 us p99 in a realtime controller) ...
+#: long of an answer (ns; the controller's turns: ~0.05 ms median, ~0.5 ms p99, its stats' ``executor_turn``) ...
 ANSWER_SLACK_NS = 200_000
 #: ... or when the node has not answered for this long (no periodic input now: start-up, a stopped plant).
 ANSWER_IDLE_NS = 5_000_000
@@ -472,6 +472,7 @@ def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: An
     monotonic_ns = _time.monotonic_ns
     ctx = executor.context
     owner = nodes[0]
+    turns = getattr(owner, 'executor_turns', None)   # a Histogram of the executor's turns (ns), if it keeps one
     lists: list[int] = []
     inputs: list[Input] = []
     needed: list[Input] = []
@@ -514,6 +515,8 @@ def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: An
                             or now - next_service >= SERVICE_OVERDUE_NS):   # periods too short for the slack
             next_service = now + SERVICE_PERIOD_NS
             spin_once_guarded(executor, 0.0)
+            if turns is not None:
+                turns.add(monotonic_ns() - now)
             now = monotonic_ns()
             service_now = False
         # a turn that waits for the next deadline's slack does not shorten the wait (that would poll)
