@@ -334,7 +334,7 @@ def test_the_message_appender_writes_what_mcaps_add_message_writes_byte_for_byte
     files = []
     for name, fast in (('fast', True), ('mcap', False)):
         with BagWriter(tmp_path / name / 'bag', chunk_size=4096, max_chunk_duration_s=3600.0, auto_flush=False) as bag:
-            assert (bag._append is not None) is True, 'the appender did not attach to this mcap version'
+            assert bag._append is not None, 'the appender did not attach to this mcap version'
             if not fast:
                 bag._append = None
             bag.add_topic('/a', 'sensor_msgs/msg/JointState')

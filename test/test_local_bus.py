@@ -291,12 +291,12 @@ class _AnsweringLoopNode(_IdleLoopNode):
 
 
 def test_a_loop_that_answers_a_periodic_input_gives_the_executor_its_turn_right_after_an_answer(contexts):
-    """The controller has no deadlines; its executor's turn (status, markers, parameter services: 48 us median,
-    466 us p99 measured in a realtime run) came every 10 ms wherever the period was, also just before the next
-    joint state, which then waited for it. A node that says when it answered (``answered_ns``) gets the turn
-    right after an answer (polling.ANSWER_SLACK_NS), when the next input is most of a period away: with inputs
-    at 1 kHz from another context, the executor's timer runs within 0.5 ms of an answer (without the rule, 28
-    of 114 turns came later than that)."""
+    """The controller has no deadlines; its executor's turn (status, markers, parameter services: ~0.05 ms
+    median, ~0.5 ms p99 in realtime runs, its stats' executor_turn) came every 10 ms wherever the period was,
+    also just before the next joint state, which then waited for it. A node that says when it answered
+    (``answered_ns``) gets the turn right after an answer (polling.ANSWER_SLACK_NS), when the next input is most
+    of a period away: with inputs at 1 kHz from another context, the executor's timer runs within 0.5 ms of an
+    answer (without the rule, 28 of 114 turns came later than that)."""
     here, elsewhere = contexts
     node, other = Node('answer_loop', context=here), Node('answer_src', context=elsewhere)
     try:

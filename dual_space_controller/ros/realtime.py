@@ -136,7 +136,8 @@ def thread_name(tid: int) -> str:
 def rr_quantum() -> float:
     """The kernel's SCHED_RR time slice (s): how long a SCHED_RR thread runs before an equal priority's turn."""
     try:
-        return os.sched_rr_get_interval(0) or float(open('/proc/sys/kernel/sched_rr_timeslice_ms').read()) / 1e3
+        with open('/proc/sys/kernel/sched_rr_timeslice_ms') as f:
+            return float(f.read()) / 1e3
     except (OSError, ValueError):
         return 0.1
 
