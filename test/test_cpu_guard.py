@@ -20,6 +20,7 @@ import threading
 import time
 
 import pytest
+from conftest import ros_env
 
 from dual_space_controller.ros import realtime
 
@@ -272,3 +273,46 @@ def test_a_second_realtime_graph_waits_for_the_first_and_names_it(tmp_path, monk
         holder.wait()
     with harness.one_realtime_graph(said.append, wait=5.0):
         assert lock.read_text().strip() == str(os.getpid())
+
+
+def test_a_realtime_node_process_runs_fast_dds_s_sender_under_sched_rr_and_its_other_threads_under_sched_fifo(
+        ros_domain: int) -> None:
+    """Where the policy has to land: a process with an rclpy node and a reliable publisher (Fast DDS makes its
+    flow-controller sender ``dds.asyn.*`` with the first reliable writer) enters realtime as the nodes do; then
+    its sender threads are SCHED_RR and every other thread SCHED_FIFO, all at the priority. Fails if Fast DDS
+    names the thread otherwise (the livelock would be back)."""
+    code = textwrap.dedent('''
+        import json, os, sys
+        import rclpy
+        from rclpy.node import Node
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Float64MultiArray
+        from dual_space_controller.ros import realtime
+        rclpy.init()
+        node = Node('rr_probe')
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = node.create_publisher(Float64MultiArray, '/rr_probe', qos)
+        pub.publish(Float64MultiArray(data=[1.0]))
+        rt = realtime.enter_realtime(10, [max(os.sched_getaffinity(0))], 0.9, 1.0, print)
+        threads = {}
+        for tid in realtime.thread_ids():
+            try:
+                threads[str(tid)] = [realtime.thread_name(tid), os.sched_getscheduler(tid),
+                                     os.sched_getparam(tid).sched_priority]
+            except OSError:
+                pass
+        print(json.dumps({'refused': rt.refused, 'threads': threads}))
+        rt.stop()
+        node.destroy_node()
+        rclpy.shutdown()
+    ''')
+    env = {**ros_env(ros_domain), 'PYTHONPATH': os.pathsep.join(sys.path)}
+    p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60, env=env)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    if res['refused']:
+        pytest.skip(f"SCHED_FIFO refused here: {res['refused']}")
+    threads = list(res['threads'].values())
+    senders = [t for t in threads if t[0].startswith(realtime.ROUND_ROBIN_THREADS)]
+    assert senders and all(t[1:] == [os.SCHED_RR, 10] for t in senders), threads
+    assert all(t[1:] == [os.SCHED_FIFO, 10] for t in threads if t not in senders), threads
