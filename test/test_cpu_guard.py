@@ -135,27 +135,14 @@ def _livelock(name: str, demote: bool = False) -> dict:
 
 
 def test_a_thread_polling_at_the_loops_priority_livelocks_it_until_the_guard_acts() -> None:
-    """What the guard is for, as Fast DDS's sender thread did it at SCHED_FIFO (README, "A Fast DDS thread that
-    polls"): a thread of the loop's priority, on its CPU, spins for a lock the loop holds; the loop wakes from a
-    50 ms sleep to release it but cannot run (SCHED_FIFO does not preempt an equal priority) until the guard
-    demotes the process, one window (0.3 s) later."""
-    res = _livelock('poller')
+    """What the guard is for, as Fast DDS's sender thread does it (README, "A Fast DDS thread that polls"): a
+    thread of the loop's priority, on its CPU, spins for a lock the loop holds; the loop wakes from a 50 ms sleep
+    to release it but cannot run (SCHED_FIFO does not preempt an equal priority) until the guard demotes the
+    process, one window (0.3 s) later."""
+    res = _livelock('dds.asyn.0.0')
     assert res['policy'] == [os.SCHED_FIFO, 10], res
     assert res['waited'] > 0.3 and len(res['trips']) == 1, res
     assert res['main'] == os.SCHED_OTHER, res
-
-
-def test_fast_dds_s_sender_thread_polls_under_sched_rr_and_gives_the_loop_its_turn_after_one_time_slice() -> None:
-    """The same spin by a thread named as Fast DDS names its flow-controller sender: ``set_fifo`` puts it under
-    SCHED_RR at the loop's priority, so after one time slice (100 ms by default) the woken loop runs and lets go
-    (measured here: 0.100 s), well inside the guard's window; the process keeps SCHED_FIFO."""
-    quantum = realtime.rr_quantum()
-    if quantum > 0.2:
-        pytest.skip(f'SCHED_RR time slice {quantum} s here: longer than the guard window')
-    res = _livelock('dds.asyn.0.0')
-    assert res['policy'] == [os.SCHED_RR, 10], res
-    assert 0.05 <= res['waited'] < quantum + 0.1, res
-    assert res['trips'] == [] and res['main'] == os.SCHED_FIFO, res
 
 
 def test_the_guard_counts_only_threads_under_sched_fifo() -> None:
@@ -275,12 +262,12 @@ def test_a_second_realtime_graph_waits_for_the_first_and_names_it(tmp_path, monk
         assert lock.read_text().strip() == str(os.getpid())
 
 
-def test_a_realtime_node_process_runs_fast_dds_s_sender_under_sched_rr_and_its_other_threads_under_sched_fifo(
+def test_a_realtime_node_process_runs_every_thread_fast_dds_s_sender_included_at_the_loops_priority(
         ros_domain: int) -> None:
     """Where the policy has to land: a process with an rclpy node and a reliable publisher (Fast DDS makes its
     flow-controller sender ``dds.asyn.*`` with the first reliable writer) enters realtime as the nodes do; then
-    its sender threads are SCHED_RR and every other thread SCHED_FIFO, all at the priority. Fails if Fast DDS
-    names the thread otherwise (the livelock would be back)."""
+    every thread, the sender included, is SCHED_FIFO at the priority (one priority lower or on another CPU the
+    sender fell behind and a subscriber lost messages: README, "A Fast DDS thread that polls")."""
     code = textwrap.dedent('''
         import json, os, sys
         import rclpy
@@ -289,9 +276,9 @@ def test_a_realtime_node_process_runs_fast_dds_s_sender_under_sched_rr_and_its_o
         from std_msgs.msg import Float64MultiArray
         from dual_space_controller.ros import realtime
         rclpy.init()
-        node = Node('rr_probe')
+        node = Node('fifo_probe')
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub = node.create_publisher(Float64MultiArray, '/rr_probe', qos)
+        pub = node.create_publisher(Float64MultiArray, '/fifo_probe', qos)
         pub.publish(Float64MultiArray(data=[1.0]))
         rt = realtime.enter_realtime(10, [max(os.sched_getaffinity(0))], 0.9, 1.0, print)
         threads = {}
@@ -313,6 +300,5 @@ def test_a_realtime_node_process_runs_fast_dds_s_sender_under_sched_rr_and_its_o
     if res['refused']:
         pytest.skip(f"SCHED_FIFO refused here: {res['refused']}")
     threads = list(res['threads'].values())
-    senders = [t for t in threads if t[0].startswith(realtime.ROUND_ROBIN_THREADS)]
-    assert senders and all(t[1:] == [os.SCHED_RR, 10] for t in senders), threads
-    assert all(t[1:] == [os.SCHED_FIFO, 10] for t in threads if t not in senders), threads
+    assert any(t[0].startswith('dds.asyn') for t in threads), threads
+    assert all(t[1:] == [os.SCHED_FIFO, 10] for t in threads), threads

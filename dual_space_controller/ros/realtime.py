@@ -119,11 +119,6 @@ def set_nice(value: int) -> None:
             pass
 
 
-#: Thread names (prefixes) that run under SCHED_RR instead of SCHED_FIFO, at the same priority: Fast DDS's
-#: flow-controller sender, which polls (README, "A Fast DDS thread that polls").
-ROUND_ROBIN_THREADS = ('dds.asyn',)
-
-
 def thread_name(tid: int) -> str:
     """The name (``comm``) of thread ``tid`` of this process; '' once it has ended."""
     try:
@@ -133,32 +128,20 @@ def thread_name(tid: int) -> str:
         return ''
 
 
-def rr_quantum() -> float:
-    """The kernel's SCHED_RR time slice (s): how long a SCHED_RR thread runs before an equal priority's turn."""
-    try:
-        with open('/proc/sys/kernel/sched_rr_timeslice_ms') as f:
-            return float(f.read()) / 1e3
-    except (OSError, ValueError):
-        return 0.1
-
-
 def set_fifo(priority: int) -> str | None:
     """SCHED_FIFO ``priority`` for every thread of this process; None, or the reason it was refused.
 
-    Fast DDS's threads too, but its flow-controller sender (``dds.asyn.*``, :data:`ROUND_ROBIN_THREADS`) under
-    SCHED_RR at the same priority: it polls, and at SCHED_FIFO beside the loop thread on its CPU it livelocked
-    that thread (a woken thread of equal priority waits until the running one blocks, and the poller waits for
-    the loop thread; README, "A Fast DDS thread that polls") until the CPU guard demoted the process for the rest
-    of the run. Under SCHED_RR it gives way after one time slice (:func:`rr_quantum`, 100 ms by default), and the
-    loop thread it waits for runs; while it does not poll (every other moment) the two policies are the same.
-    One priority lower, or on the other CPU, it fell behind with what it sends and a slow subscriber lost messages
-    (the fault suite's stranger_publisher case).
+    Fast DDS's threads too, its flow-controller sender (``dds.asyn.*``) included, although that thread polls and
+    can livelock the loop thread at the same priority on the same CPU (README, "A Fast DDS thread that polls"):
+    one priority lower, or on the other CPU, it fell behind with what it sends and a slow subscriber lost
+    messages (the fault suite's stranger_publisher case); under SCHED_RR at the same priority (tried 2026-12-21)
+    a recurring spin stalled the loop one time slice (100 ms) after another without the guard tripping. The CPU
+    guard bounds the livelock.
     """
     try:
         for tid in thread_ids():
-            policy = os.SCHED_RR if thread_name(tid).startswith(ROUND_ROBIN_THREADS) else os.SCHED_FIFO
             try:
-                os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             except ProcessLookupError:   # a thread that ended meanwhile
                 pass
     except (OSError, AttributeError) as e:
