@@ -277,7 +277,7 @@ class CameraNode(Node):
         self._rejected_at_status = rejected
         return level, text, values
 
-    # -- lockstep -------------------------------------------------------------------------------------------
+    # -- the start gate (both modes) and lockstep -----------------------------------------------------------
     def _image_matched(self) -> bool:
         v = self.values
         return (self.image_pub.get_subscription_count() >= int(v['wait_for_subscribers'])

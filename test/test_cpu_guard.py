@@ -284,8 +284,9 @@ def test_a_realtime_node_process_runs_every_thread_fast_dds_s_sender_included_at
         threads = {}
         for tid in realtime.thread_ids():
             try:
-                threads[str(tid)] = [realtime.thread_name(tid), os.sched_getscheduler(tid),
-                                     os.sched_getparam(tid).sched_priority]
+                with open(f'/proc/self/task/{tid}/comm') as f:
+                    name = f.read().strip()
+                threads[str(tid)] = [name, os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority]
             except OSError:
                 pass
         print(json.dumps({'refused': rt.refused, 'threads': threads}))

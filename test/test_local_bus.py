@@ -282,8 +282,10 @@ def test_a_loop_blocks_while_the_middleware_holds_a_copy_of_a_handed_over_messag
 class _AnsweringLoopNode(_IdleLoopNode):
     """A loop node that answers each input it takes (the controller's command: ``answered_ns``)."""
 
-    answered_ns = 0
-    answers: list[int]
+    def __init__(self, context: rclpy.Context, inputs: list[Input], seconds: float) -> None:
+        super().__init__(context, inputs, seconds)
+        self.answered_ns = 0
+        self.answers: list[int] = []
 
     def after_inputs(self) -> None:
         self.answered_ns = time.monotonic_ns()
@@ -303,7 +305,6 @@ def test_a_loop_that_answers_a_periodic_input_gives_the_executor_its_turn_right_
         pub = other.create_publisher(Float64MultiArray, TOPIC + '_periodic', QOS)
         sub = PolledSubscription(node, Float64MultiArray, TOPIC + '_periodic', QOS)
         loop = _AnsweringLoopNode(here, [Input(sub, lambda raw, info: None, wakes=True)], 1.5)
-        loop.answers = []
         turns: list[int] = []
         node.create_timer(0.001, lambda: turns.append(time.monotonic_ns()))
         assert wait_until(lambda: pub.get_subscription_count() == 1)

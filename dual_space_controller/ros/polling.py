@@ -515,9 +515,9 @@ def _run_loop(executor: Any, nodes: Sequence[LoopNode], margin_ns: int, idle: An
                             or now - next_service >= SERVICE_OVERDUE_NS):   # periods too short for the slack
             next_service = now + SERVICE_PERIOD_NS
             spin_once_guarded(executor, 0.0)
+            turned, now = now, monotonic_ns()
             if turns is not None:
-                turns.add(monotonic_ns() - now)
-            now = monotonic_ns()
+                turns.add(now - turned)
             service_now = False
         # a turn that waits for the next deadline's slack does not shorten the wait (that would poll)
         service_wait = MAX_WAIT_NS if service_now else next_service - now

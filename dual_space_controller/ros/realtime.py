@@ -119,15 +119,6 @@ def set_nice(value: int) -> None:
             pass
 
 
-def thread_name(tid: int) -> str:
-    """The name (``comm``) of thread ``tid`` of this process; '' once it has ended."""
-    try:
-        with open(f'/proc/self/task/{tid}/comm') as f:
-            return f.read().strip()
-    except OSError:
-        return ''
-
-
 def set_fifo(priority: int) -> str | None:
     """SCHED_FIFO ``priority`` for every thread of this process; None, or the reason it was refused.
 
