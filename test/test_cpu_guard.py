@@ -233,6 +233,73 @@ def test_the_guard_reads_every_thread_of_a_process() -> None:
     assert realtime.CpuGuard(0.5, 0.2, 5, print).tripped is None
 
 
+def test_the_guards_clocks_keep_their_files_and_follow_new_and_ended_threads() -> None:
+    """ThreadClocks: one file per thread, kept open from one reading to the next (a pass of the guard is time its
+    loop waits), a thread started since the last reading read too, an ended one's file closed; CPU times rise."""
+    from dual_space_controller.ros import cpu_guard
+
+    clocks = cpu_guard.ThreadClocks(os.getpid())
+    first = clocks.read()
+    assert first is not None and set(clocks._fds) == set(first)
+    fds = dict(clocks._fds)
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait)
+    worker.start()
+    second = clocks.read()
+    assert second is not None and worker.native_id in second
+    assert {t: clocks._fds[t] for t in fds} == fds                     # the same open files
+    sum(range(2_000_000))
+    main = threading.get_native_id()
+    again = clocks.read()
+    assert again is not None and again[main][0] > second[main][0]
+    stop.set()
+    worker.join()
+    third = clocks.read()
+    assert third is not None and worker.native_id not in third and worker.native_id not in clocks._fds
+    clocks.close()
+    assert not clocks._fds
+    assert cpu_guard.ThreadClocks(2 ** 22 + 12345).read() is None
+
+
+def test_the_runner_demotes_a_child_spinning_under_sched_fifo_reading_one_child_a_call(tmp_path) -> None:
+    """harness.watch_cpu (the runner's look every 50 ms, above the nodes on their CPU): a child under SCHED_FIFO
+    that used more than the limit over the window goes back to normal scheduling, a sleeping child is left alone,
+    and no call reads more than one child's CPU time (reading every child each call cost ~0.45 ms there)."""
+    from dual_space_controller.tools import harness
+
+    cpu = max(os.sched_getaffinity(0))
+    spin = [sys.executable, '-c', 'import time\nt = time.monotonic() + 3\nwhile time.monotonic() < t: pass']
+    sleep = [sys.executable, '-c', 'import time; time.sleep(3)']
+    children = []
+    for name, argv in (('sleeper', sleep), ('spinner', spin), ('sleeper2', sleep)):
+        log = open(tmp_path / f'{name}.log', 'wb')
+        children.append(harness.Child(harness.ChildSpec(name, argv), subprocess.Popen(argv, stdout=log), log))
+    spinner = children[1].proc
+    try:
+        os.sched_setaffinity(spinner.pid, {cpu})
+        try:
+            os.sched_setscheduler(spinner.pid, os.SCHED_FIFO, os.sched_param(1))
+        except PermissionError:
+            pytest.skip('SCHED_FIFO refused here')
+        demoted_after = None
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.5 and demoted_after is None:
+            before = [c._cpu for c in children]
+            harness.watch_cpu(children, 0.5, window=0.3)
+            assert sum(c._cpu is not b for c, b in zip(children, before, strict=True)) <= 1
+            if children[1].demoted:
+                demoted_after = time.monotonic() - t0
+            time.sleep(0.05)
+        assert demoted_after is not None and demoted_after < 1.5, demoted_after
+        assert os.sched_getscheduler(spinner.pid) == os.SCHED_OTHER
+        assert 'spinner used' in (children[1].demoted or '') and not children[0].demoted and not children[2].demoted
+    finally:
+        for c in children:
+            c.proc.kill()
+            c.proc.wait()
+            c.log.close()
+
+
 def test_a_second_realtime_graph_waits_for_the_first_and_names_it(tmp_path, monkeypatch) -> None:
     """harness.one_realtime_graph: while another process holds the machine's realtime lock, a run says whom it
     waits for and fails after its wait with the holder's pid; once the holder exits, it takes the lock."""

@@ -6,9 +6,9 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
 
 Every ``WINDOW`` s it reads the CPU time of the threads of process ``PID`` that run under SCHED_FIFO (or
 SCHED_RR) (``/proc/PID/task/*/schedstat``, ns; a thread under normal scheduling cannot starve the machine) and
-prints ``ready`` once, then ``share S`` (the share of one core those threads used over the window); when
-``S > BUDGET`` it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT``
-and exits.
+prints ``ready`` once, then ``share S`` whenever S, the share of one core those threads used over the window, is a
+new peak; when ``S > BUDGET`` it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints
+``trip TEXT`` and exits.
 It runs at SCHED_FIFO ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded
 process's), so it runs while that process spins; it only sleeps and reads ``/proc``.
 
@@ -34,24 +34,62 @@ _PR_SET_PDEATHSIG = 1
 _REALTIME_POLICIES = (os.SCHED_FIFO, os.SCHED_RR)
 
 
+class ThreadClocks:
+    """The CPU time of each thread of process ``pid``, read through files kept open.
+
+    The guard runs above the loop it guards, on its CPU, so every pass is time that loop waits. Opening
+    ``/proc/PID/task/TID/schedstat`` anew for each thread made a pass of a node process (~20 threads) cost
+    0.35-0.73 ms of that CPU once a window -- a plant late by as much, a command missing at its deadline (measured
+    2026-12-21, README); one ``listdir`` and one ``pread`` per thread of a file kept open cost ~35 us.
+    """
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self._fds: dict[int, int] = {}
+
+    def read(self) -> dict[int, tuple[int, bool]] | None:
+        """Each thread: (CPU time so far in ns, whether it runs under SCHED_FIFO or SCHED_RR now).
+
+        None once the process is gone.
+        """
+        try:
+            names = os.listdir(f'/proc/{self.pid}/task')
+        except OSError:
+            self.close()
+            return None
+        out: dict[int, tuple[int, bool]] = {}
+        fds = self._fds
+        for name in names:
+            tid = int(name)
+            try:
+                fd = fds.get(tid)
+                if fd is None:
+                    fd = fds[tid] = os.open(f'/proc/{self.pid}/task/{tid}/schedstat', os.O_RDONLY | os.O_CLOEXEC)
+                ns = int(os.pread(fd, 64, 0).split()[0])
+                out[tid] = (ns, os.sched_getscheduler(tid) in _REALTIME_POLICIES)
+            except (OSError, ValueError, IndexError):   # a thread that ended meanwhile
+                pass
+        for tid in [t for t in fds if t not in out]:   # ended (or its tid reused: opened anew next time)
+            os.close(fds.pop(tid))
+        return out
+
+    def close(self) -> None:
+        """Close the files."""
+        for fd in self._fds.values():
+            os.close(fd)
+        self._fds.clear()
+
+
 def thread_cpu_ns(pid: int) -> dict[int, tuple[int, bool]] | None:
     """Each thread of ``pid``: (CPU time so far in ns, whether it runs under SCHED_FIFO or SCHED_RR now).
 
-    None once the process is gone.
+    None once the process is gone. One reading (:class:`ThreadClocks` keeps its files for the next).
     """
+    clocks = ThreadClocks(pid)
     try:
-        tids = os.listdir(f'/proc/{pid}/task')
-    except OSError:
-        return None
-    out: dict[int, tuple[int, bool]] = {}
-    for tid in tids:
-        try:
-            realtime = os.sched_getscheduler(int(tid)) in _REALTIME_POLICIES
-            with open(f'/proc/{pid}/task/{tid}/schedstat') as f:
-                out[int(tid)] = (int(f.read().split()[0]), realtime)
-        except (OSError, ValueError, IndexError):   # a thread that ended meanwhile
-            pass
-    return out
+        return clocks.read()
+    finally:
+        clocks.close()
 
 
 def demote(pid: int) -> int:
@@ -76,17 +114,21 @@ def guard(pid: int, budget: float, window: float) -> str | None:
     def say(line: str) -> None:
         print(line, flush=True)
 
-    cpu0, wall0 = thread_cpu_ns(pid), time.monotonic_ns()
+    clocks = ThreadClocks(pid)
+    cpu0, wall0 = clocks.read(), time.monotonic_ns()
     say('ready')
+    peak = -1.0
     while cpu0 is not None:
         time.sleep(window)
-        cpu, wall = thread_cpu_ns(pid), time.monotonic_ns()
+        cpu, wall = clocks.read(), time.monotonic_ns()
         if cpu is None:
             return None
         # what the threads under SCHED_FIFO now used since the last reading (a thread new since then: all of it)
         share = sum(ns - cpu0.get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(1, wall - wall0)
         cpu0, wall0 = cpu, wall
-        say(f'share {share:.4f}')
+        if share > peak:          # only a new peak: each line wakes a thread of the guarded process (its GIL)
+            peak = share
+            say(f'share {share:.4f}')
         if share > budget:
             demote(pid)
             text = (f'SCHED_FIFO dropped: its SCHED_FIFO threads used {100 * share:.0f} % of a core over '

@@ -257,26 +257,29 @@ def _cpu_seconds(pid: int) -> float | None:
 
 
 def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) -> list[str]:
-    """Demote a child that used more than ``cpu_limit`` of a core over the last ``window`` s (see the module)."""
+    """Demote a child that used more than ``cpu_limit`` of a core over the last ``window`` s (see the module).
+
+    Reads at most one child's CPU time a call (the one whose window is over first in ``children``'s order).
+    """
     out = []
     now = time.monotonic()
     for c in children:
-        if c.demoted or c.proc.poll() is not None:
+        # The window first, and one child's /proc/PID/stat a call: the runner calls this every 50 ms above the
+        # nodes, on the controller's CPU, and reading every child's each time made a call ~0.45 ms there (answers
+        # late: README, realtime); one reading is ~30-50 us.
+        if c.demoted or (c._cpu is not None and now - c._cpu[1] < window) or c.proc.poll() is not None:
             continue
         cpu = _cpu_seconds(c.proc.pid)
         if cpu is None:
             continue
-        if c._cpu is None:
-            c._cpu = (cpu, now)
-            continue
-        if now - c._cpu[1] < window:
-            continue
-        share = (cpu - c._cpu[0]) / (now - c._cpu[1])
+        if c._cpu is not None:
+            share = (cpu - c._cpu[0]) / (now - c._cpu[1])
+            if share > cpu_limit and demote(c.proc.pid):
+                c.demoted = (f'{c.name} used {100 * share:.0f} % of a core over {window:g} s under SCHED_FIFO: put '
+                             'back to normal scheduling by the runner')
+                out.append(c.demoted)
         c._cpu = (cpu, now)
-        if share > cpu_limit and demote(c.proc.pid):
-            c.demoted = (f'{c.name} used {100 * share:.0f} % of a core over {window:g} s under SCHED_FIFO: put back '
-                         'to normal scheduling by the runner')
-            out.append(c.demoted)
+        break
     return out
 
 
