@@ -44,7 +44,7 @@ def _advance(clock: list[float], dt: float = 0.011) -> None:
 def test_peer_alone_every_message_is_accepted(clock):
     g = _Graph()
     g.pubs = [('controller', 1)]
-    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    lock = peers.PublisherLock(g, '/cmd', '/controller', look_in_turns=False)
     assert all(lock.accept(s) for s in range(1, 50))
     assert lock.accept(500), 'a gap (a starved subscriber skipped messages) of the locked writer alone'
     assert lock.refused == 0
@@ -53,7 +53,7 @@ def test_peer_alone_every_message_is_accepted(clock):
 def test_a_foreign_publisher_is_refused_and_ours_go_on(clock):
     g = _Graph()
     g.pubs = [('controller', 1)]
-    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    lock = peers.PublisherLock(g, '/cmd', '/controller', look_in_turns=False)
     for s in range(1, 101):
         assert lock.accept(s)
     g.pubs.append(('rogue', 2))
@@ -71,14 +71,14 @@ def test_a_foreign_publisher_is_refused_and_ours_go_on(clock):
 def test_nothing_is_accepted_from_a_stranger_alone(clock):
     g = _Graph()
     g.pubs = [('rogue', 2)]
-    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    lock = peers.PublisherLock(g, '/cmd', '/controller', look_in_turns=False)
     assert not lock.accept(1) and not lock.accept(2)
 
 
 def test_a_restarted_peer_is_followed_once_the_old_writer_is_silent(clock):
     g = _Graph()
     g.pubs = [('controller', 1)]
-    lock = peers.PublisherLock(g, '/cmd', '/controller')
+    lock = peers.PublisherLock(g, '/cmd', '/controller', look_in_turns=False)
     for s in range(1, 300):
         assert lock.accept(s)
     g.pubs.append(('controller', 7))        # the new process; the graph still lists the killed one
@@ -104,18 +104,56 @@ def test_the_sole_writer_whose_node_the_graph_does_not_know_yet_is_accepted_unti
     is locked to; once the graph names it another node, what follows is refused."""
     g = _Graph()
     g.pubs = [(peers.UNKNOWN_NODE, 1)]
-    lock = peers.PublisherLock(g, '/marker', '/scara_plant')
+    lock = peers.PublisherLock(g, '/marker', '/scara_plant', look_in_turns=False)
     assert lock.accept(1) and lock.accept(2)
     g.pubs = [('scara_plant', 1)]                   # named: ours
     _advance(clock, peers.GRAPH_PERIOD)
     assert all(lock.accept(s) for s in range(3, 20)) and lock.refused == 0
     g2 = _Graph()
     g2.pubs = [(peers.UNKNOWN_NODE, 7)]
-    lock2 = peers.PublisherLock(g2, '/marker', '/scara_plant')
+    lock2 = peers.PublisherLock(g2, '/marker', '/scara_plant', look_in_turns=False)
     assert lock2.accept(1)
     g2.pubs = [('rogue', 7)]                        # named: a stranger
     _advance(clock, peers.GRAPH_PERIOD)
     assert not lock2.accept(2) and not lock2.accept(3) and lock2.foreign == ['/rogue']
     g3 = _Graph()
     g3.pubs = [(peers.UNKNOWN_NODE, 1), (peers.UNKNOWN_NODE, 2)]
-    assert not peers.PublisherLock(g3, '/marker', '/scara_plant').accept(1), 'two unnamed writers: not known'
+    lock3 = peers.PublisherLock(g3, '/marker', '/scara_plant', look_in_turns=False)
+    assert not lock3.accept(1), 'two unnamed writers: not known'
+
+
+class _NodeWithTimers(_Graph):
+    """A fake node that also makes timers (kept, not run) and counts the graph queries."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.timers: list[tuple[float, object]] = []
+        self.queries = 0
+
+    def create_timer(self, period: float, callback: object, clock: object = None) -> object:
+        self.timers.append((period, callback))
+        return callback
+
+    def get_publishers_info_by_topic(self, topic: str) -> list[_Info]:
+        self.queries += 1
+        return super().get_publishers_info_by_topic(topic)
+
+
+def test_the_periodic_look_at_the_graph_runs_in_a_timer_not_in_the_message_path(clock):
+    """A lock on a node looks at the graph from a timer every GRAPH_PERIOD (the executor's turn, in a realtime
+    loop's slack): accept() queries the graph once at the start and on anomalies only -- the query cost ~0.3 ms
+    inside the handler, a late deadline every GRAPH_PERIOD. A change the timer's look finds refuses what follows."""
+    g = _NodeWithTimers()
+    g.pubs = [(peers.UNKNOWN_NODE, 7)]
+    lock = peers.PublisherLock(g, '/marker', '/scara_plant')
+    assert [p for p, _ in g.timers] == [peers.GRAPH_PERIOD]
+    for s in range(1, 1001):                       # 1 s of messages at 1 kHz
+        assert lock.accept(s)
+        _advance(clock, 0.001)
+    assert g.queries == 1
+    g.pubs = [('rogue', 7)]                        # the graph names the writer: a stranger
+    g.timers[0][1]()                               # the timer's turn
+    assert g.queries == 2
+    _advance(clock)
+    assert not lock.accept(1001) and lock.foreign == ['/rogue']
+    assert peers.PublisherLock(g, '/cmd', '').timer is None, 'no peer: nothing to look for'

@@ -80,7 +80,7 @@ class PublisherLock:
     refused; ``foreign`` lists the other publishers last seen.
     """
 
-    def __init__(self, node: Node, topic: str, peer: str) -> None:
+    def __init__(self, node: Node, topic: str, peer: str, *, look_in_turns: bool = True) -> None:
         self.node = node
         self.topic = topic
         self.peer = peer
@@ -95,6 +95,15 @@ class PublisherLock:
         self._last_accepted = 0.0
         self._next_look = 0.0
         self._next_forced = 0.0
+        #: The periodic look at the graph in a timer (the executor's turn, which a realtime loop gives in its slack),
+        #: not in accept(): the query (rclpy's get_publishers_info_by_topic) costs ~0.3 ms, and inside the input's
+        #: handler it made the plant's deadline that late every GRAPH_PERIOD (measured 2026-12-21, README).
+        #: ``look_in_turns=False`` (a node without an executor, tests): accept() looks every GRAPH_PERIOD itself.
+        self.timer = None
+        if look_in_turns and peer:
+            from dual_space_controller.ros.process import steady_clock
+
+            self.timer = node.create_timer(GRAPH_PERIOD, self.look, clock=steady_clock())
 
     @property
     def peer_publishers(self) -> int:
@@ -129,7 +138,8 @@ class PublisherLock:
         if not self.peer:
             return True
         now = time.monotonic()
-        self.look()
+        if self.timer is None or not self._next_look:     # the first look, or no timer
+            self.look()
         last = self._last_seq
         if self._ours() and seq is not None and last is not None and last < seq <= last + SEQUENCE_WINDOW:
             self._last_seq, self._last_accepted = seq, now
