@@ -233,6 +233,29 @@ def test_the_guard_reads_every_thread_of_a_process() -> None:
     assert realtime.CpuGuard(0.5, 0.2, 5, print).tripped is None
 
 
+def test_the_process_clock_is_the_sum_of_its_threads() -> None:
+    """process_cpu_ns (the guard's reading every window, one system call) is every thread's CPU time together, as
+    the per-thread files say it, and grows with a thread's work; a process that is gone reads None."""
+    from dual_space_controller.ros import cpu_guard
+
+    def spin() -> None:
+        t = time.thread_time() + 0.2
+        while time.thread_time() < t:
+            pass
+
+    worker = threading.Thread(target=spin)
+    before = cpu_guard.process_cpu_ns(os.getpid())
+    worker.start()
+    worker.join()
+    per = cpu_guard.thread_cpu_ns(os.getpid())
+    total = cpu_guard.process_cpu_ns(os.getpid())
+    assert before is not None and total is not None and per is not None
+    assert total - before >= 0.2e9
+    # the ended worker's time stays in the process clock, gone from the thread files: at least their sum
+    assert total >= sum(ns for ns, _ in per.values())
+    assert cpu_guard.process_cpu_ns(2 ** 22 + 12345) is None
+
+
 def test_the_guards_clocks_keep_their_files_and_follow_new_and_ended_threads() -> None:
     """ThreadClocks: one file per thread, kept open from one reading to the next (a pass of the guard is time its
     loop waits), a thread started since the last reading read too, an ended one's file closed; CPU times rise."""

@@ -5,7 +5,8 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
     python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY
 
 Every ``WINDOW`` s it reads the CPU time of the threads of process ``PID`` that run under SCHED_FIFO (or
-SCHED_RR) (``/proc/PID/task/*/schedstat``, ns; a thread under normal scheduling cannot starve the machine) and
+SCHED_RR) (the process's CPU-time clock, and ``/proc/PID/task/*/schedstat`` when that is above the budget; a thread
+under normal scheduling cannot starve the machine) and
 prints ``ready`` once, then ``share S`` whenever S, the share of one core those threads used over the window, is a
 new peak; when ``S > BUDGET`` it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints
 ``trip TEXT`` and exits.
@@ -109,27 +110,59 @@ def demote(pid: int) -> int:
     return n
 
 
+def process_cpu_ns(pid: int) -> int | None:
+    """The CPU time of all threads of ``pid`` together (ns); None once it is gone.
+
+    Its process CPU-time clock (what ``clock_getcpuclockid`` gives: ``(~pid << 3) | CPUCLOCK_SCHED``): one system
+    call.
+    """
+    try:
+        return time.clock_gettime_ns(((~pid) << 3) | 2)
+    except OSError:
+        return None
+
+
 def guard(pid: int, budget: float, window: float) -> str | None:
-    """Watch ``pid`` until it exceeds ``budget`` (then demote it and return the text) or ends (None)."""
+    """Watch ``pid`` until it exceeds ``budget`` (then demote it and return the text) or ends (None).
+
+    Each window reads the whole process's CPU time (:func:`process_cpu_ns`, ~1 us); only when that share is above
+    the budget -- its SCHED_FIFO threads' share cannot be above it otherwise -- does it read each thread
+    (:class:`ThreadClocks`): every thread under SCHED_FIFO/RR, as in a node, trips at once; else the threads'
+    readings are the start of the next window, which then counts the SCHED_FIFO threads alone. The per-thread
+    pass of every window cost its loop 0.18-0.31 ms of the CPU once a second (measured 2026-12-21, README).
+    """
     def say(line: str) -> None:
         print(line, flush=True)
 
     clocks = ThreadClocks(pid)
-    cpu0, wall0 = clocks.read(), time.monotonic_ns()
+    total0, wall0 = process_cpu_ns(pid), time.monotonic_ns()
+    threads0: tuple[dict[int, tuple[int, bool]], int] | None = None    # per-thread readings (ns) and when
     say('ready')
     peak = -1.0
-    while cpu0 is not None:
+    while total0 is not None:
         time.sleep(window)
-        cpu, wall = clocks.read(), time.monotonic_ns()
-        if cpu is None:
+        total, wall = process_cpu_ns(pid), time.monotonic_ns()
+        if total is None:
             return None
-        # what the threads under SCHED_FIFO now used since the last reading (a thread new since then: all of it)
-        share = sum(ns - cpu0.get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(1, wall - wall0)
-        cpu0, wall0 = cpu, wall
-        if share > peak:          # only a new peak: each line wakes a thread of the guarded process (its GIL)
+        share: float | None = (total - total0) / max(1, wall - wall0)
+        total0, wall0 = total, wall
+        if share is not None and share > budget:
+            cpu = clocks.read()
+            if cpu is None:
+                return None
+            if not all(rt for _, rt in cpu.values()):
+                # threads under normal scheduling: what the SCHED_FIFO ones used since the threads' last reading
+                # (a thread new since then: all of it); not known in the first such window
+                share = None if threads0 is None else sum(
+                    ns - threads0[0].get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(
+                    1, wall - threads0[1])
+            threads0 = (cpu, wall)
+        else:
+            threads0 = None
+        if share is not None and share > peak:   # only a new peak: each line wakes a thread of the guarded process
             peak = share
             say(f'share {share:.4f}')
-        if share > budget:
+        if share is not None and share > budget:
             demote(pid)
             text = (f'SCHED_FIFO dropped: its SCHED_FIFO threads used {100 * share:.0f} % of a core over '
                     f'{window:g} s (> realtime.cpu_budget = {100 * budget:.0f} %); normal scheduling from now on')
