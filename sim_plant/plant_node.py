@@ -298,9 +298,8 @@ class PlantNode(Node):
         sent = int(info.get('source_timestamp') or 0)
         arrival = max((rcv for src, rcv in self._cmds if src <= sent), default=0, key=lambda r: r)
         if arrival and arrival >= t_pub:
-            self.stats.latency.add(arrival - t_pub)
-            if arrival > self._stamp0 + (k + 1) * self.dt_ns:
-                self.stats.late_answers += 1
+            self.stats.answer(k, arrival - t_pub, arrival > self._stamp0 + (k + 1) * self.dt_ns,
+                              t_pub + self._t0 - self._stamp0)     # the publication on the monotonic clock
 
     # -- the update step ------------------------------------------------------------------------------------
     def _swap(self, new: ScaraPlant) -> None:
@@ -529,12 +528,8 @@ class PlantNode(Node):
             self._step_realtime(now)
             if behind:
                 self._catch_up(now, behind)
-            stats.skipped += behind
+            stats.deadline(k, deadline, now, behind, dt_ns)
             k += behind
-            late = now - (self._t0 + k * dt_ns)
-            stats.lateness.add(late)
-            if late > stats.late_threshold_ns:
-                stats.late += 1
         stats.periods += 1
         self._cmd_since_pub = False
         if self.echo_sub is not None:
@@ -573,7 +568,8 @@ class PlantNode(Node):
         d = self.stats.as_dict()
         d['hops_ms'] = realtime.summaries(deadline_to_state_published=self.hop_publish,
                                           command_transport=self.hop_command, command_wait=self.hop_command_wait)
-        self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items()))
+        self.get_logger().info('realtime loop: ' + ', '.join(f'{k} = {v}' for k, v in d.items() if k != 'events')
+                               + f", events = {len(d['events'])} (stats_file)")
         self._write_stats(d)
 
     def _write_stats(self, d: dict[str, Any]) -> None:

@@ -439,8 +439,21 @@ def record_arrival(transport: Histogram, wait: Histogram, info: Any, taken_ns: i
         wait.add(taken_ns - rcv)
 
 
+#: Late periods and answers a :class:`LoopStats` lists with their times (``events``; the counts go on beyond it).
+EVENT_CAP = 5000
+#: A period is listed when its deadline's action started this late (ns), an answer when it took this long.
+EVENT_LATE_NS = 200_000
+EVENT_ANSWER_NS = 700_000
+
+
 class LoopStats:
-    """A deadline loop's statistics in constant memory: lateness, skipped periods, latency (ns histograms)."""
+    """A deadline loop's statistics in constant memory: lateness, skipped periods, latency (ns histograms).
+
+    ``events`` lists the first :data:`EVENT_CAP` late periods and late answers with their monotonic times, so a
+    trace of the machine can say what ran instead (``bench/trace_realtime.py``): ``['deadline', k, late_ns,
+    deadline_ns]`` (whole periods skipped included in late_ns), ``['answer', k, latency_ns, published_ns]`` (the
+    state's publication).
+    """
 
     def __init__(self, late_threshold_ns: int) -> None:
         self.late_threshold_ns = late_threshold_ns
@@ -451,6 +464,27 @@ class LoopStats:
         self.late_answers = 0        #: answers (latency probe) that arrived after the next deadline
         self.lateness = Histogram()
         self.latency = Histogram()
+        self.events: list[list[Any]] = []
+
+    def deadline(self, k: int, deadline_ns: int, now_ns: int, behind: int, period_ns: int) -> None:
+        """The action of period ``k`` (due at ``deadline_ns``) started at ``now_ns``, ``behind`` periods late."""
+        self.skipped += behind
+        late = now_ns - deadline_ns - behind * period_ns
+        self.lateness.add(late)
+        if late > self.late_threshold_ns:
+            self.late += 1
+        if now_ns - deadline_ns > EVENT_LATE_NS and len(self.events) < EVENT_CAP:
+            self.events.append(['deadline', k, now_ns - deadline_ns, deadline_ns])
+
+    def answer(self, k: int, latency_ns: int, late: bool, published_ns: int) -> None:
+        """The answer to period ``k``'s state took ``latency_ns``.
+
+        ``late``: it came after the next deadline; ``published_ns``: the state's publication (monotonic).
+        """
+        self.latency.add(latency_ns)
+        self.late_answers += late
+        if latency_ns > EVENT_ANSWER_NS and len(self.events) < EVENT_CAP:
+            self.events.append(['answer', k, latency_ns, published_ns])
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (times in ms)."""
@@ -472,4 +506,5 @@ class LoopStats:
             'latency_over_period_share': lat.share_above(1_000_000),
             'lateness_median_ms': late.percentile(50), 'lateness_p99_ms': late.percentile(99),
             'lateness_max_ms': late.max_ns * 1e-6 if late.count else None,
+            'events': self.events,
         }
