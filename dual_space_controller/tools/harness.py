@@ -12,7 +12,7 @@ here. What it guarantees (issue 10):
   (:meth:`Child.stop`); :func:`stop_all` stops the loop's nodes before the recorder, so the recorder sees their
   last messages and closes a complete bag.
 * **Supervision cannot be starved**: :func:`supervise` blocks in short sleeps (never polls in a loop) and may
-  run under SCHED_FIFO above the nodes (``priority``); it also watches each child's CPU time from ``/proc`` and
+  run under SCHED_FIFO above the nodes (``priority``); it also watches each child's CPU time (its CPU-time clock) and
   puts a child that uses more than ``cpu_limit`` of a core at SCHED_FIFO back under normal scheduling (the
   outer line behind each node's own CPU guard, see :mod:`dual_space_controller.ros.realtime`).
 * **Signals**: :class:`Interruption` turns SIGINT/SIGTERM of the runner into a flag that the supervision loop
@@ -35,7 +35,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
-from dual_space_controller.ros.cpu_guard import demote
+from dual_space_controller.ros.cpu_guard import demote, process_cpu_ns
 from dual_space_controller.tools.dds_profile import default_profile_file
 from dual_space_controller.tools.hosts import NetnsHosts, host_of
 
@@ -43,7 +43,6 @@ from dual_space_controller.tools.hosts import NetnsHosts, host_of
 STOP_TIMEOUT = 5.0
 #: Environment variable of the runner's pid (see :func:`dual_space_controller.ros.process.run_node`).
 PARENT_PID_ENV = 'DSC_PARENT_PID'
-_CLK_TCK = os.sysconf('SC_CLK_TCK')
 
 
 @dataclass
@@ -249,11 +248,8 @@ def fifo(priority: int, on_trip: Callable[[str], None] | None = None) -> Iterato
 
 
 def _cpu_seconds(pid: int) -> float | None:
-    try:
-        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+    ns = process_cpu_ns(pid)      # its process CPU-time clock: one system call (/proc/PID/stat: 30-50 us)
+    return None if ns is None else ns * 1e-9
 
 
 def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) -> list[str]:
@@ -264,9 +260,9 @@ def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) 
     out = []
     now = time.monotonic()
     for c in children:
-        # The window first, and one child's /proc/PID/stat a call: the runner calls this every 50 ms above the
-        # nodes, on the controller's CPU, and reading every child's each time made a call ~0.45 ms there (answers
-        # late: README, realtime); one reading is ~30-50 us.
+        # The window first, and one child's CPU time a call: the runner calls this above the nodes, on the
+        # controller's CPU, and reading every child's /proc/PID/stat each time made a call ~0.45 ms there (answers
+        # late: README, realtime).
         if c.demoted or (c._cpu is not None and now - c._cpu[1] < window) or c.proc.poll() is not None:
             continue
         cpu = _cpu_seconds(c.proc.pid)
@@ -283,8 +279,15 @@ def watch_cpu(children: Sequence[Child], cpu_limit: float, window: float = 2.0) 
     return out
 
 
+#: How often the runner looks at its children (s). In a realtime run it looks at SCHED_FIFO 30 on the controller's
+#: CPU, and a look cost 0.14 ms of it (measured per wake, 2026-12-21): every 50 ms that was a delayed command now
+#: and then; 0.2 s keeps a child's death, a signal or the time limit noticed within a fifth of a second.
+SUPERVISE_POLL = 0.2
+
+
 def supervise(children: Sequence[Child], main: Child, time_limit: float, interruption: Interruption | None,
-              *, poll: float = 0.05, cpu_limit: float = 0.97, between: Callable[[], None] | None = None) -> list[str]:
+              *, poll: float = SUPERVISE_POLL, cpu_limit: float = 0.97,
+              between: Callable[[], None] | None = None) -> list[str]:
     """Wait until ``main`` ends, another child dies, ``time_limit`` s pass or a signal arrives; the problems.
 
     Blocks in sleeps of ``poll`` s (or in ``between()``, e.g. an executor's spin, when the runner also
