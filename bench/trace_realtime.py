@@ -11,7 +11,9 @@ plant lists its late periods (the deadline's action later than 0.2 ms) and its l
 longer than 0.7 ms) with their monotonic times (its stats file, ``events``: ``ros/realtime.LoopStats``). For each
 event inside the trace the script sums, per task, the time it ran on the CPU that mattered -- the plant's for a
 late period (from the deadline to the action), the controller's for a late answer (from the state's publication
-to the command's arrival) -- and prints per task in how many events it ran at least 50 us, and for how long in all.
+to the command's arrival) -- and prints per task in how many events it ran at least 50 us, and for how long in all; and
+for each thread of our processes how often it ran in the trace and how long a run took (its cost to the CPU a
+wake, e.g. a CPU guard's pass).
 Tasks are named by process (``plant``, ``controller``, ``camera``, ``recorder``, ``runner``; a CPU guard by
 whose it is, ``guard(plant)``) and thread, other processes by their thread name. What the tables showed on
 2026-12-21: README, realtime.
@@ -193,6 +195,21 @@ def main(argv: list[str] | None = None) -> int:
         lines += _table(title, len(windows), covered, events, total)
         result[key] = {'listed': len(windows), 'in_trace': covered,
                        'tasks': {n: {'events': events[n], 'ms': round(1e3 * total[n], 3)} for n in events}}
+    # what each of our processes' threads costs its CPU a wake: a run from a switch in to the next switch out
+    runs: defaultdict[str, list[float]] = defaultdict(list)
+    for segs in per_cpu.values():
+        for s0, s1, tid, comm in segs:
+            if (name := name_of(tid, comm)) is not None and ':' in name:
+                runs[name].append(s1 - s0)
+    span = max((segs[-1][1] - segs[0][0] for segs in per_cpu.values() if segs), default=0.0) or 1.0
+    lines.append('our threads: runs a second, CPU a run mean / max (us), share of a core')
+    result['runs'] = {}
+    for name, r in sorted(runs.items(), key=lambda kv: -sum(kv[1])):
+        result['runs'][name] = {'per_s': round(len(r) / span, 1), 'mean_us': round(1e6 * sum(r) / len(r), 1),
+                                'max_us': round(1e6 * max(r), 1), 'share': round(sum(r) / span, 4)}
+        x = result['runs'][name]
+        lines.append(f"  {name:32s} {x['per_s']:8.1f} /s {x['mean_us']:8.1f} / {x['max_us']:8.1f} us "
+                     f"{100 * x['share']:6.2f} %")
     print('\n'.join(lines))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))

@@ -122,17 +122,24 @@ def test_the_sole_writer_whose_node_the_graph_does_not_know_yet_is_accepted_unti
     assert not lock3.accept(1), 'two unnamed writers: not known'
 
 
+class _FakeTimer:
+    def __init__(self, period: float, callback) -> None:
+        self.timer_period_ns = round(period * 1e9)
+        self.callback = callback
+
+
 class _NodeWithTimers(_Graph):
     """A fake node that also makes timers (kept, not run) and counts the graph queries."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.timers: list[tuple[float, object]] = []
+        self.timers: list[_FakeTimer] = []
         self.queries = 0
 
     def create_timer(self, period: float, callback: object, clock: object = None) -> object:
-        self.timers.append((period, callback))
-        return callback
+        timer = _FakeTimer(period, callback)
+        self.timers.append(timer)
+        return timer
 
     def get_publishers_info_by_topic(self, topic: str) -> list[_Info]:
         self.queries += 1
@@ -146,14 +153,32 @@ def test_the_periodic_look_at_the_graph_runs_in_a_timer_not_in_the_message_path(
     g = _NodeWithTimers()
     g.pubs = [(peers.UNKNOWN_NODE, 7)]
     lock = peers.PublisherLock(g, '/marker', '/scara_plant')
-    assert [p for p, _ in g.timers] == [peers.GRAPH_PERIOD]
+    assert [t.timer_period_ns for t in g.timers] == [round(peers.GRAPH_PERIOD * 1e9)]
     for s in range(1, 1001):                       # 1 s of messages at 1 kHz
         assert lock.accept(s)
         _advance(clock, 0.001)
     assert g.queries == 1
     g.pubs = [('rogue', 7)]                        # the graph names the writer: a stranger
-    g.timers[0][1]()                               # the timer's turn
+    g.timers[0].callback()                         # the timer's turn
     assert g.queries == 2
     _advance(clock)
     assert not lock.accept(1001) and lock.foreign == ['/rogue']
     assert peers.PublisherLock(g, '/cmd', '').timer is None, 'no peer: nothing to look for'
+
+
+def test_a_nodes_locks_share_one_timer_that_looks_at_one_of_them_a_firing(clock):
+    """Two locks of one node (the controller's joint states and images): one timer at GRAPH_PERIOD / 2, each
+    firing one query, in turn, so each lock is looked at every GRAPH_PERIOD and a turn holds one query."""
+    g = _NodeWithTimers()
+    g.pubs = [('scara_plant', 1)]
+    a = peers.PublisherLock(g, '/joint_states', '/scara_plant')
+    b = peers.PublisherLock(g, '/image_points', '/scara_plant')
+    assert len(g.timers) == 1 and a.timer is b.timer is g.timers[0]
+    assert g.timers[0].timer_period_ns == round(peers.GRAPH_PERIOD * 1e9 / 2)
+    looked = []
+    a.refresh = lambda now: looked.append('a')   # type: ignore[method-assign]
+    b.refresh = lambda now: looked.append('b')   # type: ignore[method-assign]
+    for _ in range(4):
+        g.timers[0].callback()
+    assert looked == ['a', 'b', 'a', 'b']
+    assert peers.PublisherLock(_NodeWithTimers(), '/x', '/p').timer is not g.timers[0], 'one timer per node'

@@ -28,6 +28,7 @@ run on the domain) and :func:`missing_subscribers` (named peers have not subscri
 from __future__ import annotations
 
 import time
+import weakref
 from typing import Any
 
 from rclpy.node import Node
@@ -96,14 +97,11 @@ class PublisherLock:
         self._next_look = 0.0
         self._next_forced = 0.0
         #: The periodic look at the graph in a timer (the executor's turn, which a realtime loop gives in its slack),
-        #: not in accept(): the query (rclpy's get_publishers_info_by_topic) costs ~0.3 ms, and inside the input's
-        #: handler it made the plant's deadline that late every GRAPH_PERIOD (measured 2026-12-21, README).
+        #: not in accept(): inside the input's handler the query (rclpy's get_publishers_info_by_topic, 0.05 ms
+        #: warm, more in a loop) made the plant's deadline 0.2-0.47 ms late every GRAPH_PERIOD (measured
+        #: 2026-12-21, README). One timer per node looks at one of its locks a firing (:class:`_Looker`).
         #: ``look_in_turns=False`` (a node without an executor, tests): accept() looks every GRAPH_PERIOD itself.
-        self.timer = None
-        if look_in_turns and peer:
-            from dual_space_controller.ros.process import steady_clock
-
-            self.timer = node.create_timer(GRAPH_PERIOD, self.look, clock=steady_clock())
+        self.timer = _Looker.of(node).add(self) if look_in_turns and peer else None
 
     @property
     def peer_publishers(self) -> int:
@@ -120,6 +118,10 @@ class PublisherLock:
         now = time.monotonic()
         if now < (self._next_forced if force else self._next_look):
             return
+        self.refresh(now)
+
+    def refresh(self, now: float) -> None:
+        """Read the topic's publishers from the graph now (``now``: time.monotonic())."""
         self._next_look, self._next_forced = now + GRAPH_PERIOD, now + 0.01
         infos = self.node.get_publishers_info_by_topic(self.topic)
         named = [(full_name(i.node_name, i.node_namespace), tuple(i.endpoint_gid)) for i in infos
@@ -172,3 +174,41 @@ class PublisherLock:
         """Status key-values."""
         return {f'{self.topic} foreign publishers': ', '.join(self.foreign) or 'none',
                 f'{self.topic} refused (foreign)': self.refused}
+
+
+class _Looker:
+    """One steady timer per node for its locks' periodic looks at the graph.
+
+    One lock a firing, in turn, every GRAPH_PERIOD / n: each lock is looked at every GRAPH_PERIOD, and an executor
+    turn holds at most one query (the controller's two locks, made together, would otherwise look in the same
+    turn, which a realtime loop gives between its answer and the next joint state).
+    """
+
+    @classmethod
+    def of(cls, node: Any) -> _Looker:
+        """The node's looker (made with its first lock)."""
+        looker = _LOOKERS.get(node)
+        if looker is None:
+            looker = _LOOKERS[node] = cls(node)
+        return looker
+
+    def __init__(self, node: Any) -> None:
+        from dual_space_controller.ros.process import steady_clock
+
+        self.locks: list[PublisherLock] = []
+        self._next = 0
+        self.timer = node.create_timer(GRAPH_PERIOD, self._fire, clock=steady_clock())
+
+    def add(self, lock: PublisherLock) -> Any:
+        """Look at ``lock`` too; the timer."""
+        self.locks.append(lock)
+        self.timer.timer_period_ns = round(GRAPH_PERIOD * 1e9 / len(self.locks))
+        return self.timer
+
+    def _fire(self) -> None:
+        lock = self.locks[self._next % len(self.locks)]
+        self._next += 1
+        lock.refresh(time.monotonic())
+
+
+_LOOKERS: weakref.WeakKeyDictionary[Any, _Looker] = weakref.WeakKeyDictionary()
