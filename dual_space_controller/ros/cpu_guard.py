@@ -5,11 +5,10 @@ Usage (started by :class:`dual_space_controller.ros.realtime.CpuGuard`, not by h
     python -m dual_space_controller.ros.cpu_guard PID BUDGET WINDOW PRIORITY
 
 Every ``WINDOW`` s it reads the CPU time of the threads of process ``PID`` that run under SCHED_FIFO (or
-SCHED_RR) (the process's CPU-time clock, and ``/proc/PID/task/*/schedstat`` when that is above the budget; a thread
-under normal scheduling cannot starve the machine) and
-prints ``ready`` once, then ``share S`` whenever S, the share of one core those threads used over the window, is a
-new peak; when ``S > BUDGET`` it puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints
-``trip TEXT`` and exits.
+SCHED_RR): the process's CPU-time clock, and each thread's ``/proc/PID/task/TID/schedstat`` only when that is above
+the budget (a thread under normal scheduling cannot starve the machine). It prints ``ready`` once, then ``share
+S`` whenever S, the share of one core those threads used over the window, is a new peak; when ``S > BUDGET`` it
+puts every thread of ``PID`` back under normal scheduling (SCHED_OTHER), prints ``trip TEXT`` and exits.
 It runs at SCHED_FIFO ``PRIORITY`` (one above the guarded loop) on the CPUs it inherited (the guarded
 process's), so it runs while that process spins; it only sleeps and reads ``/proc``.
 

@@ -28,7 +28,6 @@ run on the domain) and :func:`missing_subscribers` (named peers have not subscri
 from __future__ import annotations
 
 import time
-import weakref
 from typing import Any
 
 from rclpy.node import Node
@@ -186,10 +185,11 @@ class _Looker:
 
     @classmethod
     def of(cls, node: Any) -> _Looker:
-        """The node's looker (made with its first lock)."""
-        looker = _LOOKERS.get(node)
+        """The node's looker (made with its first lock, kept by the node)."""
+        looker = getattr(node, '_publisher_lock_looker', None)
         if looker is None:
-            looker = _LOOKERS[node] = cls(node)
+            looker = cls(node)
+            node._publisher_lock_looker = looker
         return looker
 
     def __init__(self, node: Any) -> None:
@@ -209,6 +209,3 @@ class _Looker:
         lock = self.locks[self._next % len(self.locks)]
         self._next += 1
         lock.refresh(time.monotonic())
-
-
-_LOOKERS: weakref.WeakKeyDictionary[Any, _Looker] = weakref.WeakKeyDictionary()
