@@ -72,10 +72,13 @@ EXACT = 0.0
 #: delivery. Idle machine: median about -1/(2 CLOCK_HZ), every lag within a few ms of the clock period; a loaded
 #: 2-core host deschedules processes for tens of ms at times, and for over a second now and then (measured:
 #: 1.26 s at a load average of 12). LAG_TYPICAL bounds the median, LAG_MIN and LAG_MAX every single message
-#: (a wrong time base would be off by the recording's epoch, ~1.8e9 s).
+#: (a wrong time base would be off by the recording's epoch, ~1.8e9 s). The median was -4 .. +1 ms in 14 runs of
+#: this module on 2026-12-21 and 36 and 57 ms in two full-suite runs while the hypervisor stole CPU (the
+#: controller behind the replay from its first messages on): LAG_TYPICAL leaves room for that, not for a
+#: controller that falls behind the clock (its lag grows to seconds over the 3 s replay).
 CLOCK_HZ = 100.0
 LAG_MIN = -2 / CLOCK_HZ - 0.05
-LAG_TYPICAL = 1 / CLOCK_HZ + 0.02
+LAG_TYPICAL = 1 / CLOCK_HZ + 0.09
 LAG_MAX = 3.0
 
 
@@ -537,7 +540,9 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
     sim = [s for _, s in listener.states]
     assert sim == sorted(sim)
     lag = [(s - log) / 1e9 for s, log in zip(sim, js_log, strict=True)]
-    detail = f'min {min(lag) * 1e3:.1f} ms, median {statistics.median(lag) * 1e3:.1f} ms, max {max(lag) * 1e3:.1f} ms'
+    detail = (f'min {min(lag) * 1e3:.1f} ms, median {statistics.median(lag) * 1e3:.1f} ms, max {max(lag) * 1e3:.1f} '
+              f'ms; median of the first 100 {statistics.median(lag[:100]) * 1e3:.1f} ms, of the last half '
+              f'{statistics.median(lag[len(lag) // 2:]) * 1e3:.1f} ms')
     print(f'replay into the sim-time controller: {STEPS} commands; arrival sim time - recorded time: {detail}')
     assert min(lag) >= LAG_MIN, detail
     assert statistics.median(lag) <= LAG_TYPICAL, detail

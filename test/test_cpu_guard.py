@@ -277,6 +277,10 @@ def test_the_guards_clocks_keep_their_files_and_follow_new_and_ended_threads() -
     assert again is not None and again[main][0] > second[main][0]
     stop.set()
     worker.join()
+    for _ in range(100):       # join() returns before the kernel has removed the thread's task
+        if not os.path.exists(f'/proc/{os.getpid()}/task/{worker.native_id}'):
+            break
+        time.sleep(0.01)
     third = clocks.read()
     assert third is not None and worker.native_id not in third and worker.native_id not in clocks._fds
     clocks.close()
