@@ -28,10 +28,12 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
   default in lockstep: plant and camera in one ``sim_hardware`` process, the controller in another) without the
   recorder, with it in the controller's process (``controller_recorder``: what ``experiment`` records with) and
   with it as a process of its own, separate (plant, camera and controller each a process) without and with the
-  recorder process, and the three nodes in one process; timed by the plant from its first published state to
+  recorder process, and the three nodes in one process without and with the recorder riding along in it
+  (``experiment --in-process``, recorded); timed by the plant from its first published state to
   its last (start-up excluded); beside each, the bare pattern of the same processes (plant -> camera ->
   controller -> plant of small Float64MultiArrays through EventsExecutor callbacks, no maths; + a recorder node
-  subscribed to its four topics, in the controller's process or its own), the anchor measured in the same run;
+  subscribed to its four topics, in the controller's process, its own or the one process), the anchor measured
+  in the same run;
   and for each, where a step's time goes hop by hop (the nodes'
   histograms: median and mean per hop, and the mean along the step's critical path beside the measured time
   per step).
@@ -41,8 +43,9 @@ Prints, measured side by side in one run (the machine is shared: compare ratios,
 "stress", "latency_median_ms", "latency_p99_ms", "missed_share", "missing_command_share", ...}], "lockstep":
 {"multi_process_steps_per_s", "multi_process_recorder_steps_per_s", "in_process_steps_per_s" (the default
 layout), "recorder_process_steps_per_s", "separate_steps_per_s", "separate_recorder_steps_per_s",
-"bare_steps_per_s": {"multi_process", "multi_process_recorder", "recorder_process", "separate",
-"separate_recorder", "in_process"}, "hops_ms": {the same six}}}`` (each
+"in_process_recorder_steps_per_s", "bare_steps_per_s": {"multi_process", "multi_process_recorder",
+"recorder_process", "separate", "separate_recorder", "in_process", "in_process_recorder"}, "hops_ms": {the same
+seven}}}`` (each
 hop ``[median, p99, mean]`` ms).
 
 The whole bench runs under the CPU wake-up latency request ``experiment`` makes (``--cpu-latency``, default 0 us:
@@ -228,7 +231,8 @@ def bare_lockstep(n: int, env: dict[str, str], *, recorder: bool = False, in_pro
     EventsExecutor callbacks) in the processes of ``layout`` (composed: plant and camera in one, the recorder in the
     controller's unless ``recorder_process``): the anchor of the lockstep figures, measured in the same run."""
     if in_process:
-        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, 'camera,controller,plant', str(n), '1'],
+        roles = 'camera,controller,recorder,plant' if recorder else 'camera,controller,plant'
+        out = subprocess.run([sys.executable, '-c', _BARE_LOCKSTEP, roles, str(n), str(2 if recorder else 1)],
                              env=env, capture_output=True, text=True, timeout=120, check=True).stdout
         return float(out.split()[0])
     composed = layout == 'composed'
@@ -560,7 +564,7 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
         kinds: dict[str, dict[str, Any]] = {'multi_process': {}, 'multi_process_recorder': {'recorder': True},
                  'recorder_process': {'recorder': True, 'recorder_process': True},
                  'separate': {'layout': 'separate'}, 'separate_recorder': {'layout': 'separate', 'recorder': True},
-                 'in_process': {'in_process': True}}
+                 'in_process': {'in_process': True}, 'in_process_recorder': {'in_process': True, 'recorder': True}}
         rate: dict[str, float] = {}
         hops_of: dict[str, dict[str, Any]] = {}
         for i, (key, kw) in enumerate(kinds.items()):
@@ -576,8 +580,10 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
         labels = {'multi_process': 'composed (sim_hardware | controller)', 'multi_process_recorder':
                   'composed + recorder in the controller', 'recorder_process': 'composed + recorder process',
                   'separate': 'separate (3 processes)',
-                  'separate_recorder': 'separate + recorder (4 processes)', 'in_process': 'in-process'}
-        targets = {'multi_process_recorder': TARGET_LOCKSTEP_MULTI_RECORDER, 'in_process': TARGET_LOCKSTEP_IN}
+                  'separate_recorder': 'separate + recorder (4 processes)', 'in_process': 'in-process',
+                  'in_process_recorder': 'in-process + recorder'}
+        targets = {'multi_process_recorder': TARGET_LOCKSTEP_MULTI_RECORDER, 'in_process': TARGET_LOCKSTEP_IN,
+                   'in_process_recorder': TARGET_LOCKSTEP_MULTI_RECORDER}
         for key in kinds:
             target = targets.get(key)
             print(f'lockstep, {labels[key]:37} {beside(key)}' + ('' if target is None else

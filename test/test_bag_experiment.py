@@ -5,7 +5,9 @@ One 3 s lockstep run of the line scenario (past t_r ~ 2.2 s, so all three phases
 the module: plant, camera and controller run as processes with the scenario's parameter files
 (:func:`~dual_space_controller.tools.experiment.run_experiment`), a ``recorder`` process records every package topic
 (:func:`~dual_space_controller.tools.experiment.recorder_spec`), and the experiment's in-process collector keeps what
-the nodes published, which is the reference for counts and payloads. Launch-free; every ROS process on
+the nodes published, which is the reference for counts and payloads. The same run is recorded three ways (the
+module's tests see each): the recorder in the controller's process (the default), as a process of its own, and
+riding along with the three nodes in the test's process (``in_process=True``). Launch-free; every ROS process on
 loopback with a domain of its own.
 """
 
@@ -93,10 +95,11 @@ class Recorded:
     offline: RunResult
 
 
-@pytest.fixture(scope='module', params=['inside', 'process'])
+@pytest.fixture(scope='module', params=['inside', 'process', 'in_process'])
 def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
-    """The recorder in the controller's process (``controller_recorder``, the default layout), or its own."""
-    inside = request.param == 'inside'
+    """The recorder in the controller's process (``controller_recorder``, the default layout), or its own, or
+    riding along with the three nodes in this process (``experiment --in-process``)."""
+    inside, in_process = request.param == 'inside', request.param == 'in_process'
     run_dir = tmp_path_factory.mktemp('bag_experiment')
     bag = run_dir / 'bag'
     scn = load_scenario('line')
@@ -105,13 +108,18 @@ def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFa
         mp.setenv('ROS_DOMAIN_ID', str(domain))
         mp.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         # run_experiment stops every child (SIGINT, SIGTERM, SIGKILL) in its finally, also on failure
-        res = run_experiment(scn, 'lockstep', DURATION, run_dir, extra=[recorder_spec(bag, composable=inside)])
-    log = run_dir / ('controller.log' if inside else 'recorder.log')
-    assert res.status == 0, (res.errors, log.read_text())
-    # the default lockstep layout: plant and camera in one process (the recorder gets the marker through DDS)
-    assert res.children == ({'sim_hardware': 0, 'controller': 0} if inside else
-                            {'recorder': 0, 'sim_hardware': 0, 'controller': 0}), res.children
-    assert 'recorder' in log.read_text() and 'closed' in log.read_text()
+        res = run_experiment(scn, 'lockstep', DURATION, run_dir, in_process=in_process,
+                             extra=[recorder_spec(bag, composable=inside or in_process)])
+    if in_process:        # no processes, no logs: the recorder's and the plant's statuses
+        assert res.status == 0, res.errors
+        assert res.children == {'scara_plant': 0, 'recorder': 0}, res.children
+    else:
+        log = run_dir / ('controller.log' if inside else 'recorder.log')
+        assert res.status == 0, (res.errors, log.read_text())
+        # the default lockstep layout: plant and camera in one process (the recorder gets the marker through DDS)
+        assert res.children == ({'sim_hardware': 0, 'controller': 0} if inside else
+                                {'recorder': 0, 'sim_hardware': 0, 'controller': 0}), res.children
+        assert 'recorder' in log.read_text() and 'closed' in log.read_text()
     with BagReader(bag) as reader:    # one publisher per topic: nothing else ran on this domain
         crowded = {t: k for t, k in bag_tools.publishers_per_topic(reader, bag_tools.PACKAGE_TOPICS).items() if k != 1}
     assert not crowded, f'publishers per topic {crowded}: another process used ROS_DOMAIN_ID {domain}'
@@ -482,6 +490,11 @@ def test_replay_with_clock_drives_a_controller_in_sim_time(recorded: Recorded, r
     after its next announcement (measured here: up to 2.4 s), so the listener would miss the start of the
     clock; the command-line path of ``replay --clock`` is covered by test_bag_replay.py.
     """
+    if recorded.res.layout == 'in-process':
+        # the replay plays at the recording's pace: an in-process run steps ~2x faster than the processes, and a
+        # controller process fed its 3,000 states in 0.8 s falls behind under load (lags of 0.1-0.25 s seen); the
+        # replay is the same code whatever recorded the bag, and its pace is tested with the other two bags
+        pytest.skip('replay pace: tested with the bags of the multi-process runs')
     with BagReader(recorded.bag) as reader:
         js_log = [m.log_time_ns for m in reader.messages({ros_topics.TOPIC_JOINT_STATES})]
         recorded_commands = [m.data for m in reader.messages({ros_topics.TOPIC_COMMANDS})]

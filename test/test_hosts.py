@@ -72,7 +72,9 @@ def test_experiment_refuses_netem_without_hosts_and_a_bad_spec(capsys):
     assert experiment.main(['--hosts', 'netns', '--netem', 'loss 1', '--no-record']) == 1
     assert 'loss must be a percentage' in capsys.readouterr().err
     assert experiment.main(['--hosts', 'netns', '--in-process']) == 1
-    assert 'not with --in-process' in capsys.readouterr().err
+    assert '--hosts netns runs processes: not with --in-process' in capsys.readouterr().err
+    assert experiment.main(['--recorder-process', '--in-process']) == 1
+    assert '--recorder-process runs processes: not with --in-process' in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from dual_space_controller.core.errors import DscError
 from dual_space_controller.ros import polling
 from dual_space_controller.ros.controller_node import ControllerNode
 from dual_space_controller.ros.messages import image_points_msg, joint_state_msg
@@ -38,7 +39,8 @@ from dual_space_controller.ros.topics import (
     TOPIC_MARKER,
 )
 from dual_space_controller.tools.experiment import run_experiment
-from dual_space_controller.tools.graph import LOCKSTEP_HOPS, lockstep_path
+from dual_space_controller.tools.graph import LOCKSTEP_HOPS, lockstep_path, recorder_spec
+from dual_space_controller.tools.in_process import in_process_recorder
 from dual_space_controller.tools.offline import run_offline
 from dual_space_controller.tools.scenario import load_scenario, scenario_files
 
@@ -113,6 +115,19 @@ def test_lockstep_in_process_equals_offline(ros_domain, no_leftover_processes, t
         extra = (str(tmp_path / 'latency.yaml'),)
     res = run_experiment(load_scenario('line', list(extra)), 'lockstep', DURATION, tmp_path / 'run', in_process=True)
     _check_equal_to_offline(res, f'lockstep in-process ({variant})', extra)
+
+
+def test_in_process_runs_record_with_a_recorder_that_rides_along_only(tmp_path):
+    # the run records what a composable recorder child asks for, in the process (test_bag_experiment.py: the bag)
+    assert in_process_recorder('lockstep', []) is None
+    params = in_process_recorder('lockstep', [recorder_spec(tmp_path / 'bag')])
+    assert params is not None and params['output'] == str(tmp_path / 'bag')
+    with pytest.raises(DscError, match='starts no processes: not recorder'):
+        in_process_recorder('lockstep', [recorder_spec(tmp_path / 'bag', composable=False)])
+    with pytest.raises(DscError, match='starts no processes: not recorder, recorder'):
+        in_process_recorder('lockstep', [recorder_spec(tmp_path / 'a'), recorder_spec(tmp_path / 'b')])
+    with pytest.raises(DscError, match='lockstep only'):
+        in_process_recorder('realtime', [recorder_spec(tmp_path / 'bag')])
 
 
 @pytest.mark.parametrize('layout', ['composed', 'separate'])

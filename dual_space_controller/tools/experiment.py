@@ -14,7 +14,8 @@ with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the runner's ``ROS_DOMAIN_I
 ``sim_plant.sim_hardware`` (two process boundaries a step instead of three), and the recorder rides in the
 controller's process (``dual_space_controller.ros.controller_recorder``; ``--recorder-process``: a process of its
 own, as always in the separate layout and in realtime). ``--in-process``: the three nodes
-on one loop in this process, their messages handed over in it (``ros/polling.LocalBus``). In realtime mode the
+on one loop in this process, their messages handed over in it (``ros/polling.LocalBus``), recorded in lockstep by a
+recorder riding along in it (:mod:`~dual_space_controller.tools.in_process`; the same bag). In realtime mode the
 node processes (and this process while it collects) run under SCHED_FIFO ``--priority`` (default 20; 0: normal
 scheduling; refused without the privilege: a warning). While they run, the CPUs are asked to wake within
 ``--cpu-latency`` us (PM QoS; default 0: idle CPUs poll; :class:`~dual_space_controller.ros.realtime.CpuLatency`).
@@ -28,7 +29,7 @@ function from the scenario's plant model, as the offline loop does); ``metrics.j
 statistics (``plant_loop``: steps/s in lockstep; lateness, misses and latency in realtime). Default DIR:
 ``out/<scenario>-<mode>``. The time series is :func:`~dual_space_controller.tools.run_table.scenario_table` of
 the recording: the bag's (:func:`report_from_bag`), or that of an in-process collector node (``--no-record``,
-``--in-process``; with both, the collector's table is the bag's cross-check).
+``--in-process`` in realtime; with both, the collector's table is the bag's cross-check).
 
 ``--hosts netns``: the graph across hosts (:mod:`~dual_space_controller.tools.hosts`): plant and camera, the
 controller, the recorder (or this process's collector) each in a network namespace of the run, DDS over veth
@@ -60,24 +61,19 @@ from dual_space_controller.ros.realtime import pinned as realtime_pinned
 from dual_space_controller.tools.bag_tools import bag_to_run, recording_completeness, write_run_meta
 from dual_space_controller.tools.collector import (
     drain,
-    make_collector,
     spin_for,
     start_collector,
     stop_collector,
 )
 from dual_space_controller.tools.dds_profile import HEARTBEAT_PERIOD
 from dual_space_controller.tools.graph import (
-    COLLECT_LOCKSTEP,
-    COLLECT_REALTIME,
     LAYOUTS,
     REALTIME_PRIORITY,
     RECORDER_NICE,
     RELAY_PRIORITY,
     cpu_layout,
-    node_params,
     node_specs,
     recorder_spec,
-    ros_args,
     time_limit,
 )
 from dual_space_controller.tools.harness import (
@@ -101,6 +97,7 @@ from dual_space_controller.tools.hosts import (
     shared_memory_maps,
     wait_relay,
 )
+from dual_space_controller.tools.in_process import run_in_process
 from dual_space_controller.tools.metrics import compute_metrics
 from dual_space_controller.tools.netem_relay import parse_spec
 from dual_space_controller.tools.progress import Progress
@@ -176,7 +173,7 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
     if in_process:
         if hosts is not None:
             raise DscError('--hosts netns runs the nodes as processes: not with --in-process')
-        collector, statuses, errors = _run_in_process(scn, mode, duration, run_dir, extra)
+        collector, statuses, errors = run_in_process(scn, mode, duration, run_dir, extra, collect)
     else:
         loop_cpus, other_cpus = cpu_layout() if realtime else ([], [])
         subscribers = [s for s in extra if s.subscribes]
@@ -280,72 +277,6 @@ def run_experiment(scn: Scenario, mode: str, duration: float, run_dir: Path, *, 
                             nodes, link, layout, cpu_latency)
 
 
-def _run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path,
-                    extra: Sequence[ChildSpec]) -> tuple[Any, dict[str, int], list[str]]:
-    """Controller, camera and plant on one loop in this process, with the collector (messages via a LocalBus)."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.utilities import try_shutdown
-
-    from dual_space_controller.ros.polling import enable_local_delivery
-    from dual_space_controller.ros.process import make_executor
-
-    ctx = Context()
-    rclpy.init(args=['experiment', *ros_args(list(scn.files), {})], context=ctx)
-    bus = enable_local_delivery(ctx)
-    executor = make_executor('events', context=ctx)
-    collector = make_collector(ctx, COLLECT_LOCKSTEP if mode == 'lockstep' else COLLECT_REALTIME)
-    executor.add_node(collector)
-    nodes: list[Any] = []
-    errors: list[str] = []
-    status = 1
-    try:
-        nodes = _in_process_nodes(ctx, mode, duration, sum(1 for s in extra if s.subscribes), run_dir)
-        for n in nodes:
-            bus.tap(n)
-            executor.add_node(n)
-        plant = nodes[-1]
-        status = plant.run(executor)
-        if status != 0:
-            errors.append(f'scara_plant: {plant.failure or "failed"}')
-        drain(executor, collector.rec)
-    finally:
-        for n in nodes:
-            getattr(n, 'close', lambda: None)()     # the controller's and the camera's stats files
-            executor.remove_node(n)
-            n.destroy_node()
-        executor.remove_node(collector)
-        collector.destroy_node()
-        executor.shutdown()
-        try_shutdown(context=ctx)
-    return collector, {'scara_plant': status}, errors
-
-
-def _in_process_nodes(ctx: Any, mode: str, duration: float, subscribers: int, stats_dir: Path) -> list[Any]:
-    """Controller, camera and plant in this process (plant last: its ``run`` drives the executor)."""
-    from rclpy.parameter import Parameter
-
-    from dual_space_controller.ros.controller_node import ControllerNode
-    from sim_plant.camera_node import CameraNode
-    from sim_plant.plant_node import PlantNode
-
-    p = node_params(mode, duration, subscribers, stats_dir=stats_dir)
-
-    def overrides(name: str) -> list[Parameter]:
-        return [Parameter(k, value=v) for k, v in p[name].items()]
-
-    out: list[Any] = []
-    try:
-        out.append(ControllerNode(context=ctx, parameter_overrides=overrides('controller')))
-        out.append(CameraNode(context=ctx, parameter_overrides=overrides('psd_camera')))
-        out.append(PlantNode(context=ctx, parameter_overrides=overrides('scara_plant')))
-    except BaseException:
-        for n in out:
-            n.destroy_node()
-        raise
-    return out
-
-
 # ---------------------------------------------------------------------------------------------------------
 # CLI
 
@@ -360,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--params-file', action='append', default=[], metavar='FILE',
                     help='ROS 2 parameter file applied after the scenario (repeatable; later wins)')
     ap.add_argument('--out', default=None, help='output directory (default: out/<scenario>-<mode>)')
-    ap.add_argument('--in-process', action='store_true', help='run the three nodes on one executor here')
+    ap.add_argument('--in-process', action='store_true', help='run the three nodes on one loop here (recorded by a recorder riding along, in lockstep)')
     ap.add_argument('--layout', choices=LAYOUTS, default=None,
                     help='the node processes: composed (plant and camera in one sim_hardware process; lockstep '
                          'only) or separate (each node its own); default: composed in lockstep, else separate')
@@ -435,15 +366,16 @@ def main(argv: list[str] | None = None) -> int:
             print('experiment: error: --netem needs --hosts netns (the fault is on the controller\'s link)',
                   file=sys.stderr)
             return 1
-    if args.hosts == 'netns' and args.in_process:
-        print('experiment: error: --hosts netns runs the nodes as processes: not with --in-process', file=sys.stderr)
-        return 1
     duration = float(scn.experiment['duration'])
     out = Path(args.out) if args.out else Path('out') / f'{scn.name}-{args.mode}'
-    record = not args.no_record and not args.in_process
-    if not args.no_record and args.in_process:
-        print('experiment: note: --in-process runs are not recorded (the recorder is a process of the '
-              'multi-process graph)', file=sys.stderr)
+    record = not args.no_record and not (args.in_process and args.mode == 'realtime')
+    if args.in_process and (args.recorder_process or args.hosts == 'netns'):
+        print(f"experiment: error: {'--hosts netns' if args.hosts == 'netns' else '--recorder-process'} runs "
+              'processes: not with --in-process (whose recorder rides along in the process)', file=sys.stderr)
+        return 1
+    if not args.no_record and not record:
+        print('experiment: note: --in-process realtime runs are not recorded (in realtime the recorder is a '
+              'process of its own)', file=sys.stderr)
     bag = (Path(args.bag) if args.bag else
            Path('bags') / f'{scn.name}-{args.mode}-{time.strftime("%Y%m%d-%H%M%S")}').resolve()
     extra: list[ChildSpec] = []
@@ -566,8 +498,8 @@ def report_from_bag(bag: Path, scn: Scenario, mode: str, res: ExperimentResult
     metrics['recording'] = recording
     if not recording['complete']:
         meta = dict(meta) | {'notes': [*meta.get('notes', []), f"incomplete recording: {recording['summary']}"]}
-    # a recorded run is a multi-process one
-    metrics |= {'mode': mode, 'in_process': False, 'layout': res.layout, 'cpu_latency': res.cpu_latency}
+    metrics |= {'mode': mode, 'in_process': res.layout == 'in-process', 'layout': res.layout,
+                'cpu_latency': res.cpu_latency}
     metrics['wall_time_s'] = res.wall_time
     metrics['steps_per_second'] = metrics['steps'] / res.wall_time if res.wall_time > 0 else None
     if 'scara_plant' in res.nodes:
