@@ -270,7 +270,9 @@ def test_the_guards_clocks_keep_their_files_and_follow_new_and_ended_threads() -
     worker.start()
     second = clocks.read()
     assert second is not None and worker.native_id in second
-    assert {t: clocks._fds[t] for t in fds} == fds                     # the same open files
+    # the same open files for the threads still there (in the full suite another test's thread may end meanwhile)
+    kept = {t: fd for t, fd in fds.items() if t in second}
+    assert threading.get_native_id() in kept and {t: clocks._fds[t] for t in kept} == kept
     sum(range(2_000_000))
     main = threading.get_native_id()
     again = clocks.read()
