@@ -266,18 +266,21 @@ def test_the_guards_clocks_keep_their_files_and_follow_new_and_ended_threads() -
     assert first is not None and set(clocks._fds) == set(first)
     fds = dict(clocks._fds)
     stop = threading.Event()
-    worker = threading.Thread(target=stop.wait)
+    worker = threading.Thread(target=stop.wait, daemon=True)
     worker.start()
-    second = clocks.read()
-    assert second is not None and worker.native_id in second
-    # the same open files for the threads still there (in the full suite another test's thread may end meanwhile)
-    kept = {t: fd for t, fd in fds.items() if t in second}
-    assert threading.get_native_id() in kept and {t: clocks._fds[t] for t in kept} == kept
-    sum(range(2_000_000))
-    main = threading.get_native_id()
-    again = clocks.read()
-    assert again is not None and again[main][0] > second[main][0]
-    stop.set()
+    try:            # a failed assert must not leave the worker waiting (pytest would wait for it at exit)
+        second = clocks.read()
+        assert second is not None and worker.native_id in second
+        # the same open files for the threads still there (in the full suite another test's thread may end
+        # meanwhile)
+        kept = {t: fd for t, fd in fds.items() if t in second}
+        main = threading.get_native_id()
+        assert main in kept and {t: clocks._fds[t] for t in kept} == kept
+        sum(range(2_000_000))
+        again = clocks.read()
+        assert again is not None and again[main][0] > second[main][0]
+    finally:
+        stop.set()
     worker.join()
     for _ in range(100):       # join() returns before the kernel has removed the thread's task
         if not os.path.exists(f'/proc/{os.getpid()}/task/{worker.native_id}'):
