@@ -291,7 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--params-file', action='append', default=[], metavar='FILE',
                     help='ROS 2 parameter file applied after the scenario (repeatable; later wins)')
     ap.add_argument('--out', default=None, help='output directory (default: out/<scenario>-<mode>)')
-    ap.add_argument('--in-process', action='store_true', help='run the three nodes on one loop here (recorded by a recorder riding along, in lockstep)')
+    ap.add_argument('--in-process', action='store_true',
+                    help='run the three nodes on one loop here (recorded by a recorder riding along, in lockstep)')
     ap.add_argument('--layout', choices=LAYOUTS, default=None,
                     help='the node processes: composed (plant and camera in one sim_hardware process; lockstep '
                          'only) or separate (each node its own); default: composed in lockstep, else separate')
