@@ -68,6 +68,7 @@ class Supervisor:
     def __init__(self, cfg: SupervisorConfig) -> None:
         self.cfg = cfg
         self._vmax = np.array(cfg.velocity_limit, dtype=np.float64)
+        self._vmax_list: list[float] = self._vmax.tolist()
         self.active: str | None = None        #: the rule of the current episode, None when not braking
         self.trips = dict.fromkeys(RULES, 0)  #: episodes per rule
         self._since = 0                       # monotonic ns of the trip
@@ -123,8 +124,8 @@ class Supervisor:
         if self._non_finite:
             return 'non_finite', 'non_finite: the integrated state was not finite: restored, zero torque, brake on'
         if self._vmax.size:
-            over = np.abs(v) > self._vmax
-            if over.any():
+            # every period: on Python floats (a few values), several times cheaper than numpy's abs/compare/any
+            if any(abs(a) > b for a, b in zip(v.tolist(), self._vmax_list, strict=True)):
                 i = int(np.argmax(np.abs(v) - self._vmax))
                 return 'overspeed', (f'overspeed: |v[{i}]| = {abs(float(v[i])):.3f} rad/s > the URDF velocity limit '
                                      f'{float(self._vmax[i]):g} rad/s: zero torque, brake on')

@@ -184,7 +184,7 @@ class StateLayout:
         nan = math.nan
         clk = new_state.clock
         vals = [t, state.clock.tau, nan if clk.t_r is None else clk.t_r,
-                nan if new_state.t_v is None else new_state.t_v, float(not np.asarray(out.deps_r).any()),
+                nan if new_state.t_v is None else new_state.t_v, float(not any(np.asarray(out.deps_r).tolist())),
                 float(counters[0]), input_age, *(float(c) for c in counters[1:])]
         vals += x.tolist()
         vals += state.theta_hat.tolist()
@@ -194,6 +194,8 @@ class StateLayout:
                 vals.append(float(v))
             elif v is None:
                 vals += [nan] * size
+            elif type(v) is np.ndarray and v.dtype == np.float64:    # the step's arrays (no copy to convert)
+                vals += v.tolist()
             else:
                 vals += np.asarray(v, dtype=np.float64).tolist()
         return vals
