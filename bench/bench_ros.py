@@ -88,7 +88,7 @@ from dual_space_controller.tools.graph import (  # noqa: E402
     cpu_layout,
     lockstep_path,
 )
-from dual_space_controller.tools.harness import child_env  # noqa: E402
+from dual_space_controller.tools.harness import child_env, remove_stale_segments  # noqa: E402
 from dual_space_controller.tools.scenario import load_scenario  # noqa: E402
 
 TARGET_MEDIAN_MS = 0.4          # and <= 2x the bare round trip of the same run
@@ -595,6 +595,7 @@ def _main(args: argparse.Namespace, latency: CpuLatency) -> int:
                   + ', '.join(f'{h.replace("_", " ")} {_ms(hops[h][0], "")} / {_ms(hops[h][2], "")}'
                               for h in LOCKSTEP_HOPS if h in hops)
                   + (f'; critical path {path:.3f} of {1000 / rate[key]:.3f} ms per step' if path is not None else ''))
+    remove_stale_segments()        # what the bare patterns' interrupted participants left in /dev/shm
     out['load_average_end'] = os.getloadavg()[0]
     print(f'bench_ros: load average at the end {out["load_average_end"]:.2f}')
     if args.json:

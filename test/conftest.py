@@ -134,6 +134,13 @@ def no_leftover_processes() -> Iterator[None]:
     assert not left, f'test left child processes behind: {sorted(left)}'
 
 
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """The suite leaves no Fast DDS segments behind: those of the participants it killed (fault cases, SIGKILL)."""
+    from dual_space_controller.tools.harness import remove_stale_segments
+
+    remove_stale_segments()
+
+
 #: The peers each node trusts by default (ros/tables.py, sim_plant/params.py); a test that feeds a node from a
 #: probe node clears them, so the node accepts the probe's messages and does not wait for the real peers.
 _PEERS = {'controller': ('peers.plant', 'peers.camera'), 'scara_plant': ('peers.controller', 'peers.camera'),

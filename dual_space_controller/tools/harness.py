@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -181,10 +182,55 @@ def start_child(spec: ChildSpec, run_dir: Path, env: Mapping[str, str], hosts: N
     return Child(spec, proc, log)
 
 
+#: Where Fast DDS keeps its shared-memory segments, and the name of a participant's own one (random, never reused).
+SHM_DIR = Path('/dev/shm')
+_PARTICIPANT_SEGMENT = re.compile(r'fastrtps_[0-9a-f]{16}')
+
+
+def remove_stale_segments(directory: Path = SHM_DIR) -> int:
+    """Remove the shared-memory segments of Fast DDS participants that are gone; how many.
+
+    A process that could not close its participant (SIGKILL, a crash: the fault suite kills nodes on purpose, a
+    stop escalates to SIGKILL) leaves its segment, ~0.5 MB, and its lock file in ``/dev/shm``, and nothing reuses
+    them (the name is random). Each live user of a segment holds a ``flock`` on its ``NAME_el`` file, so a lock
+    this process can take means nobody uses the segment any more (the test ``fastdds shm clean`` makes). The
+    ports' segments (``fastrtps_portN``) are left alone: their names are reused by the next participant on the
+    port, which may be opening one right now.
+    """
+    n = 0
+    for el in sorted(directory.glob('fastrtps_*_el')):
+        name = el.name[:-len('_el')]
+        if not _PARTICIPANT_SEGMENT.fullmatch(name):
+            continue
+        try:
+            fd = os.open(el, os.O_RDONLY | os.O_CLOEXEC)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:          # a live participant holds it
+            os.close(fd)
+            continue
+        try:
+            for f in (directory / name, el):
+                with contextlib.suppress(FileNotFoundError):
+                    f.unlink()
+            n += 1
+        finally:
+            os.close(fd)
+    return n
+
+
 def stop_all(children: Sequence[Child], timeout: float = STOP_TIMEOUT) -> dict[str, int]:
-    """Stop every child: the ones that do not subscribe (the loop's nodes) first, then the recorders."""
+    """Stop every child: the ones that do not subscribe (the loop's nodes) first, then the recorders.
+
+    Then the shared-memory segments of participants that are gone are removed (:func:`remove_stale_segments`:
+    those of a child that needed SIGKILL, or that a node killed in a fault case left).
+    """
     order = [c for c in children if not c.spec.subscribes] + [c for c in children if c.spec.subscribes]
-    return {c.name: c.stop(timeout) for c in order}
+    statuses = {c.name: c.stop(timeout) for c in order}
+    remove_stale_segments()
+    return statuses
 
 
 class Interruption:
