@@ -45,6 +45,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from dual_space_controller.bag import BagReader, BagWriter  # noqa: E402
+from dual_space_controller.ros.cpu_guard import process_cpu_ns  # noqa: E402
 
 
 def joint_state() -> JointState:
@@ -94,8 +95,10 @@ def bench_writer(n: int, repeat: int, tmp: Path) -> None:
 
 
 def _cpu_seconds(pid: int) -> float:
-    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')  # utime + stime
+    ns = process_cpu_ns(pid)        # the process's CPU-time clock (ns, all threads)
+    if ns is None:
+        raise RuntimeError(f'process {pid} is gone')
+    return ns * 1e-9
 
 
 def bench_middleware(executor: str, rate: float, duration: float, tmp: Path) -> dict[str, float]:

@@ -110,6 +110,11 @@ def _role(cmd: str) -> str | None:
     return role
 
 
+def _generic(comm: str) -> str:
+    """A thread's name with its numbers as ``#`` (``dds.asyn.1234`` and ``dds.asyn.99`` are one kind)."""
+    return re.sub(r'[0-9]+', '#', comm)
+
+
 def thread_names() -> dict[int, str]:
     """Every thread of the machine now: tid -> 'role:thread' for our processes, else the thread's name."""
     out: dict[int, str] = {}
@@ -125,7 +130,7 @@ def thread_names() -> dict[int, str]:
                 comm = Path(f'/proc/{pid}/task/{tid}/comm').read_text().strip()
             except OSError:
                 continue
-            out[int(tid)] = f'{role}:{re.sub(r"[0-9]+", "#", comm)}' if role else re.sub(r'[0-9]+', '#', comm)
+            out[int(tid)] = f'{role}:{_generic(comm)}' if role else _generic(comm)
     return out
 
 
@@ -178,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     cpus_ctl = controller['realtime'].get('cpus') or sorted(per_cpu)
 
     def name_of(tid: int, comm: str) -> str | None:
-        return None if tid == 0 else names.get(tid, re.sub(r'[0-9]+', '#', comm))
+        return None if tid == 0 else names.get(tid, _generic(comm))
 
     ev = plant.get('events', [])
     late = [(d * 1e-9, (d + n) * 1e-9) for kind, _, n, d in ev if kind == 'deadline']

@@ -121,6 +121,14 @@ def process_cpu_ns(pid: int) -> int | None:
         return None
 
 
+def _fifo_share(cpu: dict[int, tuple[int, bool]], cpu0: dict[int, tuple[int, bool]], wall0: int, wall: int) -> float:
+    """The share of a core the threads now under SCHED_FIFO/RR used between two readings.
+
+    ``cpu0`` at ``wall0`` to ``cpu`` at ``wall`` (ns); a thread new since then: all of its time.
+    """
+    return sum(ns - cpu0.get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(1, wall - wall0)
+
+
 def guard(pid: int, budget: float, window: float) -> str | None:
     """Watch ``pid`` until it exceeds ``budget`` (then demote it and return the text) or ends (None).
 
@@ -143,25 +151,24 @@ def guard(pid: int, budget: float, window: float) -> str | None:
         total, wall = process_cpu_ns(pid), time.monotonic_ns()
         if total is None:
             return None
-        share: float | None = (total - total0) / max(1, wall - wall0)
+        # all threads together: the SCHED_FIFO ones cannot have used more
+        share = (total - total0) / max(1, wall - wall0)
         total0, wall0 = total, wall
-        if share is not None and share > budget:
+        if share <= budget:
+            threads0 = None
+        else:
             cpu = clocks.read()
             if cpu is None:
                 return None
-            if not all(rt for _, rt in cpu.values()):
-                # threads under normal scheduling: what the SCHED_FIFO ones used since the threads' last reading
-                # (a thread new since then: all of it); not known in the first such window
-                share = None if threads0 is None else sum(
-                    ns - threads0[0].get(tid, (0, False))[0] for tid, (ns, rt) in cpu.items() if rt) / max(
-                    1, wall - threads0[1])
-            threads0 = (cpu, wall)
-        else:
-            threads0 = None
-        if share is not None and share > peak:   # only a new peak: each line wakes a thread of the guarded process
+            last, threads0 = threads0, (cpu, wall)
+            if not all(rt for _, rt in cpu.values()):   # count the SCHED_FIFO threads alone, from the next window
+                if last is None:
+                    continue
+                share = _fifo_share(cpu, *last, wall)
+        if share > peak:   # only a new peak: each line wakes a thread of the guarded process
             peak = share
             say(f'share {share:.4f}')
-        if share is not None and share > budget:
+        if share > budget:
             demote(pid)
             text = (f'SCHED_FIFO dropped: its SCHED_FIFO threads used {100 * share:.0f} % of a core over '
                     f'{window:g} s (> realtime.cpu_budget = {100 * budget:.0f} %); normal scheduling from now on')

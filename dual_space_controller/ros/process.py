@@ -222,6 +222,21 @@ class _Stop:
                 signal.signal(sig, h)
 
 
+def end_node(node: Any) -> int | None:
+    """End a node that rode along with another's loop; its ``end_of_run()`` status, or None.
+
+    ``end_of_run()`` if it has one (a recorder: its bag closed, the last messages written), else its ``close()`` if
+    it has one (the stats files).
+    """
+    end = getattr(node, 'end_of_run', None)
+    if callable(end):
+        return int(end())
+    closer = getattr(node, 'close', None)
+    if callable(closer):
+        closer()
+    return None
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, prog: str = '',
              executor_kind: str = 'events', companions: Sequence[Callable[[], Node]] = ()) -> int:
     """``main()`` of a node executable (ros2/examples pattern); returns the exit status.
@@ -313,10 +328,9 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None, *, 
         if profile is not None:
             profile()
         for n in nodes:     # a companion's end_of_run() (a recorder's: its bag) may fail the process
-            end, closer = getattr(n, 'end_of_run', None), getattr(n, 'close', None)
-            if n is not node and callable(end):
-                status = int(end()) or status
-            elif callable(closer):
+            if n is not node:
+                status = end_node(n) or status
+            elif callable(closer := getattr(n, 'close', None)):
                 closer()
         if executor is not None:
             executor.shutdown()

@@ -207,11 +207,10 @@ def remove_stale_segments(directory: Path = SHM_DIR) -> int:
         except OSError:
             continue
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:          # a live participant holds it
-            os.close(fd)
-            continue
-        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:          # a live participant holds it
+                continue
             for f in (directory / name, el):
                 with contextlib.suppress(FileNotFoundError):
                     f.unlink()

@@ -59,7 +59,7 @@ def run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path, ext
     from rclpy.utilities import try_shutdown
 
     from dual_space_controller.ros.polling import enable_local_delivery, spin_once
-    from dual_space_controller.ros.process import make_executor
+    from dual_space_controller.ros.process import end_node, make_executor
 
     recorder_params = in_process_recorder(mode, extra)
     ctx = Context()
@@ -73,9 +73,9 @@ def run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path, ext
     errors: list[str] = []
     statuses: dict[str, int] = {}
     try:
-        for n in ([collector] if collector is not None else []):
-            executor.add_node(n)
-            added.append(n)
+        if collector is not None:
+            executor.add_node(collector)
+            added.append(collector)
         if recorder_params is not None:
             nodes.append(_recorder(ctx, recorder_params))
         nodes += in_process_nodes(ctx, mode, duration, int(recorder_params is not None), run_dir,
@@ -96,15 +96,10 @@ def run_in_process(scn: Scenario, mode: str, duration: float, run_dir: Path, ext
                     break
     finally:
         for n in nodes:
-            end = getattr(n, 'end_of_run', None)
-            if callable(end):        # the recorder: its bag closed with what it has not written yet
-                if end() != 0:
+            if (rc := end_node(n)) is not None:        # the recorder
+                statuses['recorder'] = rc
+                if rc:
                     errors.append('recorder: the bag could not be closed or messages could not be written')
-                    statuses['recorder'] = 1
-                else:
-                    statuses['recorder'] = 0
-            else:
-                getattr(n, 'close', lambda: None)()     # the controller's and the camera's stats files
         for n in added:
             executor.remove_node(n)
         for n in [*nodes, *([collector] if collector is not None else [])]:
